@@ -1,0 +1,1 @@
+"""sensorppo: PPO with sequence-model encoders, robust to sensor failures."""
