@@ -42,6 +42,8 @@ class EncoderConfig:
     """Layers / blocks; default per encoder (MLP 2, GRU/LSTM/LRU 4, attention models 2, Mamba/LinOSS 2)."""
     num_heads: int = 2
     """Attention heads (Transformer, GTrXL, UniTS)."""
+    ff_size: int | None = None
+    """Feed-forward width of attention blocks; default 4 x hidden_size (PyTorch's layer default is 2048)."""
     dropout: float | None = None
     """Encoder dropout in PPO updates; default per encoder (Transformer/UniTS 0.1, others 0). Rollouts never use it."""
     activation: str = "tanh"

@@ -1,0 +1,209 @@
+"""Training configuration: one frozen dataclass, every hyperparameter a documented field.
+
+Defaults are the paper's PPO table (CleanRL's continuous-control defaults) and its architecture table.
+``--preset cleanrl`` switches to CleanRL's separate 64-64 tanh actor and critic, with no mask appended,
+for checking the PPO core against CleanRL's published returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tyro
+
+from sensorppo.encoders.base import EncoderConfig
+
+PRESETS = ("paper", "cleanrl")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: K seeds of one (env, encoder, failure condition)."""
+
+    # ---- run ----
+    env: str = "Hopper-v4"
+    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and Box actions)."""
+    encoder: str = "mlp"
+    """Encoder name (mlp, gru, lstm, lru, transformer, gtrxl, units, mamba, linoss)."""
+    preset: Literal["paper", "cleanrl"] = "paper"
+    """Architecture preset: paper (shared encoder -> actor/critic heads, mask appended) or cleanrl
+    (CleanRL's separate 64-64 tanh actor and critic on the observation only)."""
+    failure: str = "paper"
+    """Sensor-failure preset: none, paper, fast-individual, fast-group, mixed, slow-recovery."""
+    p_fail: float | None = None
+    """Override the preset's per-sensor failure probability."""
+    p_recover: float | None = None
+    """Override the preset's per-sensor recovery probability."""
+    p_group_fail: float | None = None
+    """Override the preset's group failure probability."""
+    p_group_recover: float | None = None
+    """Override the preset's group recovery probability."""
+    groups: int | None = None
+    """Override the number of sensor groups (contiguous split of the observation)."""
+    failure_start: Literal["stationary", "all_up"] = "stationary"
+    """Failure-chain state at each episode start: a stationary draw, or every sensor up."""
+    append_mask: bool | None = None
+    """Append the 0/1 sensor mask to the observation (default: True for paper, False for cleanrl)."""
+    seed: int = 1
+    """First seed; the run trains seeds seed .. seed + num_seeds - 1."""
+    num_seeds: int = 1
+    """Seeds trained together in this process (each fully independent)."""
+    total_steps: int = 1_000_000
+    """Environment steps per seed."""
+    run_dir: str = "runs/default"
+    """Directory for config, metrics, TensorBoard events, checkpoints, model and evaluation."""
+    resume: bool = False
+    """Continue a killed run from its last checkpoint."""
+    force: bool = False
+    """Overwrite a run directory that holds a different config."""
+    checkpoint_every: int = 5
+    """Write a checkpoint every this many iterations (and at the end)."""
+    progress: bool = True
+    """Print a progress line (steps, steps/s, recent return, time left) each iteration."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under RUN_DIR/tb."""
+
+    # ---- PPO (paper table = CleanRL ppo_continuous_action defaults) ----
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over training."""
+    num_steps: int = 2048
+    """Rollout length per seed per iteration."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    num_minibatches: int = 32
+    """Minibatches per epoch (sequence encoders: 1/num_minibatches of the segments each)."""
+    update_epochs: int = 10
+    """PPO epochs per iteration."""
+    norm_adv: bool = True
+    """Normalize advantages per minibatch (per seed)."""
+    clip_coef: float = 0.2
+    """PPO surrogate clipping coefficient."""
+    clip_vloss: bool = True
+    """Clip the value loss as CleanRL does."""
+    ent_coef: float = 0.0
+    """Entropy coefficient."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    max_grad_norm: float = 0.5
+    """Per-seed global gradient norm clip."""
+    adam_eps: float = 1e-5
+    """Adam epsilon."""
+    target_kl: float | None = None
+    """Stop the epochs of an iteration early when approx KL exceeds this (per seed; None = off)."""
+    bootstrap_truncated: bool = False
+    """Bootstrap the value at time-limit truncations (off = CleanRL: truncation treated as termination)."""
+    obs_clip: float = 10.0
+    """Clip normalized observations to +-obs_clip."""
+    reward_clip: float = 10.0
+    """Clip normalized rewards to +-reward_clip."""
+    init_log_std: float = 0.0
+    """Initial state-independent log std of the Gaussian policy."""
+
+    # ---- sequence training ----
+    seq_len: int = 16
+    """Segment length for truncated BPTT (sequence encoders)."""
+    burn_in: int = 8
+    """Steps re-run without gradient before each segment from the stored state (encoders with state)."""
+
+    # ---- encoder ----
+    arch: Annotated[EncoderConfig, tyro.conf.arg(name="")] = field(default_factory=EncoderConfig)
+    """Encoder architecture settings."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    # ---- derived ----
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.num_seeds))
+
+    @property
+    def num_iterations(self) -> int:
+        return self.total_steps // self.num_steps
+
+    @property
+    def mask_appended(self) -> bool:
+        return self.append_mask if self.append_mask is not None else self.preset == "paper"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def comparable(self) -> dict[str, Any]:
+        """The fields that define the experiment (a resumed or rerun run must match these)."""
+        d = self.to_dict()
+        for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every"):
+            d.pop(key)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}; known: {sorted(known)}")
+        arch = d.pop("arch", {}) or {}
+        if isinstance(arch, dict):
+            arch_known = {f.name for f in dataclasses.fields(EncoderConfig)}
+            bad = set(arch) - arch_known
+            if bad:
+                raise ValueError(f"unknown encoder settings {sorted(bad)}; known: {sorted(arch_known)}")
+            arch = EncoderConfig(**arch)
+        return cls(arch=arch, **d)
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> TrainConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Reject bad settings before any work starts, naming the field, its value and what is allowed."""
+    for name in ("p_fail", "p_recover", "p_group_fail", "p_group_recover"):
+        v = getattr(cfg, name)
+        _check(v is None or (0.0 <= v <= 1.0 and math.isfinite(v)), f"{name} must be in [0, 1], got {v}")
+    _check(cfg.groups is None or cfg.groups >= 1, f"groups must be >= 1, got {cfg.groups}")
+    _check(cfg.num_seeds >= 1, f"num_seeds must be >= 1, got {cfg.num_seeds}")
+    _check(cfg.num_steps >= 1, f"num_steps must be >= 1, got {cfg.num_steps}")
+    _check(
+        cfg.total_steps >= cfg.num_steps,
+        f"total_steps ({cfg.total_steps}) must be at least one rollout (num_steps = {cfg.num_steps})",
+    )
+    _check(cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}")
+    _check(0.0 < cfg.gamma <= 1.0, f"gamma must be in (0, 1], got {cfg.gamma}")
+    _check(0.0 <= cfg.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {cfg.gae_lambda}")
+    _check(cfg.update_epochs >= 1, f"update_epochs must be >= 1, got {cfg.update_epochs}")
+    _check(cfg.num_minibatches >= 1, f"num_minibatches must be >= 1, got {cfg.num_minibatches}")
+    _check(
+        cfg.num_steps % cfg.num_minibatches == 0,
+        f"num_steps ({cfg.num_steps}) must be divisible by num_minibatches ({cfg.num_minibatches})",
+    )
+    _check(cfg.seq_len >= 1, f"seq_len must be >= 1, got {cfg.seq_len}")
+    _check(cfg.burn_in >= 0, f"burn_in must be >= 0, got {cfg.burn_in}")
+    _check(cfg.clip_coef > 0, f"clip_coef must be > 0, got {cfg.clip_coef}")
+    _check(cfg.max_grad_norm > 0, f"max_grad_norm must be > 0, got {cfg.max_grad_norm}")
+    _check(cfg.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {cfg.checkpoint_every}")
+    a = cfg.arch
+    _check(a.hidden_size >= 1, f"hidden_size must be >= 1, got {a.hidden_size}")
+    _check(a.num_layers is None or a.num_layers >= 1, f"num_layers must be >= 1, got {a.num_layers}")
+    _check(a.num_heads >= 1 and a.hidden_size % a.num_heads == 0,
+           f"num_heads ({a.num_heads}) must be >= 1 and divide hidden_size ({a.hidden_size})")
+    _check(a.dropout is None or 0.0 <= a.dropout < 1.0, f"dropout must be in [0, 1), got {a.dropout}")
+    _check(a.window >= 1, f"window must be >= 1, got {a.window}")
+    _check(a.memory_len >= 1, f"memory_len must be >= 1, got {a.memory_len}")

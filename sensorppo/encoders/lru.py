@@ -1,0 +1,191 @@
+"""Linear Recurrent Unit encoder (Orvieto et al. 2023; ENCODERS.md section 1).
+
+Dense(in -> H), then ``num_layers`` (default 4) blocks
+
+    x -> LayerNorm -> LRU -> GELU -> dropout -> GLU -> dropout -> + x
+
+with the LRU, per state channel n (complex, diagonal):
+
+    lambda = exp(-exp(nu_log) + i exp(theta_log)),   B~ = diag(exp(gamma_log)) (B_re + i B_im)
+    h_t = (1 - d_t) lambda * h_{t-1} + B~ u_t,         y_t = Re(C h_t) + D * u_t
+
+Parameters are real; the recurrence runs in complex64. See docs/encoders/lru.md for the init, the
+carried state layout and every choice made.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from sensorppo.encoders._recurrent import check_inputs, check_sizes, check_state, reset_plan
+from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder, zeros_state
+from sensorppo.nn.ensemble import EnsembleLayerNorm, EnsembleLinear, InitFn, SeedInit, normal, seed_view
+
+# flax's lecun_normal: truncated normal on [-2, 2] std, rescaled so the variance is 1 / fan_in.
+_TRUNC_STD = 0.87962566103423978
+
+
+def lecun_normal() -> InitFn:
+    """flax ``nn.Dense`` default kernel init for an ``[in, out]`` slice (variance 1/fan_in, truncated)."""
+
+    def fn(t: Tensor, g: torch.Generator) -> None:
+        std = math.sqrt(1.0 / t.shape[-2]) / _TRUNC_STD
+        nn.init.trunc_normal_(t, 0.0, std, -2.0 * std, 2.0 * std, generator=g)
+
+    return fn
+
+
+def _open_uniform(t: Tensor, g: torch.Generator) -> None:
+    # U(0, 1]: the same law as U[0, 1) up to a null set, but never log(0) in the inits below.
+    t.uniform_(0.0, 1.0, generator=g).neg_().add_(1.0)
+
+
+def nu_log_init(r_min: float, r_max: float) -> InitFn:
+    """``nu_log`` so that ``|lambda|^2 ~ U[r_min^2, r_max^2]`` (ring init)."""
+
+    def fn(t: Tensor, g: torch.Generator) -> None:
+        _open_uniform(t, g)
+        t.copy_(torch.log(-0.5 * torch.log(t * (r_max**2 - r_min**2) + r_min**2)))
+
+    return fn
+
+
+def theta_log_init(max_phase: float) -> InitFn:
+    """``theta_log`` so that ``arg lambda ~ U[0, max_phase]``."""
+
+    def fn(t: Tensor, g: torch.Generator) -> None:
+        _open_uniform(t, g)
+        t.copy_(torch.log(max_phase * t))
+
+    return fn
+
+
+def check_lru_config(r_min: float, r_max: float, max_phase: float, state_size: int) -> None:
+    """Reject ring settings that break the init (``|lambda| < 1`` keeps ``gamma`` away from 0)."""
+    if not 0.0 <= r_min < r_max < 1.0:
+        raise ValueError(f"lru: need 0 <= lru_r_min < lru_r_max < 1, got r_min={r_min}, r_max={r_max}")
+    if not max_phase > 0.0:
+        raise ValueError(f"lru: lru_max_phase must be > 0, got {max_phase}")
+    if state_size < 1:
+        raise ValueError(f"lru: state_size must be >= 1, got {state_size}")
+
+
+class EnsembleLRU(nn.Module):
+    """K independent LRUs of width ``H`` and complex state size ``N``.
+
+    Parameters (leading seed axis K): ``nu_log``, ``theta_log``, ``gamma_log`` ``[K, N]``;
+    ``B_re``, ``B_im`` ``[K, H, N]`` and ``C_re``, ``C_im`` ``[K, N, H]`` (stored transposed, as the
+    right operands of the batched matmuls); ``D`` ``[K, H]``.
+    """
+
+    def __init__(self, seed_init: SeedInit, width: int, state_size: int, r_min: float, r_max: float,
+                 max_phase: float):
+        super().__init__()
+        self.width = width
+        self.state_size = state_size
+        self.nu_log = seed_init.param((state_size,), nu_log_init(r_min, r_max))
+        self.theta_log = seed_init.param((state_size,), theta_log_init(max_phase))
+        # gamma = sqrt(1 - |lambda|^2) at init only; afterwards a free parameter (as in the reference).
+        self.gamma_log = nn.Parameter(0.5 * torch.log1p(-torch.exp(-2.0 * torch.exp(self.nu_log.detach()))))
+        self.B_re = seed_init.param((width, state_size), normal(0.0, 1.0 / math.sqrt(2 * width)))
+        self.B_im = seed_init.param((width, state_size), normal(0.0, 1.0 / math.sqrt(2 * width)))
+        self.C_re = seed_init.param((state_size, width), normal(0.0, 1.0 / math.sqrt(state_size)))
+        self.C_im = seed_init.param((state_size, width), normal(0.0, 1.0 / math.sqrt(state_size)))
+        self.D = seed_init.param((width,), normal(0.0, 1.0))
+
+    def diag_lambda(self) -> Tensor:
+        """``lambda`` ``[K, N]`` complex64."""
+        return torch.polar(torch.exp(-torch.exp(self.nu_log)), torch.exp(self.theta_log))
+
+    def forward(self, u: Tensor, h: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
+        """``u`` ``[K, T, B, H]`` real, ``h`` ``[K, B, N]`` complex -> (``y`` ``[K, T, B, H]``, last ``h``)."""
+        k, t_len, b, _ = u.shape
+        flat = u.reshape(k, t_len * b, self.width)
+        gamma = torch.exp(self.gamma_log).unsqueeze(1)
+        # diag(gamma) B u == gamma * (B u): scale the [K, T*B, N] products, not the matrices.
+        bu = torch.complex(torch.bmm(flat, self.B_re) * gamma, torch.bmm(flat, self.B_im) * gamma)
+        bu = bu.view(k, t_len, b, self.state_size)
+        lam = self.diag_lambda().unsqueeze(1)  # [K, 1, N]
+        states = []
+        for t, reset in enumerate(resets):
+            a = lam * keep[:, t] if reset else lam  # (1 - d_t) lambda
+            h = torch.addcmul(bu[:, t], a, h)
+            states.append(h)
+        hs = torch.stack(states, dim=1).view(k, t_len * b, self.state_size)
+        # Re(C h) = C_re Re(h) - C_im Im(h); D * u is the diagonal skip.
+        y = torch.baddbmm(flat * seed_view(self.D, flat), hs.real, self.C_re)
+        y = torch.baddbmm(y, hs.imag, self.C_im, alpha=-1.0)
+        return y.view(k, t_len, b, self.width), h
+
+
+class LRUBlock(nn.Module):
+    """``x + drop(GLU(drop(GELU(LRU(LayerNorm(x))))))``; the GLU is ``W1 v * sigmoid(W2 v)``."""
+
+    def __init__(self, seed_init: SeedInit, width: int, state_size: int, dropout: float, r_min: float,
+                 r_max: float, max_phase: float):
+        super().__init__()
+        self.width = width
+        self.dropout = dropout
+        self.norm = EnsembleLayerNorm(seed_init, width)
+        self.lru = EnsembleLRU(seed_init, width, state_size, r_min, r_max, max_phase)
+        # W1 and W2 side by side as one H x 2H layer: columns [:H] are W1, [H:] are W2.
+        self.glu = EnsembleLinear(seed_init, width, 2 * width, weight_init=lecun_normal())
+
+    def forward(self, x: Tensor, h: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
+        v, h = self.lru(self.norm(x), h, keep, resets)
+        # flax's nn.gelu (used by the reference) is the tanh approximation.
+        v = F.dropout(F.gelu(v, approximate="tanh"), self.dropout, self.training)
+        w = self.glu(v)
+        v = w[..., : self.width] * torch.sigmoid(w[..., self.width :])
+        return x + F.dropout(v, self.dropout, self.training), h
+
+
+class LRUEncoder(Encoder):
+    """Dense(in -> H) then ``num_layers`` LRU blocks; features = the last block's output ``[.., H]``.
+
+    State: ``{"h": [K, B, layers, 2N]}``, per layer the complex state as ``[Re h (N) | Im h (N)]``.
+    """
+
+    stateless = False
+    needs_burn_in = True
+
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+        super().__init__()
+        self.k = seed_init.k
+        self.in_dim = in_dim
+        self.hidden_size = cfg.hidden_size
+        self.num_layers = default(cfg.num_layers, 4)
+        self.state_size = default(cfg.state_size, cfg.hidden_size)
+        dropout = float(default(cfg.dropout, 0.0))
+        check_sizes("lru", in_dim, self.hidden_size, self.num_layers, dropout)
+        check_lru_config(cfg.lru_r_min, cfg.lru_r_max, cfg.lru_max_phase, self.state_size)
+        self.encoder = EnsembleLinear(seed_init, in_dim, self.hidden_size, weight_init=lecun_normal())
+        self.blocks = nn.ModuleList(
+            LRUBlock(seed_init, self.hidden_size, self.state_size, dropout, cfg.lru_r_min, cfg.lru_r_max,
+                     cfg.lru_max_phase)
+            for _ in range(self.num_layers)
+        )
+        self.out_dim = self.hidden_size
+
+    def initial_state(self, batch: int) -> State:
+        return zeros_state(self.k, batch, h=(self.num_layers, 2 * self.state_size))
+
+    def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
+        check_inputs("lru", x, episode_start, self.k, self.in_dim)
+        n = self.state_size
+        check_state("lru", state, self.k, x.shape[2], {"h": (self.num_layers, 2 * n)})
+        keep, resets = reset_plan(episode_start)
+        z = self.encoder(x.transpose(0, 1))  # [K, T, B, H]
+        finals = []
+        for layer, block in enumerate(self.blocks):
+            s = state["h"][:, :, layer]
+            z, h = block(z, torch.complex(s[..., :n], s[..., n:]), keep, resets)
+            finals.append(torch.cat([h.real, h.imag], dim=-1))
+        return z.transpose(0, 1), {"h": torch.stack(finals, dim=2)}
+
+
+register_encoder("lru")(LRUEncoder)

@@ -1,0 +1,196 @@
+"""Mamba encoder: a stack of selective state-space (S6) mixers in pure PyTorch with per-seed weights.
+
+Math, init, carried state and reset rules: ``docs/encoders/mamba.md`` (after Gu & Dao 2023 and the
+``state-spaces/mamba`` reference ``Mamba`` module and ``selective_scan_ref``).
+
+Layout inside ``forward``: seeds lead (``[K, T, B, ...]``) so that every per-seed projection is one batched
+matmul over all T steps; only the SSM recurrence loops over time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.nn.ensemble import (
+    EnsembleLayerNorm,
+    EnsembleLinear,
+    InitFn,
+    SeedInit,
+    constant,
+    torch_default_linear,
+    uniform,
+)
+
+DT_MIN, DT_MAX, DT_FLOOR = 1e-3, 0.1, 1e-4
+
+
+def _dt_bias_init(dt_min: float = DT_MIN, dt_max: float = DT_MAX, floor: float = DT_FLOOR) -> InitFn:
+    """dt ~ logU[dt_min, dt_max] (clamped at ``floor``); the bias is its inverse softplus."""
+
+    def fn(t: Tensor, g: torch.Generator) -> None:
+        u = torch.rand(t.shape, generator=g)
+        dt = torch.exp(u * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min)).clamp(min=floor)
+        t.copy_(dt + torch.log(-torch.expm1(-dt)))
+
+    return fn
+
+
+def _s4d_real_log(t: Tensor, g: torch.Generator) -> None:
+    """A_log[e, n] = log(n + 1), so that A = -exp(A_log) = -(1, ..., N) on every channel (S4D-real)."""
+    n = t.shape[-1]
+    t.copy_(torch.log(torch.arange(1, n + 1, dtype=t.dtype)).expand_as(t))
+
+
+def conv_tap_masks(starts: Tensor, d_conv: int) -> tuple[list[Tensor], Tensor]:
+    """Validity of the causal conv taps under episode resets.
+
+    ``starts`` is ``[K, T, B]`` bool. The padded input holds ``d_conv - 1`` carried steps before step 0.
+    Returns ``(taps, export)``: ``taps[w]`` ``[K, T, B, 1]`` is 1 where tap ``w`` (input ``x_{t-d_conv+1+w}``)
+    belongs to the same episode as step ``t`` (taps ``w < d_conv - 1``; the last tap is step t itself);
+    ``export`` ``[K, d_conv - 1, B, 1]`` is 1 where a step kept as the next carried conv state belongs to the
+    episode of the last step, so that older episodes never leak into the next call.
+    """
+    k, t_len, b = starts.shape
+    eid = starts.to(torch.int32).cumsum(1)  # episode index of each step; carried steps have index 0
+    eid_p = torch.cat([eid.new_zeros(k, d_conv - 1, b), eid], 1)
+    taps = [(eid_p[:, w : w + t_len] == eid).unsqueeze(-1).float() for w in range(d_conv - 1)]
+    export = (eid_p[:, t_len:] == eid[:, -1:]).unsqueeze(-1).float()
+    return taps, export
+
+
+class MambaMixer(nn.Module):
+    """One selective SSM mixer (the ``Mamba`` module of the reference), K seeds at once."""
+
+    def __init__(
+        self, seed_init: SeedInit, d_model: int, d_state: int, d_conv: int, expand: int, n_layers: int
+    ):
+        super().__init__()
+        e = expand * d_model
+        r = math.ceil(d_model / 16)
+        self.d_inner, self.d_state, self.d_conv, self.dt_rank = e, d_state, d_conv, r
+        lin = torch_default_linear
+        self.in_proj = EnsembleLinear(seed_init, d_model, 2 * e, bias=False, weight_init=lin(d_model))
+        # Depthwise conv1d: PyTorch's default init has fan_in = d_conv (one input channel per group).
+        self.conv_weight = seed_init.param((e, d_conv), lin(d_conv))
+        self.conv_bias = seed_init.param((e,), lin(d_conv))
+        self.x_proj = EnsembleLinear(seed_init, e, r + 2 * d_state, bias=False, weight_init=lin(e))
+        self.dt_proj = EnsembleLinear(
+            seed_init, r, e, weight_init=uniform(-(r**-0.5), r**-0.5), bias_init=_dt_bias_init()
+        )
+        self.A_log = seed_init.param((e, d_state), _s4d_real_log)
+        self.D = seed_init.param((e,), constant(1.0))
+        # The reference LM wrapper rescales out_proj by 1/sqrt(n_layer) (GPT-2 style pre-norm residual init).
+        bound = 1.0 / math.sqrt(e) / math.sqrt(n_layers)
+        self.out_proj = EnsembleLinear(seed_init, e, d_model, bias=False, weight_init=uniform(-bound, bound))
+
+    def _conv(self, x: Tensor, carry: Tensor, taps: list[Tensor]) -> Tensor:
+        """Causal depthwise conv over ``[carry; x]`` with the cross-episode taps masked out."""
+        k, e, kc = x.shape[0], self.d_inner, self.d_conv
+        w = self.conv_weight.view(k, 1, 1, e, kc)
+        acc = torch.addcmul(self.conv_bias.view(k, 1, 1, e), x, w[..., kc - 1])
+        if kc > 1:
+            xp = torch.cat([carry, x], 1)
+            t_len = x.shape[1]
+            for i in range(kc - 1):
+                acc = torch.addcmul(acc, xp[:, i : i + t_len] * taps[i], w[..., i])
+        return acc
+
+    def forward(
+        self, u: Tensor, conv_state: Tensor, h: Tensor, keep: Tensor, taps: list[Tensor], export: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``u`` [K, T, B, H]; ``conv_state`` [K, d_conv-1, B, E] (pre-conv x); ``h`` [K, B, E, N];
+        ``keep`` [K, T, B] (0 at episode starts). Returns (output [K, T, B, H], conv_state, h)."""
+        k, t_len, b, _ = u.shape
+        e, n = self.d_inner, self.d_state
+        x, z = self.in_proj(u).split(e, dim=-1)
+        xc = F.silu(self._conv(x, conv_state, taps))
+        dt_in, b_sel, c_sel = self.x_proj(xc).split([self.dt_rank, n, n], dim=-1)
+        # softplus and exp(delta * A) in fp32 (the encoder is fp32 throughout).
+        delta = F.softplus(self.dt_proj(dt_in).float())
+        a = -torch.exp(self.A_log.float()).view(k, 1, 1, e, n)
+        decay = torch.exp(delta.unsqueeze(-1) * a) * keep.view(k, t_len, b, 1, 1)
+        drive = (delta * xc).unsqueeze(-1) * b_sel.unsqueeze(-2)  # Euler B: (delta x) outer B
+        hs = []
+        # unbind, not indexing: the backward of t slices would fill a full-size zero gradient per step.
+        for drive_t, decay_t in zip(drive.unbind(1), decay.unbind(1), strict=True):
+            h = torch.addcmul(drive_t, decay_t, h)
+            hs.append(h)
+        y = torch.matmul(torch.stack(hs, 1), c_sel.unsqueeze(-1)).squeeze(-1)
+        y = torch.addcmul(y, xc, self.D.view(k, 1, 1, e))
+        out = self.out_proj(y * F.silu(z))
+        if self.d_conv > 1:
+            new_conv = torch.cat([conv_state, x], 1)[:, t_len:] * export
+        else:
+            new_conv = conv_state
+        return out, new_conv, h
+
+
+class MambaEncoder(Encoder):
+    """Linear(in -> H), ``num_layers`` x [x <- x + Mixer(LayerNorm(x))], final LayerNorm; ``out_dim = H``.
+
+    State: ``conv`` ``[K, B, layers, (d_conv-1)*E]`` (the last d_conv-1 pre-conv inputs of each layer,
+    oldest first, zeroed where they belong to an earlier episode than the last step) and ``ssm``
+    ``[K, B, layers, E*N]`` (h, row-major over [E, N]).
+    """
+
+    stateless = False
+    needs_burn_in = True
+
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+        super().__init__()
+        h = cfg.hidden_size
+        layers = default(cfg.num_layers, 2)
+        n = default(cfg.state_size, 16)
+        expand, d_conv = cfg.mamba_expand, cfg.mamba_d_conv
+        p = default(cfg.dropout, 0.0)
+        for field, value in (("hidden_size", h), ("num_layers", layers), ("state_size", n),
+                             ("mamba_expand", expand), ("mamba_d_conv", d_conv)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"mamba: {field} must be an integer >= 1, got {value!r}")
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"mamba: dropout must be in [0, 1), got {p!r}")
+        self.k, self.num_layers, self.d_conv = seed_init.k, layers, d_conv
+        self.d_inner, self.d_state = expand * h, n
+        self.embed = EnsembleLinear(seed_init, in_dim, h, weight_init=torch_default_linear(in_dim),
+                                    bias_init=torch_default_linear(in_dim))
+        self.norms = nn.ModuleList(EnsembleLayerNorm(seed_init, h) for _ in range(layers))
+        self.mixers = nn.ModuleList(
+            MambaMixer(seed_init, h, n, d_conv, expand, layers) for _ in range(layers)
+        )
+        self.norm_f = EnsembleLayerNorm(seed_init, h)
+        self.drop = nn.Dropout(p) if p > 0 else nn.Identity()
+        self.out_dim = h
+
+    def initial_state(self, batch: int) -> State:
+        k, L, e = self.k, self.num_layers, self.d_inner
+        return {
+            "conv": torch.zeros(k, batch, L, (self.d_conv - 1) * e),
+            "ssm": torch.zeros(k, batch, L, e * self.d_state),
+        }
+
+    def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
+        t_len, k, b, _ = x.shape
+        e, n, kc = self.d_inner, self.d_state, self.d_conv
+        starts = episode_start.transpose(0, 1)  # [K, T, B]
+        keep = (~starts).float()
+        taps, export = conv_tap_masks(starts, kc)
+        conv_all = state["conv"].reshape(k, b, self.num_layers, kc - 1, e)
+        ssm_all = state["ssm"].reshape(k, b, self.num_layers, e, n)
+        hid = self.embed(x.transpose(0, 1))
+        convs, ssms = [], []
+        for i, (norm, mixer) in enumerate(zip(self.norms, self.mixers, strict=True)):
+            out, conv_i, h_i = mixer(norm(hid), conv_all[:, :, i].transpose(1, 2), ssm_all[:, :, i],
+                                     keep, taps, export)
+            hid = hid + self.drop(out)
+            convs.append(conv_i.transpose(1, 2).reshape(k, b, (kc - 1) * e))
+            ssms.append(h_i.reshape(k, b, e * n))
+        new_state = {"conv": torch.stack(convs, 2), "ssm": torch.stack(ssms, 2)}
+        return self.norm_f(hid).transpose(0, 1), new_state
+
+
+register_encoder("mamba")(MambaEncoder)

@@ -1,0 +1,198 @@
+"""K environments (one per seed) behind CleanRL's wrapper chain, batched over the seeds.
+
+Per env, the observation and reward go through exactly what CleanRL's ``ppo_continuous_action`` chain
+does (episode statistics on the raw reward -> clip action -> observation normalization -> clip ±10 ->
+reward normalization -> clip ±10), with the sensor-failure mask applied to the *normalized* features and
+the 0/1 mask appended after them (the mask bypasses normalization). The K envs' normalization and masking
+run as single vectorized numpy operations instead of per-env Python wrappers, but each row only ever
+sees its own env's samples, so env k behaves exactly as a lone wrapper chain would.
+
+Autoreset follows gymnasium 0.29's SyncVectorEnv (what CleanRL was written for): when an episode ends,
+the returned observation is the first observation of the next episode, and the normalization statistics
+are updated with both the final and the reset observation.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from sensorppo.envs.running_stats import BatchedRunningMeanStd
+from sensorppo.envs.snapshot import restore_env, snapshot_env
+from sensorppo.failure import FailureParams, MaskProcess, failure_rng
+
+
+def make_env(env_id: str) -> gym.Env:
+    """``gym.make(env_id)`` with the MuJoCo-v4 deprecation chatter silenced; checks the spaces."""
+    if env_id not in gym.envs.registry:
+        raise ValueError(f"unknown env {env_id!r}; e.g. Hopper-v4, HalfCheetah-v4, Walker2d-v4, Ant-v4 "
+                         f"(any id registered with gymnasium)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(env_id)
+    obs_space, act_space = env.observation_space, env.action_space
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise ValueError(f"{env_id}: observation space must be a flat Box, got {obs_space}")
+    if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+        raise ValueError(f"{env_id}: action space must be a flat Box (continuous actions), got {act_space}")
+    return env
+
+
+@dataclass
+class StepResult:
+    """What one batched step returns (K rows)."""
+
+    obs: np.ndarray  # [K, D_in] float32, first obs of the next episode where an episode ended
+    reward: np.ndarray  # [K] normalized, clipped reward used for learning
+    terminated: np.ndarray  # [K] bool
+    truncated: np.ndarray  # [K] bool
+    final_obs: np.ndarray | None  # [K, D_in] processed final observations (rows valid where done)
+    episodes: list[tuple[int, float, int]] = field(default_factory=list)  # (k, raw return, length)
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+class EnvPipeline:
+    """K gymnasium envs with batched normalization, failure masking and episode statistics."""
+
+    def __init__(
+        self,
+        env_id: str,
+        seeds: list[int],
+        failure: FailureParams,
+        *,
+        gamma: float = 0.99,
+        obs_clip: float = 10.0,
+        reward_clip: float = 10.0,
+        append_mask: bool = True,
+        failure_start: str = "stationary",
+        failure_seeds: list[int] | None = None,
+    ):
+        self.env_id = env_id
+        self.seeds = list(seeds)
+        self.k = len(seeds)
+        self.envs = [make_env(env_id) for _ in seeds]
+        self.obs_dim = int(self.envs[0].observation_space.shape[0])
+        self.act_dim = int(self.envs[0].action_space.shape[0])
+        self.act_low = self.envs[0].action_space.low.astype(np.float64)
+        self.act_high = self.envs[0].action_space.high.astype(np.float64)
+        self.failure = failure
+        self.group_index = failure.group_index(self.obs_dim)  # validates groups against the obs size
+        self.gamma = gamma
+        self.obs_clip = obs_clip
+        self.reward_clip = reward_clip
+        self.append_mask = append_mask
+        fseeds = self.seeds if failure_seeds is None else list(failure_seeds)
+        self.masks = [MaskProcess(failure, self.obs_dim, failure_rng(s), start=failure_start) for s in fseeds]
+        self.obs_rms = BatchedRunningMeanStd(self.k, (self.obs_dim,))
+        self.ret_rms = BatchedRunningMeanStd(self.k)
+        self.discounted = np.zeros(self.k)
+        self.ep_return = np.zeros(self.k)
+        self.ep_length = np.zeros(self.k, dtype=np.int64)
+        self.frozen = False  # evaluation: statistics neither updated nor re-estimated
+        self._seeded = False
+        self.last_mask = np.ones((self.k, self.obs_dim), dtype=np.float32)
+
+    @property
+    def in_dim(self) -> int:
+        """Width of what the agent sees: the features, plus the mask bits when appended."""
+        return self.obs_dim * (2 if self.append_mask else 1)
+
+    # ---- observation processing ----
+    def _process(self, raw: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Normalize (updating the statistics unless frozen), clip, zero failed features, append mask."""
+        if not self.frozen:
+            self.obs_rms.update(raw, rows)
+        mean = self.obs_rms.mean if rows is None else self.obs_rms.mean[rows]
+        var = self.obs_rms.var if rows is None else self.obs_rms.var[rows]
+        # float32 like gymnasium's NormalizeObservation output, then clipped like CleanRL's TransformObservation.
+        norm = np.clip(((raw - mean) / np.sqrt(var + 1e-8)).astype(np.float32), -self.obs_clip, self.obs_clip)
+        masked = norm * mask
+        if self.append_mask:
+            return np.concatenate([masked, mask], axis=-1).astype(np.float32)
+        return masked.astype(np.float32)
+
+    def reset(self) -> np.ndarray:
+        """Reset every env (seeded with its run seed on the first call); returns ``[K, D_in]``."""
+        raws = []
+        for k, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=self.seeds[k] if not self._seeded else None)
+            raws.append(obs)
+            self.last_mask[k] = self.masks[k].reset()
+        self._seeded = True
+        self.ep_return[:] = 0.0
+        self.ep_length[:] = 0
+        self.discounted[:] = 0.0
+        return self._process(np.asarray(raws, dtype=np.float64), self.last_mask)
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Step all K envs with ``actions [K, A]`` (clipped to the action bounds here)."""
+        clipped = np.clip(actions, self.act_low, self.act_high)
+        raws = np.empty((self.k, self.obs_dim))
+        rewards = np.empty(self.k)
+        term = np.zeros(self.k, dtype=bool)
+        trunc = np.zeros(self.k, dtype=bool)
+        for k, env in enumerate(self.envs):
+            obs, r, te, tr, _ = env.step(clipped[k])
+            raws[k], rewards[k], term[k], trunc[k] = obs, r, te, tr
+            self.last_mask[k] = self.masks[k].step()
+        self.ep_return += rewards
+        self.ep_length += 1
+        processed = self._process(raws, self.last_mask)
+        result = StepResult(processed, self._normalize_reward(rewards, term), term, trunc, None)
+        done = np.flatnonzero(term | trunc)
+        if done.size:
+            result.final_obs = processed.copy()
+            reset_raw = np.empty((done.size, self.obs_dim))
+            for i, k in enumerate(done):
+                result.episodes.append((int(k), float(self.ep_return[k]), int(self.ep_length[k])))
+                self.ep_return[k] = 0.0
+                self.ep_length[k] = 0
+                reset_raw[i], _ = self.envs[k].reset()
+                self.last_mask[k] = self.masks[k].reset()
+            processed[done] = self._process(reset_raw, self.last_mask[done], done)
+        return result
+
+    def _normalize_reward(self, rewards: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+        # gymnasium NormalizeReward: the discounted return accumulator restarts on termination only.
+        self.discounted = self.discounted * self.gamma * (1.0 - terminated) + rewards
+        if not self.frozen:
+            self.ret_rms.update(self.discounted)
+        scaled = rewards / np.sqrt(self.ret_rms.var + 1e-8)
+        return np.clip(scaled, -self.reward_clip, self.reward_clip)
+
+    # ---- checkpointing ----
+    def state_dict(self) -> dict:
+        return {
+            "obs_rms": self.obs_rms.state_dict(),
+            "ret_rms": self.ret_rms.state_dict(),
+            "discounted": self.discounted.copy(),
+            "ep_return": self.ep_return.copy(),
+            "ep_length": self.ep_length.copy(),
+            "masks": [m.get_full_state() for m in self.masks],
+            "last_mask": self.last_mask.copy(),
+            "envs": [snapshot_env(e) for e in self.envs],
+            "seeded": self._seeded,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        self.obs_rms.load_state_dict(d["obs_rms"])
+        self.ret_rms.load_state_dict(d["ret_rms"])
+        self.discounted = np.array(d["discounted"])
+        self.ep_return = np.array(d["ep_return"])
+        self.ep_length = np.array(d["ep_length"])
+        for m, s in zip(self.masks, d["masks"], strict=True):
+            m.set_full_state(s)
+        self.last_mask = np.array(d["last_mask"], dtype=np.float32)
+        for e, s in zip(self.envs, d["envs"], strict=True):
+            restore_env(e, s)
+        self._seeded = d["seeded"]
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()

@@ -1,0 +1,67 @@
+"""Save and restore a live gymnasium env mid-episode, so a resumed run continues exactly.
+
+Pickling a gymnasium env rebuilds it from its constructor arguments (``EzPickle``) and loses its state,
+so the state is captured explicitly: the full MuJoCo integration state (``mj_getState`` with
+``mjSTATE_INTEGRATION``, which includes the solver warm start), the env's ``np_random`` generator, the
+``TimeLimit`` step counter, and for non-MuJoCo envs the numpy/scalar attributes of the base env.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+def _wrappers(env: gym.Env):
+    while isinstance(env, gym.Wrapper):
+        yield env
+        env = env.env
+
+
+def snapshot_env(env: gym.Env) -> dict[str, Any]:
+    """A picklable snapshot of ``env``'s dynamic state."""
+    base = env.unwrapped
+    snap: dict[str, Any] = {
+        "wrappers": [
+            {k: copy.deepcopy(v) for k, v in vars(w).items() if k in ("_elapsed_steps", "_has_reset")}
+            for w in _wrappers(env)
+        ],
+        "np_random": base.np_random.bit_generator.state if base._np_random is not None else None,
+    }
+    if hasattr(base, "model") and hasattr(base, "data"):
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(base.model, spec))
+        mujoco.mj_getState(base.model, base.data, state, spec)
+        snap["mujoco"] = state
+    else:
+        snap["attrs"] = {
+            k: copy.deepcopy(v)
+            for k, v in vars(base).items()
+            if isinstance(v, np.ndarray | float | int | bool | tuple) and not k.startswith("_np_random")
+        }
+    return snap
+
+
+def restore_env(env: gym.Env, snap: dict[str, Any]) -> None:
+    """Put ``env`` back into the state captured by :func:`snapshot_env`."""
+    base = env.unwrapped
+    for w, attrs in zip(_wrappers(env), snap["wrappers"], strict=False):
+        for k, v in attrs.items():
+            setattr(w, k, copy.deepcopy(v))
+    if snap["np_random"] is not None:
+        rng = np.random.Generator(np.random.PCG64())
+        rng.bit_generator.state = snap["np_random"]
+        base._np_random = rng
+    if "mujoco" in snap:
+        import mujoco
+
+        mujoco.mj_setState(base.model, base.data, snap["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(base.model, base.data)
+    else:
+        for k, v in snap["attrs"].items():
+            setattr(base, k, copy.deepcopy(v))

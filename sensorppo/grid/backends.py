@@ -1,0 +1,270 @@
+"""Where jobs run: local processes, a Ray cluster, or Slurm through submitit.
+
+Every backend runs the same :func:`sensorppo.grid.jobs.run_job` and reports each finished job as a
+:class:`Finished`, with ``error`` set when the process running it died (a signal, a non-zero exit, a lost
+Ray worker, a Slurm job that timed out or was cancelled) before the job could record its own end.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import multiprocessing.connection
+import os
+import signal
+import sys
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sensorppo.grid.jobs import Job, run_job
+
+BACKENDS = ("local", "ray", "slurm")
+SLURM_CLUSTERS = ("slurm", "local", "debug")
+
+
+@dataclass
+class Finished:
+    """A job whose process ended: its returned record, or how the process was lost."""
+
+    job: Job
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    signal: str | None = None
+    exit_code: int | None = None
+
+
+class Backend(ABC):
+    """Runs jobs; the runner submits them all, then calls :meth:`wait` until none is outstanding."""
+
+    name: str
+
+    @abstractmethod
+    def submit(self, jobs: list[Job]) -> None:
+        """Queue ``jobs`` (the backend decides when each starts)."""
+
+    @abstractmethod
+    def wait(self, timeout: float) -> list[Finished]:
+        """Block up to ``timeout`` seconds; return the jobs that ended since the last call."""
+
+    @abstractmethod
+    def outstanding(self) -> int:
+        """Jobs submitted that have not yet been returned by :meth:`wait`."""
+
+    def close(self) -> None:
+        """Release resources (kill what still runs when the grid is interrupted)."""
+
+
+def _package_on_pythonpath() -> None:
+    """Make ``sensorppo`` importable in worker processes started by other programs (submitit, Ray)."""
+    root = str(Path(__file__).resolve().parents[2])
+    parts = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if root not in parts:
+        os.environ["PYTHONPATH"] = os.pathsep.join([root, *parts])
+
+
+def _signal_name(code: int) -> str:
+    try:
+        return signal.Signals(code).name
+    except ValueError:
+        return f"signal {code}"
+
+
+# ---------------------------------------------------------------- local
+
+
+def _child_main(job: Job) -> None:
+    run_job(job, "local")
+
+
+class LocalBackend(Backend):
+    """One fresh process per job (spawn), at most ``workers`` at a time: a crash costs only that job."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = max(1, workers or os.cpu_count() or 1)
+        self.ctx = mp.get_context("spawn")
+        self.queue: deque[Job] = deque()
+        self.running: dict[int, tuple[Job, mp.process.BaseProcess]] = {}
+
+    def submit(self, jobs: list[Job]) -> None:
+        self.queue.extend(jobs)
+
+    def _fill(self) -> None:
+        while self.queue and len(self.running) < self.workers:
+            job = self.queue.popleft()
+            proc = self.ctx.Process(target=_child_main, args=(job,), name=f"grid:{job.name}")
+            proc.start()
+            self.running[proc.sentinel] = (job, proc)
+
+    def wait(self, timeout: float) -> list[Finished]:
+        self._fill()
+        if not self.running:
+            return []
+        ready = mp.connection.wait(list(self.running), timeout=timeout)
+        done = []
+        for sentinel in ready:
+            job, proc = self.running.pop(sentinel)
+            proc.join()
+            code = proc.exitcode or 0
+            if code < 0:
+                done.append(Finished(job, error=f"killed by {_signal_name(-code)}",
+                                     signal=_signal_name(-code), exit_code=code))
+            elif code > 0:
+                done.append(Finished(job, error=f"worker process exited with code {code}", exit_code=code))
+            else:
+                done.append(Finished(job))
+        self._fill()
+        return done
+
+    def outstanding(self) -> int:
+        return len(self.queue) + len(self.running)
+
+    def close(self) -> None:
+        for _, proc in self.running.values():
+            if proc.is_alive():
+                proc.terminate()
+        for _, proc in self.running.values():
+            proc.join(timeout=10)
+        self.running.clear()
+        self.queue.clear()
+
+
+# ---------------------------------------------------------------- ray
+
+
+class RayBackend(Backend):
+    """Ray tasks over :func:`run_job`, each declaring ``cpus_per_job`` CPUs so Ray packs them."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, cpus_per_job: float = 1, workers: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("the ray backend needs ray: pip install 'ray[default]'") from None
+        self.ray = ray
+        self.owns_ray = False
+        if not ray.is_initialized():
+            _package_on_pythonpath()
+            os.environ.setdefault("OMP_NUM_THREADS", "1")
+            if address:
+                ray.init(address=address)
+            else:  # a local instance sized like the local backend
+                ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False)
+            self.owns_ray = True
+        self.remote = ray.remote(run_job).options(num_cpus=cpus_per_job, max_retries=0)
+        self.refs: dict[Any, Job] = {}
+
+    def submit(self, jobs: list[Job]) -> None:
+        for job in jobs:
+            self.refs[self.remote.remote(job, "ray")] = job
+
+    def wait(self, timeout: float) -> list[Finished]:
+        if not self.refs:
+            return []
+        ready, _ = self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=timeout)
+        done = []
+        for ref in ready:
+            job = self.refs.pop(ref)
+            try:
+                done.append(Finished(job, result=self.ray.get(ref)))
+            except Exception as err:  # worker died (signal, OOM kill, node lost)
+                done.append(Finished(job, error=f"ray task lost: {type(err).__name__}: {err}"))
+        return done
+
+    def outstanding(self) -> int:
+        return len(self.refs)
+
+    def close(self) -> None:
+        for ref in self.refs:
+            self.ray.cancel(ref, force=True)
+        self.refs.clear()
+        if self.owns_ray:
+            self.ray.shutdown()
+
+
+# ---------------------------------------------------------------- slurm (submitit)
+
+
+class SlurmBackend(Backend):
+    """submitit job arrays (``map_array``); ``cluster="local"`` or ``"debug"`` run here without Slurm.
+
+    On Slurm all jobs go in one array, ``workers`` capping how many run at once. submitit's local
+    executor starts every job of an array at once, so here jobs are submitted ``workers`` at a time.
+    """
+
+    name = "slurm"
+
+    def __init__(self, folder: str | Path, cluster: str = "slurm", partition: str | None = None,
+                 time_min: int = 1440, cpus_per_job: int = 1, workers: int | None = None,
+                 mem_gb: float | None = None):
+        import submitit
+
+        if cluster not in SLURM_CLUSTERS:
+            raise ValueError(f"slurm cluster {cluster!r} is not one of {', '.join(SLURM_CLUSTERS)}")
+        _package_on_pythonpath()
+        self.cluster = cluster
+        self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster)
+        params: dict[str, Any] = {"timeout_min": int(time_min), "cpus_per_task": int(cpus_per_job),
+                                  "name": "sensorppo-grid", "nodes": 1, "tasks_per_node": 1}
+        if cluster == "slurm":
+            if partition:
+                params["slurm_partition"] = partition
+            if workers:
+                params["slurm_array_parallelism"] = int(workers)
+            if mem_gb:
+                params["mem_gb"] = mem_gb
+        self.executor.update_parameters(**params)
+        self.window = None if cluster == "slurm" else max(1, workers or os.cpu_count() or 1)
+        self.queue: deque[Job] = deque()
+        self.jobs: list[tuple[Job, Any]] = []
+
+    def submit(self, jobs: list[Job]) -> None:
+        self.queue.extend(jobs)
+        self._fill()
+
+    def _fill(self) -> None:
+        free = len(self.queue) if self.window is None else self.window - len(self.jobs)
+        batch = [self.queue.popleft() for _ in range(min(free, len(self.queue)))]
+        if batch:
+            handles = self.executor.map_array(run_job, batch, [self.name] * len(batch))
+            self.jobs.extend(zip(batch, handles, strict=True))
+
+    def wait(self, timeout: float) -> list[Finished]:
+        deadline = time.monotonic() + timeout
+        while True:
+            done = []
+            for pair in list(self.jobs):
+                job, handle = pair
+                if self.cluster == "debug" or handle.done():  # debug jobs run inside done()/result()
+                    self.jobs.remove(pair)
+                    try:
+                        done.append(Finished(job, result=handle.result()))
+                    except Exception as err:  # timed out, cancelled, killed, node failure
+                        done.append(Finished(job, error=f"submitit job {handle.job_id} ended without a "
+                                                        f"result: {_first_line(err)}"))
+            self._fill()
+            if done or not self.jobs or time.monotonic() >= deadline:
+                return done
+            time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
+
+    def outstanding(self) -> int:
+        return len(self.queue) + len(self.jobs)
+
+    def close(self) -> None:
+        for _, handle in self.jobs:
+            try:
+                handle.cancel(check=False)
+            except Exception as err:  # best effort while shutting down
+                print(f"[grid] could not cancel submitit job {handle.job_id}: {err}", file=sys.stderr)
+        self.jobs.clear()
+        self.queue.clear()
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"

@@ -1,0 +1,300 @@
+"""The one job function every backend runs, and the ``job.json`` record it keeps.
+
+A job trains the seeds of one (env, encoder, failure) cell in one process with
+:func:`sensorppo.train.train` and then evaluates them with :func:`sensorppo.evaluate.evaluate_run`.
+Its directory is an ordinary run directory plus:
+
+- ``job.json``: state (pending | running | done | failed), attempts, start/end times, error and
+  traceback (or the signal that killed the process), backend, host, pid, the step a resume started from,
+  and a short history of earlier attempts.
+- ``job.log``: the job's stdout/stderr (training progress lines), one header per attempt.
+- ``.job.lock``: held (``flock``) while a process works on the job, so a rerun can tell a live job from
+  one whose process died; the kernel drops the lock when the process dies, however it dies.
+
+Test hooks (environment variables, comma-separated job names such as ``Hopper-v4/mlp/none/seeds-1-1``):
+``SENSORPPO_GRID_FAIL_JOB`` makes the named jobs raise before training; ``SENSORPPO_GRID_KILL_JOB``
+makes the named jobs SIGKILL their own process as soon as their first checkpoint of this attempt exists.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import fcntl
+import json
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+JOB_FILE = "job.json"
+LOCK_FILE = ".job.lock"
+LOG_FILE = "job.log"
+FAIL_HOOK = "SENSORPPO_GRID_FAIL_JOB"
+KILL_HOOK = "SENSORPPO_GRID_KILL_JOB"
+STATES = ("pending", "running", "done", "failed")
+
+
+@dataclass(frozen=True, eq=False)
+class Job:
+    """One grid cell: the seeds of one (env, encoder, failure) trained together in one process."""
+
+    name: str
+    """Relative path inside the grid directory: ``<env>/<encoder>/<failure>/seeds-<a>-<b>``."""
+    run_dir: str
+    config: dict[str, Any]
+    """``TrainConfig.to_dict()`` of the run (``resume`` is decided when the job starts)."""
+    eval_failures: tuple[str, ...] = ("none", "paper")
+    eval_episodes: int = 100
+    eval_seed: int = 1_000_000
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_seeds(self) -> int:
+        return int(self.config["num_seeds"])
+
+    @property
+    def total_steps(self) -> int:
+        """Environment steps of the job: per-seed steps times seeds."""
+        return int(self.config["total_steps"]) * self.num_seeds
+
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+# ---------------------------------------------------------------- records
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A JSON file's content, or None when it is missing or torn."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def read_record(run_dir: str | Path) -> dict[str, Any] | None:
+    """The job's ``job.json``, or None when it has none (or it cannot be read)."""
+    return read_json(Path(run_dir) / JOB_FILE)
+
+
+def write_record(run_dir: str | Path, record: dict[str, Any]) -> None:
+    """Write ``job.json`` atomically (temporary file + rename)."""
+    path = Path(run_dir) / JOB_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def update_record(run_dir: str | Path, **changes: Any) -> dict[str, Any]:
+    """Merge ``changes`` into ``job.json`` (creating it) and return the new record."""
+    record = read_record(run_dir) or {}
+    record.update(changes)
+    write_record(run_dir, record)
+    return record
+
+
+# ---------------------------------------------------------------- liveness lock
+
+
+def _try_lock(run_dir: Path) -> int | None:
+    """Take the job's exclusive lock without blocking; the fd on success, None when someone holds it."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _unlock(fd: int) -> None:
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+
+
+def is_live(run_dir: str | Path) -> bool:
+    """True when some process holds the job's lock, i.e. is working on it right now."""
+    run_dir = Path(run_dir)
+    if not (run_dir / LOCK_FILE).exists():
+        return False
+    fd = _try_lock(run_dir)
+    if fd is None:
+        return True
+    _unlock(fd)
+    return False
+
+
+# ---------------------------------------------------------------- classification
+
+
+def _config_matches(run_dir: Path, config: dict[str, Any]) -> bool:
+    """Whether the run directory's config.json describes the same experiment as ``config``."""
+    from sensorppo.config import TrainConfig
+
+    saved = read_json(run_dir / "config.json")
+    if saved is None:
+        return False
+    try:
+        return TrainConfig.from_dict(saved).comparable() == TrainConfig.from_dict(config).comparable()
+    except (TypeError, ValueError):
+        return False
+
+
+def training_finished(job: Job) -> bool:
+    """The run's training is complete (status done, model.pt written, same config)."""
+    run_dir = Path(job.run_dir)
+    status = read_json(run_dir / "status.json") or {}
+    return (status.get("state") == "done" and (run_dir / "model.pt").exists()
+            and _config_matches(run_dir, job.config))
+
+
+def is_complete(job: Job) -> bool:
+    """Training and evaluation of the job are both on disk for this job's config."""
+    record = read_record(job.run_dir) or {}
+    evaluated = job.eval_episodes == 0 or (Path(job.run_dir) / "eval.csv").exists()
+    return record.get("state") == "done" and evaluated and training_finished(job)
+
+
+def classify(job: Job) -> str:
+    """What a (re)run should do with ``job``.
+
+    done: finished, skip. busy: a live process holds it, skip. failed: failed before (rerun only when
+    asked). interrupted: started but its process is gone, or a checkpoint exists; resume it.
+    pending: never started.
+    """
+    if is_complete(job):
+        return "done"
+    run_dir = Path(job.run_dir)
+    if is_live(run_dir):
+        return "busy"
+    state = (read_record(run_dir) or {}).get("state")
+    if state == "failed":
+        return "failed"
+    if state in ("running", "done") or (run_dir / "checkpoints" / "last.pt").exists():
+        return "interrupted"
+    return "pending"
+
+
+# ---------------------------------------------------------------- test hooks
+
+
+def _hooked(var: str, name: str) -> bool:
+    return name in {n.strip() for n in os.environ.get(var, "").split(",") if n.strip()}
+
+
+def _kill_after_first_checkpoint(run_dir: Path, started: float) -> None:
+    """Watch for this attempt's first checkpoint, then SIGKILL the process (simulates a hard crash)."""
+    ckpt = run_dir / "checkpoints" / "last.pt"
+
+    def watch() -> None:
+        while True:
+            with contextlib.suppress(OSError):
+                if ckpt.stat().st_mtime >= started:
+                    os.kill(os.getpid(), signal.SIGKILL)
+            time.sleep(0.005)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+# ---------------------------------------------------------------- the job function
+
+
+def _checkpoint_step(run_dir: Path) -> int | None:
+    path = run_dir / "checkpoints" / "last.pt"
+    if not path.exists():
+        return None
+    from sensorppo.checkpoint import load_checkpoint
+
+    try:
+        return int(load_checkpoint(path)["global_step"])
+    except Exception:  # a checkpoint train cannot read either; train reports it
+        return None
+
+
+def _history_entry(record: dict[str, Any]) -> dict[str, Any]:
+    keys = ("attempts", "state", "started", "ended", "error", "signal", "backend", "host")
+    return {k: record.get(k) for k in keys}
+
+
+def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
+    """Train and evaluate one job in this process; record everything in ``job.json``; never raise.
+
+    Resumes from ``checkpoints/last.pt`` when it exists, evaluates only when training already finished.
+    Returns the final record (``state`` done or failed; ``busy`` when another process holds the job).
+    """
+    # One thread per worker: more threads per process are several times slower on small models.
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+
+    run_dir = Path(job.run_dir)
+    lock = _try_lock(run_dir)
+    if lock is None:
+        return {"name": job.name, "state": "busy"}
+    try:
+        previous = read_record(run_dir) or {}
+        history = list(previous.get("history", []))
+        if previous.get("attempts"):
+            history.append(_history_entry(previous))
+        started = time.time()
+        record: dict[str, Any] = {
+            "name": job.name, "state": "running", "attempts": int(previous.get("attempts", 0)) + 1,
+            "started": now_iso(), "ended": None, "duration_s": None, "error": None, "traceback": None,
+            "signal": None, "exit_code": None, "backend": backend, "host": socket.gethostname(),
+            "pid": os.getpid(), "resumed_from_step": None, "history": history[-10:],
+        }
+        write_record(run_dir, record)
+        with open(run_dir / LOG_FILE, "a", buffering=1) as log, \
+                contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            try:
+                _run(job, run_dir, record, started)
+                record["state"] = "done"
+            except Exception as err:
+                record["state"] = "failed"
+                record["error"] = f"{type(err).__name__}: {err}"
+                record["traceback"] = traceback.format_exc()
+                print(record["traceback"], flush=True)
+        record["ended"] = now_iso()
+        record["duration_s"] = round(time.time() - started, 3)
+        write_record(run_dir, record)
+        return record
+    finally:
+        _unlock(lock)
+
+
+def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> None:
+    from sensorppo.config import TrainConfig
+
+    cfg = TrainConfig.from_dict(job.config)
+    finished = training_finished(job)
+    step = None if finished else _checkpoint_step(run_dir)
+    record["resumed_from_step"] = step
+    write_record(run_dir, record)
+    what = "evaluation only" if finished else (f"resume from step {step}" if step else "fresh start")
+    print(f"=== attempt {record['attempts']} {record['started']} on {record['host']} "
+          f"({record['backend']}): {what} ===", flush=True)
+    if _hooked(FAIL_HOOK, job.name):
+        raise RuntimeError(f"injected failure ({FAIL_HOOK} names {job.name})")
+    if _hooked(KILL_HOOK, job.name):
+        _kill_after_first_checkpoint(run_dir, started)
+    if not finished:
+        from sensorppo.train import train
+
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "resume": step is not None})
+        train(cfg)
+    if job.eval_episodes > 0:
+        from sensorppo.evaluate import evaluate_run
+
+        evaluate_run(run_dir, eval_failures=list(job.eval_failures), episodes=job.eval_episodes,
+                     eval_seed=job.eval_seed)

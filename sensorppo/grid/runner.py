@@ -1,0 +1,293 @@
+"""Orchestration: decide what each job needs, run the rest on a backend, report progress and a summary.
+
+Rerunning a grid skips jobs that are done, resumes interrupted ones from their checkpoint, leaves failed
+ones alone unless ``retry_failed``, and never starts a job a live process holds. Each job line goes to
+``OUT/grid.log``; progress (jobs done, aggregate steps/s, time left) goes to stdout.
+"""
+
+from __future__ import annotations
+
+import csv
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from sensorppo.grid.backends import Backend, Finished
+from sensorppo.grid.jobs import Job, classify, now_iso, read_json, read_record, update_record
+
+# ---------------------------------------------------------------- planning
+
+
+@dataclass
+class Plan:
+    """Jobs grouped by what the grid will do with them."""
+
+    run: list[Job] = field(default_factory=list)
+    done: list[Job] = field(default_factory=list)
+    busy: list[Job] = field(default_factory=list)
+    failed_kept: list[Job] = field(default_factory=list)
+    kinds: dict[str, str] = field(default_factory=dict)
+    """Job name -> classify() result (pending, interrupted, failed, done, busy)."""
+
+
+def plan_jobs(jobs: list[Job], retry_failed: bool = False) -> Plan:
+    """Classify every job (done / busy / failed / interrupted / pending) and pick those to run."""
+    plan = Plan()
+    for job in jobs:
+        kind = classify(job)
+        plan.kinds[job.name] = kind
+        if kind == "done":
+            plan.done.append(job)
+        elif kind == "busy":
+            plan.busy.append(job)
+        elif kind == "failed" and not retry_failed:
+            plan.failed_kept.append(job)
+        else:
+            plan.run.append(job)
+    return plan
+
+
+# ---------------------------------------------------------------- progress
+
+
+def fmt_duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _job_steps(job: Job) -> int:
+    """Environment steps the job has done so far (all its seeds), from its status.json."""
+    status = read_json(Path(job.run_dir) / "status.json") or {}
+    return min(int(status.get("global_step") or 0), int(job.config["total_steps"])) * job.num_seeds
+
+
+class Progress:
+    """Jobs done, aggregate steps/s over all workers (from each job's status.json), time left."""
+
+    def __init__(self, jobs: list[Job], total_jobs: int, already_done: int):
+        self.jobs = jobs
+        self.total_jobs = total_jobs
+        self.already_done = already_done
+        self.start = time.monotonic()
+        self.steps0 = sum(_job_steps(j) for j in jobs)
+        self.steps_total = sum(j.total_steps for j in jobs)
+
+    def line(self, done: int, failed: int, running: int) -> str:
+        steps = sum(_job_steps(j) for j in self.jobs)
+        elapsed = time.monotonic() - self.start
+        rate = (steps - self.steps0) / elapsed if elapsed > 0 else 0.0
+        left = f"~{fmt_duration((self.steps_total - steps) / rate)} left" if rate > 0 else "time left n/a"
+        return (f"[grid] {self.already_done + done}/{self.total_jobs} jobs done, {failed} failed, "
+                f"{running} running | {rate:,.0f} steps/s (all workers) | "
+                f"{steps:,}/{self.steps_total:,} steps | {left} (training steps only)")
+
+
+class GridLog:
+    """Per-job lines appended to ``OUT/grid.log`` (and echoed to stdout)."""
+
+    def __init__(self, path: Path, echo: Callable[[str], None] = print):
+        self.path = path
+        self.echo = echo
+
+    def __call__(self, message: str, echo: bool = True) -> None:
+        line = f"{now_iso()} {message}"
+        with self.path.open("a") as f:
+            f.write(line + "\n")
+        if echo:
+            self.echo(line)
+
+
+# ---------------------------------------------------------------- running
+
+
+@dataclass
+class Summary:
+    """Outcome of one grid invocation."""
+
+    done: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    busy: list[str] = field(default_factory=list)
+    interrupted: bool = False
+
+    @property
+    def exit_code(self) -> int:
+        if self.interrupted:
+            return 130
+        return 1 if self.failed else 0
+
+    def text(self) -> str:
+        lines = [f"[grid] summary: {len(self.done)} done, {len(self.failed)} failed, "
+                 f"{len(self.skipped)} skipped (already done)"
+                 + (f", {len(self.busy)} skipped (running elsewhere)" if self.busy else "")]
+        for name, error in self.failed.items():
+            lines.append(f"[grid]   FAILED {name}: {error}")
+        if self.interrupted:
+            lines.append("[grid] interrupted; rerun the same command to resume")
+        elif self.failed:
+            lines.append("[grid] see each job's job.json/job.log; rerun with --retry-failed to run them again")
+        return "\n".join(lines)
+
+
+def _record_finish(fin: Finished, log: GridLog) -> tuple[str, str | None]:
+    """Settle a finished job's record; return (state, error)."""
+    record = read_record(fin.job.run_dir) or {}
+    result = fin.result or {}
+    if result.get("state") == "busy":
+        log(f"busy    {fin.job.name}: another process holds it; left alone")
+        return "busy", None
+    if fin.error is not None and record.get("state") not in ("done", "failed"):
+        # The process died before the job could write its own end: say how.
+        record = update_record(fin.job.run_dir, state="failed", error=fin.error, signal=fin.signal,
+                               exit_code=fin.exit_code, ended=now_iso(), traceback=None)
+    state = record.get("state", "failed")
+    error = record.get("error") or fin.error
+    if state == "done":
+        resumed = record.get("resumed_from_step")
+        extra = f", resumed from step {resumed}" if resumed else ""
+        log(f"done    {fin.job.name} in {fmt_duration(record.get('duration_s') or 0)}"
+            f" (attempt {record.get('attempts')}{extra})")
+        return "done", None
+    log(f"failed  {fin.job.name}: {error}")
+    return "failed", error or "unknown error"
+
+
+def run_plan(plan: Plan, backend: Backend, out: Path, total_jobs: int, *,
+             poll_s: float = 1.0, progress_every_s: float = 30.0,
+             echo: Callable[[str], None] = print) -> Summary:
+    """Run ``plan.run`` on ``backend`` until every job ended; return the summary."""
+    log = GridLog(out / "grid.log", echo)
+    summary = Summary(skipped=[j.name for j in plan.done], busy=[j.name for j in plan.busy])
+    for job in plan.failed_kept:
+        record = read_record(job.run_dir) or {}
+        summary.failed[job.name] = f"failed earlier, not retried: {record.get('error')}"
+    log(f"grid    {len(plan.run)} to run, {len(plan.done)} done, {len(plan.failed_kept)} failed earlier, "
+        f"{len(plan.busy)} busy; backend {backend.name}")
+    for job in plan.run:
+        kind = plan.kinds.get(job.name, "pending")
+        record = read_record(job.run_dir) or {}
+        if record.get("state") != "running":  # a running record marks an interrupted job: keep it
+            update_record(job.run_dir, name=job.name, state="pending", queued=now_iso(),
+                          attempts=int(record.get("attempts", 0)))
+        log(f"queued  {job.name} ({kind})", echo=False)
+    progress = Progress(plan.run, total_jobs, len(plan.done))
+    submitted_at = now_iso()
+    started: set[str] = set()
+    last_progress = time.monotonic()
+    done_count = 0
+    try:
+        backend.submit(plan.run)
+        while backend.outstanding():
+            finished = backend.wait(poll_s)
+            for fin in finished:
+                state, error = _record_finish(fin, log)
+                started.add(fin.job.name)
+                if state == "done":
+                    summary.done.append(fin.job.name)
+                    done_count += 1
+                elif state == "busy":
+                    summary.busy.append(fin.job.name)
+                else:
+                    summary.failed[fin.job.name] = error or "unknown error"
+            running = 0
+            for job in plan.run:  # log starts as job.json shows them, whatever the backend
+                record = read_record(job.run_dir) or {}
+                if record.get("state") == "running" and (record.get("started") or "") >= submitted_at:
+                    running += 1
+                    if job.name not in started:
+                        started.add(job.name)
+                        log(f"start   {job.name} attempt {record.get('attempts')} on {record.get('host')} "
+                            f"pid {record.get('pid')} ({record.get('backend')})")
+            if finished or time.monotonic() - last_progress >= progress_every_s:
+                echo(progress.line(done_count, len(summary.failed), running))
+                last_progress = time.monotonic()
+    except KeyboardInterrupt:
+        summary.interrupted = True
+        log("interrupted; running jobs keep their checkpoints and resume on the next run")
+    finally:
+        backend.close()
+    return summary
+
+
+# ---------------------------------------------------------------- dry-run estimate
+
+
+@dataclass
+class Estimate:
+    """Measured throughput per encoder and the extrapolated cost of the jobs to run."""
+
+    env: str
+    rows: list[dict[str, Any]]
+    core_hours: float
+    wall_hours: float
+    workers: int
+
+    def text(self) -> str:
+        lines = [f"[grid] cost estimate: EXTRAPOLATED from a short measured training on {self.env} "
+                 "(2 iterations per encoder, steady-state iteration timed); other envs, machine load and "
+                 "learning dynamics change it (Ant is slower than Hopper)"]
+        for r in self.rows:
+            lines.append(f"[grid]   {r['encoder']:<12} {r['sps']:>9,.0f} steps/s per process "
+                         f"({r['num_seeds']} seeds)  {r['jobs']:>3} jobs  {r['core_hours']:8.2f} core-h "
+                         f"(eval <= {r['eval_core_hours']:.2f})")
+        lines.append(f"[grid]   total ~{self.core_hours:,.2f} core-hours; ~{self.wall_hours:,.2f} h wall "
+                     f"on {self.workers} workers if perfectly packed")
+        return "\n".join(lines)
+
+
+def _measure(job: Job, steps: int) -> tuple[float, float]:
+    """Train ``job``'s config for 2 short iterations; (process steps/s, rollout steps/s) of the 2nd."""
+    import torch
+
+    from sensorppo.config import TrainConfig
+    from sensorppo.train import train
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig.from_dict(job.config)
+    mb = max(1, round(cfg.num_minibatches * steps / cfg.num_steps))  # keep the minibatch size
+    while steps % mb:
+        mb -= 1
+    with tempfile.TemporaryDirectory(prefix="sensorppo-estimate-") as tmp:
+        probe = replace(cfg, num_steps=steps, total_steps=2 * steps, num_minibatches=mb, run_dir=tmp,
+                        progress=False, tensorboard=False, resume=False, force=True)
+        t0 = time.perf_counter()
+        train(probe)
+        wall = time.perf_counter() - t0
+        with open(Path(tmp) / "metrics.csv", newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("iteration") == "2"]
+    k = cfg.num_seeds
+    try:
+        rollout, update = float(rows[0]["rollout_time"]), float(rows[0]["update_time"])
+        return steps * k / (rollout + update), steps * k / rollout
+    except (IndexError, KeyError, ValueError, ZeroDivisionError):
+        return 2 * steps * k / wall, 2 * steps * k / wall
+
+
+def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: int = 256,
+                  echo: Callable[[str], None] = print) -> Estimate:
+    """Measure one short training per distinct encoder (on the first job's env) and extrapolate."""
+    import gymnasium
+
+    env = jobs[0].config["env"]
+    rows = []
+    for encoder in dict.fromkeys(j.config["encoder"] for j in jobs):
+        mine = [j for j in jobs if j.config["encoder"] == encoder]
+        probe = next((j for j in mine if j.config["env"] == env), mine[0])
+        probe = replace(probe, config={**probe.config, "env": env})
+        echo(f"[grid] measuring {encoder} on {env} ({min(steps, probe.config['num_steps'])} steps x 2 "
+             f"iterations, {probe.num_seeds} seeds) ...")
+        sps, rollout_sps = _measure(probe, min(steps, int(probe.config["num_steps"])))
+        train_s = sum(j.total_steps for j in mine) / sps
+        max_len = gymnasium.spec(env).max_episode_steps or 1000
+        # Upper bound: every episode runs to the time limit, at the rollout rate.
+        eval_s = sum(j.eval_episodes * len(j.eval_failures) * max_len * j.num_seeds for j in mine) / rollout_sps
+        rows.append({"encoder": encoder, "sps": sps, "num_seeds": probe.num_seeds, "jobs": len(mine),
+                     "core_hours": (train_s + eval_s) * cpus_per_job / 3600,
+                     "eval_core_hours": eval_s * cpus_per_job / 3600})
+    core_hours = sum(r["core_hours"] for r in rows)
+    return Estimate(env, rows, core_hours, core_hours / (max(workers, 1) * cpus_per_job), workers)

@@ -1,0 +1,389 @@
+"""Grid specs: TOML files describing a study, their validation, and their expansion into jobs.
+
+A spec names the axes (``envs``, ``encoders``, ``failures``, ``seeds``), how many seeds share a
+process (``seeds_per_job``), the training length (``total_steps``), any TrainConfig overrides
+(``[train]``, with ``[train.arch]`` for the encoder) and the evaluation (``[eval]``). Everything is
+checked before any job runs: unknown keys, unknown envs/encoders/failure presets, empty axes, wrongly
+typed values, and every job's TrainConfig is constructed once. See docs/grid.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import types
+import typing
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from sensorppo.grid.jobs import Job
+
+SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "seed_start", "seeds_per_job",
+             "total_steps", "train", "eval")
+EVAL_KEYS = ("episodes", "failures", "seed")
+# TrainConfig fields the grid itself sets for every job.
+GRID_OWNED = {"env": "envs", "encoder": "encoders", "failure": "failures", "seed": "seeds",
+              "num_seeds": "seeds_per_job", "total_steps": "total_steps (top level)",
+              "run_dir": "--out", "resume": "(decided per job)"}
+
+
+class SpecError(ValueError):
+    """A grid spec or override is invalid; the message says what and what is allowed."""
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A validated-shape grid: axes, per-job seed count, training overrides and evaluation."""
+
+    name: str
+    envs: tuple[str, ...]
+    encoders: tuple[str, ...]
+    failures: tuple[str, ...]
+    seeds: tuple[int, ...]
+    seeds_per_job: int = 1
+    total_steps: int = 1_000_000
+    train: dict[str, Any] = field(default_factory=dict)
+    eval_episodes: int = 100
+    eval_failures: tuple[str, ...] = ("none", "paper")
+    eval_seed: int = 1_000_000
+    description: str = ""
+
+
+# ---------------------------------------------------------------- loading
+
+
+def shipped_specs() -> list[str]:
+    """Names of the specs that ship with the package (``sensorppo/grid/specs/*.toml``)."""
+    root = resources.files("sensorppo.grid") / "specs"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_spec(spec: str | Path) -> GridSpec:
+    """Load a shipped spec by name (``smoke``, ``paper``, ``laptop``) or a TOML file by path."""
+    text_spec = str(spec)
+    if text_spec in shipped_specs():
+        text = (resources.files("sensorppo.grid") / "specs" / f"{text_spec}.toml").read_text()
+        source = f"shipped spec {text_spec!r}"
+        default_name = text_spec
+    else:
+        path = Path(text_spec)
+        if not path.is_file():
+            raise SpecError(f"spec {text_spec!r} is neither a shipped spec ({', '.join(shipped_specs())}) "
+                            "nor an existing TOML file")
+        text, source, default_name = path.read_text(), str(path), path.stem
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise SpecError(f"{source}: invalid TOML: {err}") from None
+    return parse_spec(data, source=source, default_name=default_name)
+
+
+def _str_list(value: Any, key: str, source: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise SpecError(f"{source}: {key} must be a list of strings, got {value!r}")
+    if not value:
+        raise SpecError(f"{source}: axis {key} is empty; give at least one value")
+    if len(set(value)) != len(value):
+        raise SpecError(f"{source}: {key} lists a value twice: {value}")
+    return tuple(value)
+
+
+def _int(value: Any, key: str, source: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise SpecError(f"{source}: {key} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def parse_seeds(value: Any, start: int = 1, source: str = "spec") -> tuple[int, ...]:
+    """Seeds from a count (``8`` -> start..start+7), a list, or a CLI string ``"8"``, ``"1-8"``, ``"1,3"``."""
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            if "," in text:
+                value = [int(v) for v in text.split(",") if v.strip()]
+            elif "-" in text.lstrip("-"):
+                lo, hi = (int(v) for v in text.split("-", 1))
+                if hi < lo:
+                    raise SpecError(f"{source}: seed range {text!r} is empty")
+                value = list(range(lo, hi + 1))
+            else:
+                value = int(text)
+        except ValueError:
+            raise SpecError(f"{source}: seeds {value!r} is not a count ('8'), a range ('1-8') or a list "
+                            "('1,2,3')") from None
+    if isinstance(value, int) and not isinstance(value, bool):
+        if value < 1:
+            raise SpecError(f"{source}: axis seeds is empty (count {value}); give a count >= 1 or a list")
+        return tuple(range(start, start + value))
+    if isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        if not value:
+            raise SpecError(f"{source}: axis seeds is empty; give a count >= 1 or a list of seeds")
+        if len(set(value)) != len(value):
+            raise SpecError(f"{source}: seeds lists a seed twice: {value}")
+        return tuple(sorted(value))
+    raise SpecError(f"{source}: seeds must be a count or a list of integers, got {value!r}")
+
+
+def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "grid") -> GridSpec:
+    """Check a spec's keys and value shapes and build a :class:`GridSpec` (names are checked later)."""
+    unknown = sorted(set(data) - set(SPEC_KEYS))
+    if unknown:
+        raise SpecError(f"{source}: unknown key(s) {unknown}; known top-level keys: {', '.join(SPEC_KEYS)}")
+    for axis in ("envs", "encoders", "failures", "seeds"):
+        if axis not in data:
+            raise SpecError(f"{source}: missing axis {axis!r}")
+    train = data.get("train", {})
+    if not isinstance(train, dict):
+        raise SpecError(f"{source}: [train] must be a table of TrainConfig fields, got {train!r}")
+    ev = data.get("eval", {})
+    if not isinstance(ev, dict):
+        raise SpecError(f"{source}: [eval] must be a table, got {ev!r}")
+    bad_eval = sorted(set(ev) - set(EVAL_KEYS))
+    if bad_eval:
+        raise SpecError(f"{source}: unknown [eval] key(s) {bad_eval}; known: {', '.join(EVAL_KEYS)}")
+    spec = GridSpec(
+        name=str(data.get("name", default_name)),
+        description=str(data.get("description", "")),
+        envs=_str_list(data["envs"], "envs", source),
+        encoders=_str_list(data["encoders"], "encoders", source),
+        failures=_str_list(data["failures"], "failures", source),
+        seeds=parse_seeds(data["seeds"], _int(data.get("seed_start", 1), "seed_start", source, 0), source),
+        seeds_per_job=_int(data.get("seeds_per_job", 1), "seeds_per_job", source, 1),
+        total_steps=_int(data.get("total_steps", 1_000_000), "total_steps", source, 1),
+        train=_check_train_table(train, source),
+        eval_episodes=_int(ev.get("episodes", 100), "eval.episodes", source, 0),
+        eval_failures=_str_list(ev.get("failures", ["none", "paper"]), "eval.failures", source),
+        eval_seed=_int(ev.get("seed", 1_000_000), "eval.seed", source, 0),
+    )
+    return spec
+
+
+# ---------------------------------------------------------------- train table checks
+
+
+def _train_fields() -> tuple[dict[str, Any], dict[str, Any]]:
+    """Resolved type hints of TrainConfig and EncoderConfig fields."""
+    from sensorppo.config import TrainConfig
+    from sensorppo.encoders.base import EncoderConfig
+
+    hints = typing.get_type_hints(TrainConfig)
+    arch_hints = typing.get_type_hints(EncoderConfig)
+    return ({f.name: hints[f.name] for f in dataclasses.fields(TrainConfig)},
+            {f.name: arch_hints[f.name] for f in dataclasses.fields(EncoderConfig)})
+
+
+def _type_ok(value: Any, hint: Any) -> bool:
+    """A small runtime check of TOML values against the config annotations."""
+    origin = typing.get_origin(hint)
+    if origin is typing.Annotated:
+        return _type_ok(value, typing.get_args(hint)[0])
+    if origin is typing.Literal:
+        return value in typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, arg) for arg in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if isinstance(hint, type):
+        return isinstance(value, hint)
+    return True
+
+
+def _describe(hint: Any) -> str:
+    return str(hint).replace("typing.", "")
+
+
+def _check_train_table(train: dict[str, Any], source: str) -> dict[str, Any]:
+    """Reject unknown or grid-owned keys and wrongly typed values of ``[train]``/``[train.arch]``."""
+    fields, arch_fields = _train_fields()
+    for key, value in train.items():
+        if key in GRID_OWNED:
+            raise SpecError(f"{source}: [train] sets {key!r}, which the grid sets per job from "
+                            f"{GRID_OWNED[key]}")
+        if key not in fields:
+            known = sorted(set(fields) - set(GRID_OWNED))
+            raise SpecError(f"{source}: unknown [train] key {key!r}{_close(key, known)}; "
+                            f"known: {', '.join(known)}")
+        if key == "arch":
+            if not isinstance(value, dict):
+                raise SpecError(f"{source}: [train.arch] must be a table of EncoderConfig fields")
+            for akey, avalue in value.items():
+                if akey not in arch_fields:
+                    raise SpecError(f"{source}: unknown [train.arch] key {akey!r}{_close(akey, arch_fields)}; "
+                                    f"known: {', '.join(sorted(arch_fields))}")
+                if not _type_ok(avalue, arch_fields[akey]):
+                    raise SpecError(f"{source}: train.arch.{akey} = {avalue!r} is not "
+                                    f"{_describe(arch_fields[akey])}")
+        elif not _type_ok(value, fields[key]):
+            raise SpecError(f"{source}: train.{key} = {value!r} is not {_describe(fields[key])}")
+    return train
+
+
+def _close(word: str, options: Iterable[str]) -> str:
+    match = difflib.get_close_matches(word, list(options), n=1)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+# ---------------------------------------------------------------- overrides
+
+
+def parse_set(item: str) -> tuple[list[str], Any]:
+    """``key=value`` -> (key path, value); the value is read as TOML (numbers, booleans, lists) or a string."""
+    if "=" not in item:
+        raise SpecError(f"--set {item!r}: expected key=value, e.g. learning_rate=1e-4 or arch.hidden_size=64")
+    key, text = item.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if path and path[0] == "train":
+        path = path[1:]
+    if not path:
+        raise SpecError(f"--set {item!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return path, value
+
+
+def with_overrides(
+    spec: GridSpec,
+    *,
+    envs: Sequence[str] | None = None,
+    encoders: Sequence[str] | None = None,
+    failures: Sequence[str] | None = None,
+    seeds: str | int | list[int] | None = None,
+    seeds_per_job: int | None = None,
+    total_steps: int | None = None,
+    sets: Sequence[str] = (),
+) -> GridSpec:
+    """Apply command-line overrides to a spec (axes replace the spec's; ``sets`` edit ``[train]``/``[eval]``)."""
+    src = "command line"
+
+    def split(values: Sequence[str]) -> list[str]:  # accept both "--envs a b" and "--envs a,b"
+        return [v.strip() for item in values for v in item.split(",") if v.strip()]
+
+    changes: dict[str, Any] = {}
+    if envs is not None:
+        changes["envs"] = _str_list(split(envs), "--envs", src)
+    if encoders is not None:
+        changes["encoders"] = _str_list(split(encoders), "--encoders", src)
+    if failures is not None:
+        changes["failures"] = _str_list(split(failures), "--failures", src)
+    if seeds is not None:
+        start = spec.seeds[0] if spec.seeds else 1
+        changes["seeds"] = parse_seeds(seeds, start, src)
+    if seeds_per_job is not None:
+        changes["seeds_per_job"] = _int(seeds_per_job, "--seeds-per-job", src, 1)
+    if total_steps is not None:
+        changes["total_steps"] = _int(total_steps, "--total-steps", src, 1)
+    train = {k: (dict(v) if isinstance(v, dict) else v) for k, v in spec.train.items()}
+    for item in sets:
+        path, value = parse_set(item)
+        if path[0] == "eval":
+            if len(path) != 2 or path[1] not in EVAL_KEYS:
+                raise SpecError(f"--set {item!r}: eval keys are {', '.join('eval.' + k for k in EVAL_KEYS)}")
+            key = {"episodes": "eval_episodes", "failures": "eval_failures", "seed": "eval_seed"}[path[1]]
+            if path[1] == "failures":
+                changes[key] = _str_list(value if isinstance(value, list) else split([str(value)]),
+                                         "eval.failures", src)
+            else:
+                changes[key] = _int(value, f"eval.{path[1]}", src, 0)
+        elif len(path) == 1:
+            train[path[0]] = value
+        elif len(path) == 2 and path[0] == "arch":
+            train.setdefault("arch", {})
+            if not isinstance(train["arch"], dict):
+                raise SpecError(f"--set {item!r}: train.arch is not a table")
+            train["arch"][path[1]] = value
+        else:
+            raise SpecError(f"--set {item!r}: keys are TrainConfig fields, arch.<field> or eval.<field>")
+    changes["train"] = _check_train_table(train, f"{src} --set")
+    return replace(spec, **changes)
+
+
+# ---------------------------------------------------------------- names and expansion
+
+
+def known_failures() -> list[str]:
+    """Names of the failure presets (``sensorppo.failure.PRESETS``)."""
+    from sensorppo.failure import PRESETS
+
+    return list(PRESETS)
+
+
+def check_names(spec: GridSpec) -> None:
+    """Every env is registered in gymnasium, every encoder and failure preset exists."""
+    import gymnasium
+
+    from sensorppo.encoders import known_encoders
+
+    envs = list(gymnasium.envs.registry)
+    for env in spec.envs:
+        if env not in gymnasium.envs.registry:
+            raise SpecError(f"unknown env {env!r}{_close(env, envs)}; it must be a gymnasium registered id "
+                            "(e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4)")
+    encoders = known_encoders()
+    for enc in spec.encoders:
+        if enc not in encoders:
+            raise SpecError(f"unknown encoder {enc!r}; known encoders: {', '.join(encoders)}")
+    presets = known_failures()
+    for what, names in (("failure", spec.failures), ("eval failure", spec.eval_failures)):
+        for name in names:
+            if name not in presets:
+                raise SpecError(f"unknown {what} preset {name!r}; known presets: {', '.join(presets)}")
+
+
+def seed_chunks(seeds: Sequence[int], per_job: int) -> list[tuple[int, int]]:
+    """Split seeds into contiguous (first, count) runs of at most ``per_job`` (a job trains a seed range)."""
+    chunks: list[list[int]] = []
+    for s in sorted(seeds):
+        if chunks and len(chunks[-1]) < per_job and s == chunks[-1][-1] + 1:
+            chunks[-1].append(s)
+        else:
+            chunks.append([s])
+    return [(c[0], len(c)) for c in chunks]
+
+
+def _dir_part(text: str) -> str:
+    return text.replace("/", "_").replace(":", "_")
+
+
+def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job]:
+    """All jobs of ``spec`` under grid directory ``out``, each with a constructed (validated) TrainConfig."""
+    from sensorppo.config import TrainConfig
+
+    if check:
+        check_names(spec)
+    out = Path(out)
+    jobs = []
+    for env in spec.envs:
+        for encoder in spec.encoders:
+            for failure in spec.failures:
+                for first, count in seed_chunks(spec.seeds, spec.seeds_per_job):
+                    name = f"{_dir_part(env)}/{encoder}/{failure}/seeds-{first}-{first + count - 1}"
+                    values = {**spec.train, "env": env, "encoder": encoder, "failure": failure,
+                              "seed": first, "num_seeds": count, "total_steps": spec.total_steps,
+                              "run_dir": str(out / name)}
+                    try:
+                        cfg = TrainConfig.from_dict(values)
+                    except (TypeError, ValueError) as err:
+                        raise SpecError(f"job {name}: invalid training config: {err}") from None
+                    jobs.append(Job(name=name, run_dir=str(out / name), config=cfg.to_dict(),
+                                    eval_failures=spec.eval_failures, eval_episodes=spec.eval_episodes,
+                                    eval_seed=spec.eval_seed))
+    return jobs
+
+
+def spec_to_dict(spec: GridSpec) -> dict[str, Any]:
+    """A JSON-ready view of the resolved spec (written to ``OUT/grid.json``)."""
+    return dataclasses.asdict(spec)

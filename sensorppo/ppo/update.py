@@ -1,0 +1,143 @@
+"""One PPO update (all epochs and minibatches) for K seeds at once.
+
+Stateless encoders (MLP) use CleanRL's shuffled single steps. Sequence encoders use segments of
+``seq_len`` steps, restarted from the encoder state stored at the segment start; encoders whose state
+depends on the weights first re-run the ``burn_in`` preceding steps without gradient from the state
+stored there (resets inside the burn-in apply). Segments that start fewer than ``burn_in`` steps into
+the rollout use the state stored at their start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sensorppo.agent import Agent
+from sensorppo.config import TrainConfig
+from sensorppo.encoders import State
+from sensorppo.nn.ensemble import per_seed_grad_clip_
+from sensorppo.ppo.buffer import RolloutBuffer, segment_minibatches, step_minibatches
+from sensorppo.ppo.loss import LossTerms, ppo_loss
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss became NaN/inf; the message names the iteration, epoch, seeds and the statistics."""
+
+
+@dataclass
+class UpdateStats:
+    """Per-seed statistics of one update, each a numpy array ``[K]``."""
+
+    policy_loss: np.ndarray
+    value_loss: np.ndarray
+    entropy: np.ndarray
+    approx_kl: np.ndarray
+    clipfrac: np.ndarray
+    first_approx_kl: np.ndarray
+    first_clipfrac: np.ndarray
+
+
+def _warm_state(agent: Agent, buf: RolloutBuffer, t0: torch.Tensor, burn_in: int) -> State:
+    """Encoder state at segment starts ``t0 [K, S]``, re-warmed over ``burn_in`` steps when needed."""
+    stored = buf.gather_state(t0)
+    if burn_in <= 0 or not agent.needs_burn_in:
+        return stored
+    b0 = (t0 - burn_in).clamp(min=0)
+    tidx = b0.unsqueeze(0) + torch.arange(burn_in).view(burn_in, 1, 1)
+    was_training = agent.training
+    agent.eval()  # burn-in only moves the state: no dropout, no gradient
+    with torch.no_grad():
+        _, _, warmed = agent(buf.gather("obs", tidx), buf.gather_state(b0), buf.gather("starts", tidx))
+    agent.train(was_training)
+    full = t0 >= burn_in
+    out = {}
+    for key, v in stored.items():
+        keep = full.view(*full.shape, *([1] * (v.dim() - 2)))
+        out[key] = torch.where(keep, warmed[key], v)
+    return out
+
+
+def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torch.Tensor) -> LossTerms:
+    """The loss of one minibatch. ``idx``: ``[K, n]`` step indices (stateless) or segment starts."""
+    k = buf.k
+    if agent.stateless:
+        tidx = idx.unsqueeze(0)  # [1, K, n]
+        state: State = {}
+    else:
+        tidx = idx.unsqueeze(0) + torch.arange(cfg.seq_len).view(-1, 1, 1)  # [L, K, S]
+        state = _warm_state(agent, buf, idx, cfg.burn_in)
+    mean, value, _ = agent(buf.gather("obs", tidx), state, buf.gather("starts", tidx))
+    new_logprob = agent.log_prob(mean, buf.gather("actions", tidx))
+    entropy = agent.entropy(mean)
+
+    def seed_first(x: torch.Tensor) -> torch.Tensor:
+        return x.transpose(0, 1).reshape(k, -1)
+
+    return ppo_loss(
+        seed_first(new_logprob),
+        seed_first(buf.gather("logprobs", tidx)),
+        seed_first(entropy),
+        seed_first(value),
+        seed_first(buf.gather("values", tidx)),
+        seed_first(buf.gather("advantages", tidx)),
+        seed_first(buf.gather("returns", tidx)),
+        torch.ones(k, tidx.numel() // k),  # segments never need padding: num_steps % seq_len == 0
+        clip_coef=cfg.clip_coef,
+        clip_vloss=cfg.clip_vloss,
+        vf_coef=cfg.vf_coef,
+        ent_coef=cfg.ent_coef,
+        norm_adv=cfg.norm_adv,
+    )
+
+
+def ppo_update(
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    buf: RolloutBuffer,
+    cfg: TrainConfig,
+    mb_rngs: list[np.random.Generator],
+    iteration: int,
+) -> UpdateStats:
+    """All epochs of one PPO update; raises :class:`NonFiniteLossError` on a NaN/inf loss."""
+    agent.train()
+    params = [p for p in agent.parameters() if p.requires_grad]
+    first: LossTerms | None = None
+    last: LossTerms | None = None
+    clipfracs = []
+    for epoch in range(cfg.update_epochs):
+        if agent.stateless:
+            plan = step_minibatches(mb_rngs, cfg.num_steps, cfg.num_minibatches)
+        else:
+            plan = segment_minibatches(mb_rngs, cfg.num_steps, cfg.seq_len, cfg.num_minibatches)
+        for mb in range(plan.shape[0]):
+            terms = minibatch_loss(agent, buf, cfg, plan[mb])
+            if not torch.isfinite(terms.loss).all():
+                bad = [i for i in range(buf.k) if not torch.isfinite(terms.loss[i])]
+                raise NonFiniteLossError(
+                    f"non-finite loss at iteration {iteration}, epoch {epoch}, minibatch {mb}, seed index(es) "
+                    f"{bad}: policy_loss={terms.policy_loss.tolist()} value_loss={terms.value_loss.tolist()} "
+                    f"entropy={terms.entropy.tolist()} approx_kl={terms.approx_kl.tolist()}"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            terms.loss.sum().backward()  # seeds share no parameters, so each gets only its own gradient
+            per_seed_grad_clip_(params, cfg.max_grad_norm, buf.k)
+            optimizer.step()
+            first = first or terms
+            last = terms
+            clipfracs.append(terms.clipfrac)
+    assert first is not None and last is not None
+
+    def np_(x: torch.Tensor) -> np.ndarray:
+        return x.detach().numpy().copy()
+
+    return UpdateStats(
+        policy_loss=np_(last.policy_loss),
+        value_loss=np_(last.value_loss),
+        entropy=np_(last.entropy),
+        approx_kl=np_(last.approx_kl),
+        clipfrac=np_(torch.stack(clipfracs).mean(0)),
+        first_approx_kl=np_(first.approx_kl),
+        first_clipfrac=np_(first.clipfrac),
+    )

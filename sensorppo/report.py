@@ -1,0 +1,427 @@
+"""Report over a tree of run directories: runs, evaluation statistics, retention, figures and claims.
+
+``write_report(root)`` walks every run directory under ``root`` (a directory holding config.json),
+reads what each holds (a failed, unfinished or empty run is listed with its state, never fatal),
+computes the tables with :mod:`sensorppo.stats`, draws the figures from those tables with
+:mod:`sensorppo.figures`, checks the paper's claims with :mod:`sensorppo.report_claims`, and writes
+report.md, a self-contained report.html, figures/ and tables/ (CSV) under ``root``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import html as html_lib
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sensorppo import figures, stats
+from sensorppo.report_claims import FULL, check_claims, partial_conditions, probability_of_improvement_table
+
+EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
+CELL = ["env", "encoder", "train_failure", "eval_failure"]
+RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
+                     "n_seeds_partial", "n_seeds_full"]
+
+
+@dataclass
+class RunRecord:
+    """What one run directory holds. ``state`` is status.json's state (done, running, failed), or
+    no-status / bad-status / bad-config when that file is missing or unreadable."""
+
+    path: Path
+    name: str
+    state: str
+    env: str | None = None
+    encoder: str | None = None
+    failure: str | None = None
+    seeds: list[int] = field(default_factory=list)
+    total_steps: int | None = None
+    global_step: int | None = None
+    error: str | None = None
+    config: dict[str, Any] | None = None
+    metrics: pd.DataFrame | None = None
+    eval: pd.DataFrame | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------------------------------- reading
+
+
+def collect_runs(root: Path | str) -> list[RunRecord]:
+    """Every run directory under ``root`` (``root`` itself included), sorted by path."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"report root {str(root)!r} is not a directory")
+    records = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        if "config.json" in filenames:
+            records.append(read_run(Path(dirpath), root))
+            dirnames[:] = []  # a run's own subdirectories (tb/, checkpoints/) hold no runs
+        else:
+            dirnames.sort()
+    return sorted(records, key=lambda r: r.name)
+
+
+def read_run(path: Path, root: Path) -> RunRecord:
+    """Read one run directory; problems become the record's state and notes."""
+    name = str(path.relative_to(root)) if path != root else "."
+    try:
+        config = json.loads((path / "config.json").read_text())
+        if not isinstance(config, dict):
+            raise ValueError("config.json does not hold an object")
+    except (OSError, ValueError) as exc:
+        return RunRecord(path, name, "bad-config", error=f"config.json unreadable: {exc}")
+    seed, num_seeds = int(config.get("seed", 0)), int(config.get("num_seeds", 1))
+    rec = RunRecord(path, name, "no-status", env=config.get("env"), encoder=config.get("encoder"),
+                    failure=config.get("failure"), seeds=list(range(seed, seed + num_seeds)),
+                    total_steps=config.get("total_steps"), config=config)
+    _read_status(rec)
+    rec.metrics = _read_table(rec, "metrics.csv", ("seed", "global_step", "episodic_return"))
+    if rec.metrics is not None:
+        rec.metrics = rec.metrics.assign(env=rec.env, encoder=rec.encoder, train_failure=rec.failure,
+                                         run=name)
+    rec.eval = _read_table(rec, "eval.csv", EVAL_COLUMNS)
+    if rec.eval is not None:
+        rec.eval = rec.eval.assign(run=name)
+    return rec
+
+
+def _read_status(rec: RunRecord) -> None:
+    file = rec.path / "status.json"
+    if not file.exists():
+        rec.notes.append("no status.json")
+        return
+    try:
+        status = json.loads(file.read_text())
+        rec.state = str(status["state"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        rec.state, rec.error = "bad-status", f"status.json unreadable: {exc}"
+        return
+    rec.global_step, rec.error = status.get("global_step"), status.get("error")
+
+
+def _read_table(rec: RunRecord, filename: str, required: Sequence[str]) -> pd.DataFrame | None:
+    file = rec.path / filename
+    if not file.exists():
+        rec.notes.append(f"no {filename}")
+        return None
+    try:
+        df = pd.read_csv(file)
+    except (OSError, ValueError) as exc:  # pandas' EmptyDataError and ParserError are ValueErrors
+        rec.notes.append(f"{filename} unreadable: {exc}")
+        return None
+    missing = [c for c in required if c not in df.columns]
+    if missing:
+        rec.notes.append(f"{filename} lacks columns {missing}")
+        return None
+    return df if len(df) else None
+
+
+# -------------------------------------------------------------------------------------------- tables
+
+
+def runs_table(records: Sequence[RunRecord]) -> pd.DataFrame:
+    """One row per run directory: what it trains, how far it got, its state and error."""
+    rows = []
+    for r in records:
+        seeds = f"{r.seeds[0]}-{r.seeds[-1]} ({len(r.seeds)})" if r.seeds else ""
+        steps = f"{r.global_step if r.global_step is not None else '?'} / {r.total_steps or '?'}"
+        error = (r.error or "").strip().splitlines()
+        rows.append({"run": r.name, "env": r.env, "encoder": r.encoder, "train failure": r.failure,
+                     "seeds": seeds, "steps": steps, "state": r.state,
+                     "error": error[-1][:160] if error else "", "notes": "; ".join(r.notes)})
+    return pd.DataFrame(rows)
+
+
+def _seed_groups(df: pd.DataFrame) -> list:
+    return [g["return"].to_numpy(float) for _, g in df.groupby(["run", "seed"])]
+
+
+def evaluation_summary(eval_df: pd.DataFrame, n_resamples: int = 10_000, seed: int = 0) -> pd.DataFrame:
+    """Per env x encoder x train condition x eval condition: pooled median CI, stratified median, IQM and
+    mean CIs, seeds and episodes. Method labels are in the ``*_method`` columns."""
+    rows = []
+    for key, cell in eval_df.groupby(CELL, sort=False):
+        groups = _seed_groups(cell)
+        pooled = stats.median_ci_pooled(groups, n_resamples=n_resamples, seed=seed)
+        row = dict(zip(CELL, key, strict=True))
+        row.update(median=pooled.estimate, median_low=pooled.low, median_high=pooled.high,
+                   median_method=pooled.method)
+        for name in stats.STATISTICS:
+            est = stats.stratified_bootstrap_ci(groups, name, n_resamples=n_resamples, seed=seed)
+            prefix = "median_strat" if name == "median" else name
+            if name != "median":
+                row[name] = est.estimate
+            row.update({f"{prefix}_low": est.low, f"{prefix}_high": est.high, f"{prefix}_method": est.method})
+        row.update(n_seeds=pooled.n_seeds, n_episodes=pooled.n_episodes)
+        rows.append(row)
+    return _sorted(pd.DataFrame(rows))
+
+
+def _sorted(df: pd.DataFrame) -> pd.DataFrame:
+    """Rows in the figures' order: env, train condition, eval condition, encoder."""
+    if df.empty:
+        return df
+    ranks = {"env": figures.env_order, "encoder": figures.encoder_order,
+             "train_failure": figures.condition_order, "eval_failure": figures.condition_order,
+             "condition": figures.condition_order}
+    keys = [k for k in ("env", "train_failure", "eval_failure", "condition", "encoder") if k in df.columns]
+    order = {k: {v: i for i, v in enumerate(ranks[k](df[k]))} for k in keys}
+    return df.sort_values(keys, key=lambda col: col.map(order[col.name])).reset_index(drop=True)
+
+
+def retention_table(eval_df: pd.DataFrame, n_resamples: int = 10_000, seed: int = 0) -> pd.DataFrame:
+    """Retention of the median, partial / full, per env x encoder x partial condition.
+
+    ``trained`` says which agents give the partial returns: ``matched`` = trained and evaluated under the
+    partial condition (what the paper compares); ``full`` = trained under full observability, evaluated
+    under the partial condition. The full returns are always trained and evaluated under "none".
+    """
+    rows = []
+    for (env, enc), g in eval_df.groupby(["env", "encoder"], sort=False):
+        full = g[(g["train_failure"] == FULL) & (g["eval_failure"] == FULL)]
+        if full.empty:
+            continue
+        for cond in partial_conditions(g):
+            for trained, part in (("matched", g[(g["train_failure"] == cond) & (g["eval_failure"] == cond)]),
+                                  ("full", g[(g["train_failure"] == FULL) & (g["eval_failure"] == cond)])):
+                if part.empty:
+                    continue
+                est = stats.retention(_seed_groups(part), _seed_groups(full), n_resamples=n_resamples,
+                                      seed=seed)
+                rows.append({"env": env, "encoder": enc, "condition": cond, "trained": trained,
+                             "estimate": est.estimate, "low": est.low, "high": est.high, "method": est.method,
+                             "n_seeds_partial": est.n_seeds[0], "n_seeds_full": est.n_seeds[1]})
+    return _sorted(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
+
+
+# -------------------------------------------------------------------------------------------- report
+
+
+def write_report(root: Path | str, out_dir: Path | str | None = None, n_resamples: int = 10_000,
+                 seed: int = 0) -> Path:
+    """Write report.md, report.html (self-contained), figures/ and tables/ for the runs under ``root``.
+
+    Returns the path of report.html. ``n_resamples`` and ``seed`` drive every bootstrap.
+    """
+    root = Path(root)
+    records = collect_runs(root)
+    out = Path(out_dir) if out_dir is not None else root
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+    runs = runs_table(records)
+    evals = [r.eval for r in records if r.eval is not None]
+    metrics = [r.metrics for r in records if r.metrics is not None]
+    eval_df = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame(columns=[*EVAL_COLUMNS, "run"])
+    summary = evaluation_summary(eval_df, n_resamples, seed)
+    retention = retention_table(eval_df, n_resamples, seed)
+    poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
+    claims = check_claims(summary, retention)
+    for name, table in (("runs", runs), ("evaluation", summary), ("retention", retention), ("poi", poi)):
+        table.to_csv(out / "tables" / f"{name}.csv", index=False)
+    figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics)
+    blocks = _blocks(root, records, runs, summary, retention, poi, claims, figs)
+    (out / "report.md").write_text(render_markdown(blocks, out))
+    html = out / "report.html"
+    html.write_text(render_html(blocks, title=f"sensorppo report: {root.resolve().name}"))
+    return html
+
+
+def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics) -> dict[str, Path | str]:
+    """Each figure's PNG path, or the reason it was not drawn."""
+    out: dict[str, Path | str] = {}
+    jobs = {
+        "training_curves": (lambda p: figures.training_curves_figure(pd.concat(metrics, ignore_index=True),
+                                                                     p))
+        if metrics else "no metrics.csv with episodes",
+        "eval_violins": (lambda p: figures.violin_figure(eval_df, p, summary=summary))
+        if not eval_df.empty else "no eval.csv",
+        "eval_violins_trained_full": (lambda p: figures.violin_figure(eval_df, p, train_failure=FULL,
+                                                                      summary=summary))
+        if (not eval_df.empty and eval_df[eval_df["train_failure"] == FULL]["eval_failure"].nunique() > 1)
+        else "no agents trained under full observability and evaluated under failures",
+        "retention": (lambda p: figures.retention_figure(retention[retention["trained"] == "matched"], p))
+        if not retention.empty and (retention["trained"] == "matched").any()
+        else "no env x encoder evaluated under both full and partial observability",
+    }
+    for name, job in jobs.items():
+        if isinstance(job, str):
+            out[name] = job
+            continue
+        try:
+            out[name] = job(fig_dir / name)[0]
+        except ValueError as exc:  # e.g. metrics without a finished episode
+            out[name] = str(exc)
+    return out
+
+
+def _ci(df: pd.DataFrame, est: str, low: str, high: str, digits: int = 1) -> pd.Series:
+    return df.apply(lambda r: f"{r[est]:.{digits}f} [{r[low]:.{digits}f}, {r[high]:.{digits}f}]", axis=1)
+
+
+def _summary_view(summary: pd.DataFrame) -> pd.DataFrame:
+    view = summary[CELL].rename(columns={"train_failure": "trained", "eval_failure": "evaluated"})
+    view["median [CI] pooled"] = _ci(summary, "median", "median_low", "median_high")
+    view["median [CI] stratified"] = _ci(summary, "median", "median_strat_low", "median_strat_high")
+    view["IQM [CI] stratified"] = _ci(summary, "iqm", "iqm_low", "iqm_high")
+    view["mean [CI] stratified"] = _ci(summary, "mean", "mean_low", "mean_high")
+    view["seeds"], view["episodes"] = summary["n_seeds"], summary["n_episodes"]
+    return view
+
+
+def _methods(summary: pd.DataFrame) -> str:
+    if summary.empty:
+        return ""
+    r = summary.iloc[0]
+    return (f"Methods: pooled = {r['median_method']}; stratified = {r['median_strat_method']} "
+            f"(likewise {r['iqm_method']}; {r['mean_method']}). See docs/statistics.md.")
+
+
+def _blocks(root, records, runs, summary, retention, poi, claims, figs) -> list[Block]:
+    states = runs["state"].value_counts().to_dict() if not runs.empty else {}
+    b: list[Block] = [
+        Block("h1", f"sensorppo report: {root}"),
+        Block("p", f"Generated {datetime.now(UTC).isoformat(timespec='seconds')}; {len(records)} run "
+                   f"directories ({', '.join(f'{v} {k}' for k, v in states.items()) or 'none'})."
+                   " Full observability = failure condition 'none'; any other condition is partial."),
+        Block("h2", "Runs"), Block("table", runs),
+        Block("h2", "Evaluation: trained and evaluated under the same condition"),
+    ]
+    if summary.empty:
+        b.append(Block("p", "No eval.csv in any run: run `sensorppo evaluate RUN_DIR` first."))
+    else:
+        matched = summary["train_failure"] == summary["eval_failure"]
+        b += [Block("p", _methods(summary)), Block("table", _summary_view(summary[matched]))]
+        b += [Block("h2", "Evaluation: cross conditions (trained under one, evaluated under another)")]
+        b.append(Block("table", _summary_view(summary[~matched])) if (~matched).any()
+                 else Block("p", "No cross-condition evaluations."))
+    b.append(Block("h2", "Retention (partial / full)"))
+    if retention.empty:
+        b.append(Block("p", "Needs evaluations under both full and partial observability."))
+    else:
+        view = retention[["env", "encoder", "condition", "trained"]].copy()
+        view["retention of median [CI]"] = _ci(retention, "estimate", "low", "high", 3)
+        view["seeds (partial, full)"] = [f"{p}, {f}" for p, f in zip(retention["n_seeds_partial"],
+                                                                   retention["n_seeds_full"], strict=True)]
+        b += [Block("p", f"Method: {retention['method'].iloc[0]}. trained = matched: agents trained under "
+                         "the partial condition; full: agents trained under full observability."),
+              Block("table", view)]
+    b.append(Block("h2", "Probability of improvement under partial observability"))
+    if poi.empty:
+        b.append(Block("p", "Needs at least two encoders evaluated under a partial condition."))
+    else:
+        view = poi[["env", "condition", "best", "other"]].copy()
+        view["P(best > other) [CI]"] = _ci(poi, "estimate", "low", "high", 2)
+        view["seeds (best, other)"] = poi["seeds"]
+        b += [Block("p", f"best = highest pooled median. Method: {poi['method'].iloc[0]}."),
+              Block("table", view)]
+    b.append(Block("h2", "The paper's claims on these data"))
+    for c in claims:
+        b += [Block("h3", f"{c.title}: {c.verdict}"), Block("p", f"Definition: {c.definition}")]
+        if c.detail:
+            b.append(Block("p", c.detail))
+        if c.evidence is not None and not c.evidence.empty:
+            b.append(Block("table", c.evidence))
+    b.append(Block("h2", "Figures"))
+    captions = {
+        "training_curves": "Training curves: median episodic return across seeds (line) and inter-quartile "
+                           "range (band), smoothed; columns = training condition.",
+        "eval_violins": "Evaluation returns (pooled episodes of all seeds), agents evaluated under the "
+                        "condition they were trained in; black: pooled median with 95% bootstrap CI.",
+        "eval_violins_trained_full": "Agents trained under full observability, evaluated under each "
+                                     "condition; black: pooled median with 95% bootstrap CI.",
+        "retention": "Retention of the median (partial / full), agents trained and evaluated under the "
+                     "partial condition; error bars: stratified bootstrap over seeds, 95%.",
+    }
+    for name, value in figs.items():
+        b.append(Block("img", value, captions[name]) if isinstance(value, Path)
+                 else Block("p", f"{captions[name].split(':')[0]}: not drawn ({value})."))
+    return b
+
+
+# ----------------------------------------------------------------------------------------- rendering
+
+
+@dataclass(frozen=True)
+class Block:
+    """One piece of the report: kind h1/h2/h3/p (text), table (a DataFrame) or img (a PNG path)."""
+
+    kind: str
+    content: Any
+    caption: str = ""
+
+
+def _md_table(df: pd.DataFrame) -> str:
+    def cell(v: Any) -> str:
+        return "" if v is None or (isinstance(v, float) and pd.isna(v)) else str(v).replace("|", "\\|")
+
+    lines = ["| " + " | ".join(map(str, df.columns)) + " |", "|" + "---|" * len(df.columns)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def render_markdown(blocks: Sequence[Block], out_dir: Path) -> str:
+    """The report as Markdown; figures are linked relative to ``out_dir``."""
+    parts = []
+    for b in blocks:
+        if b.kind in ("h1", "h2", "h3"):
+            parts.append("#" * int(b.kind[1]) + " " + b.content)
+        elif b.kind == "p":
+            parts.append(b.content)
+        elif b.kind == "table":
+            parts.append(_md_table(b.content) if len(b.content) else "_(no rows)_")
+        elif b.kind == "img":
+            rel = Path(b.content).relative_to(out_dir).as_posix()
+            parts.append(f"![{b.caption}]({rel})\n\n{b.caption} ([PDF]({Path(rel).with_suffix('.pdf')}))")
+    return "\n\n".join(parts) + "\n"
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;font-size:13px;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;
+padding:3px 6px;text-align:left}th{background:#f2f2f2}img{max-width:100%}figure{margin:1em 0 2em}
+figcaption{font-size:13px;color:#555}h3{margin-top:1.5em}"""
+
+
+def render_html(blocks: Sequence[Block], title: str) -> str:
+    """The report as one self-contained HTML page: figures embedded as base64 PNG, tables as HTML."""
+    esc = html_lib.escape
+    parts = []
+    for b in blocks:
+        if b.kind in ("h1", "h2", "h3"):
+            parts.append(f"<{b.kind}>{esc(b.content)}</{b.kind}>")
+        elif b.kind == "p":
+            parts.append(f"<p>{esc(b.content)}</p>")
+        elif b.kind == "table":
+            parts.append(b.content.to_html(index=False, na_rep="", border=0) if len(b.content)
+                         else "<p><em>(no rows)</em></p>")
+        elif b.kind == "img":
+            data = base64.b64encode(Path(b.content).read_bytes()).decode("ascii")
+            parts.append(f'<figure><img alt="{esc(b.caption)}" src="data:image/png;base64,{data}">'
+                         f"<figcaption>{esc(b.caption)}</figcaption></figure>")
+    body = "\n".join(parts)
+    return (f'<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>{esc(title)}</title>'
+            f"<style>{_CSS}</style></head><body>\n{body}\n</body></html>\n")
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    """Command line: ``python -m sensorppo.report DIR [--out DIR] [--n-resamples N] [--seed S]``."""
+    parser = argparse.ArgumentParser(prog="sensorppo report", description=__doc__.splitlines()[0])
+    parser.add_argument("root", type=Path, help="directory holding run directories")
+    parser.add_argument("--out", type=Path, default=None, help="output directory (default: ROOT)")
+    parser.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    args = parser.parse_args(argv)
+    path = write_report(args.root, args.out, args.n_resamples, args.seed)
+    print(path)
+    return path
+
+
+if __name__ == "__main__":
+    main()

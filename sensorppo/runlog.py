@@ -1,0 +1,153 @@
+"""Everything a run writes as it goes: metrics CSV, episodes CSV, TensorBoard, status, progress line."""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import os
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METRIC_COLUMNS = [
+    "iteration", "seed", "global_step", "episodic_return", "episodic_length", "episodes",
+    "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "first_approx_kl", "first_clipfrac",
+    "explained_variance", "learning_rate", "sps", "rollout_time", "update_time", "wall_time",
+]
+EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write via a temporary file and rename, so a kill never leaves a half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_status(run_dir: Path, state: str, **fields: Any) -> None:
+    """``RUN_DIR/status.json``: running | stopped | done | failed, with progress and any error."""
+    path = run_dir / "status.json"
+    prev = json.loads(path.read_text()) if path.exists() else {}
+    prev.update(fields)
+    prev["state"] = state
+    prev["updated"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    prev.setdefault("error", None)
+    prev.setdefault("traceback", None)
+    atomic_write_text(path, json.dumps(prev, indent=2) + "\n")
+
+
+def truncate_csv(path: Path, keep) -> None:
+    """Drop rows of a CSV for which ``keep(row)`` is False (used when resuming past a checkpoint)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+        fields = rows[0].keys() if rows else None
+    if fields is None:
+        return
+    kept = [r for r in rows if keep(r)]
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(fields))
+        w.writeheader()
+        w.writerows(kept)
+    os.replace(tmp, path)
+
+
+class CsvAppender:
+    """Append rows to a CSV with a fixed header, flushing each write."""
+
+    def __init__(self, path: Path, columns: list[str]):
+        new = not path.exists() or path.stat().st_size == 0
+        self.file = path.open("a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=columns, extrasaction="ignore")
+        if new:
+            self.writer.writeheader()
+
+    def write(self, rows: list[dict[str, Any]]) -> None:
+        self.writer.writerows(rows)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class RunLogger:
+    """Metrics per iteration and seed, episodes, TensorBoard scalars and the progress display."""
+
+    def __init__(self, run_dir: Path, seeds: list[int], total_steps: int, *, tensorboard: bool = True,
+                 progress: bool = True, start_step: int = 0):
+        self.seeds = seeds
+        self.total_steps = total_steps
+        self.metrics = CsvAppender(run_dir / "metrics.csv", METRIC_COLUMNS)
+        self.episodes = CsvAppender(run_dir / "episodes.csv", EPISODE_COLUMNS)
+        self.progress = progress
+        self.recent: list[deque] = [deque(maxlen=10) for _ in seeds]
+        self.start_time = time.time()
+        self.start_step = start_step
+        self.tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            # purge_step drops events a killed run logged after its last checkpoint.
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start_step or None)
+
+    def log_episodes(self, episodes: list[tuple[int, float, int]], global_step: int) -> None:
+        rows = []
+        for k, ret, length in episodes:
+            self.recent[k].append(ret)
+            rows.append({"seed": self.seeds[k], "global_step": global_step, "return": ret, "length": length})
+        if rows:
+            self.episodes.write(rows)
+
+    def log_iteration(self, iteration: int, num_iterations: int, global_step: int,
+                      per_seed: list[dict[str, Any]]) -> None:
+        rows = []
+        for k, stats in enumerate(per_seed):
+            row = {"iteration": iteration, "seed": self.seeds[k], "global_step": global_step, **stats}
+            rows.append(row)
+            if self.tb is not None:
+                for name, value in stats.items():
+                    if isinstance(value, float | int) and np.isfinite(value):
+                        self.tb.add_scalar(f"seed{self.seeds[k]}/{name}", value, global_step)
+        self.metrics.write(rows)
+        if self.tb is not None:
+            rets = [r["episodic_return"] for r in rows if np.isfinite(r.get("episodic_return", np.nan))]
+            if rets:
+                self.tb.add_scalar("all/episodic_return_median", float(np.median(rets)), global_step)
+            self.tb.flush()
+        if self.progress:
+            self._print_progress(iteration, num_iterations, global_step, rows)
+
+    def _print_progress(self, iteration: int, num_iterations: int, global_step: int, rows) -> None:
+        elapsed = time.time() - self.start_time
+        done_steps = (global_step - self.start_step) * len(self.seeds)
+        sps = done_steps / max(elapsed, 1e-9)
+        left = (self.total_steps - global_step) * len(self.seeds) / max(sps, 1e-9)
+        recent = [np.mean(d) for d in self.recent if d]
+        ret = f"{np.median(recent):9.1f}" if recent else "      n/a"
+        print(
+            f"[{iteration:>4}/{num_iterations}] step {global_step:>9,}/{self.total_steps:,} per seed | "
+            f"{sps:7.0f} steps/s (all {len(self.seeds)} seeds) | recent return {ret} | "
+            f"left {_fmt_time(left)}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def close(self) -> None:
+        self.metrics.close()
+        self.episodes.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _fmt_time(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"

@@ -1,0 +1,255 @@
+"""``sensorppo train``: K seeds of PPO in one process, written to a resumable run directory.
+
+Read top to bottom: validate -> prepare the run directory -> build env pipeline, agent, optimizer ->
+(resume) -> for each iteration: anneal lr, roll out, GAE, update, log, checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sensorppo.checkpoint import build_agent, load_checkpoint, save_checkpoint
+from sensorppo.config import TrainConfig
+from sensorppo.encoders import known_encoders
+from sensorppo.envs.pipeline import EnvPipeline, make_env
+from sensorppo.failure import FailureParams, resolve_failure
+from sensorppo.ppo.buffer import RolloutBuffer
+from sensorppo.ppo.gae import compute_gae
+from sensorppo.ppo.update import ppo_update
+from sensorppo.runlog import RunLogger, truncate_csv, write_status
+
+NOISE_STREAM, MINIBATCH_STREAM = 1, 2
+
+
+def failure_params(cfg: TrainConfig) -> FailureParams:
+    """The failure process a config describes: its preset with any explicit overrides."""
+    return resolve_failure(cfg.failure, p_fail=cfg.p_fail, p_recover=cfg.p_recover,
+                           p_group_fail=cfg.p_group_fail, p_group_recover=cfg.p_group_recover,
+                           groups=cfg.groups)
+
+
+def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
+    """Everything that can be rejected before work starts; returns the failure params and obs size."""
+    if cfg.encoder not in known_encoders():
+        raise ValueError(f"unknown encoder {cfg.encoder!r}; known encoders: {', '.join(known_encoders())}")
+    params = failure_params(cfg)
+    env = make_env(cfg.env)
+    obs_dim = int(env.observation_space.shape[0])
+    env.close()
+    params.group_index(obs_dim)
+    probe = build_agent(cfg, obs_dim * (2 if cfg.mask_appended else 1), 1)
+    if not probe.stateless:
+        if cfg.num_steps % cfg.seq_len:
+            raise ValueError(f"num_steps ({cfg.num_steps}) must be divisible by seq_len ({cfg.seq_len})")
+        segments = cfg.num_steps // cfg.seq_len
+        if segments % cfg.num_minibatches:
+            raise ValueError(f"the {segments} segments of a rollout (num_steps/seq_len) must divide into "
+                             f"num_minibatches ({cfg.num_minibatches})")
+    return params, obs_dim
+
+
+def prepare_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
+    """Create or check the run directory; returns (path, resuming)."""
+    run_dir = Path(cfg.run_dir)
+    cfg_path = run_dir / "config.json"
+    if cfg_path.exists() and cfg.force:
+        shutil.rmtree(run_dir)
+    elif cfg_path.exists():
+        old = TrainConfig.load(cfg_path)
+        if old.comparable() != cfg.comparable():
+            diff = {k: (v, cfg.comparable().get(k)) for k, v in old.comparable().items()
+                    if cfg.comparable().get(k) != v}
+            raise ValueError(f"{run_dir} already holds a run with a different config (stored vs given: {diff}); "
+                             f"use another --run-dir or --force to overwrite")
+        if not cfg.resume:
+            raise ValueError(f"{run_dir} already holds this run; pass --resume to continue it or --force "
+                             f"to start over")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "checkpoints").mkdir(exist_ok=True)
+    resuming = cfg.resume and (run_dir / "checkpoints" / "last.pt").exists()
+    if not resuming:
+        for name in ("metrics.csv", "episodes.csv", "model.pt", "eval.csv"):
+            (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tb", ignore_errors=True)
+    cfg.save(cfg_path)
+    return run_dir, resuming
+
+
+class Trainer:
+    """Holds the live objects of one run; ``run()`` trains until ``total_steps`` or ``max_iterations``."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path, params: FailureParams):
+        torch.set_num_threads(1)
+        self.cfg, self.run_dir = cfg, run_dir
+        seeds = cfg.seeds
+        self.pipeline = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
+                                    reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
+                                    failure_start=cfg.failure_start)
+        self.k = len(seeds)
+        self.agent = build_agent(cfg, self.pipeline.in_dim, self.pipeline.act_dim)
+        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)
+        self.noise_gens = [torch.Generator().manual_seed(s * 7_919 + NOISE_STREAM) for s in seeds]
+        self.mb_rngs = [np.random.default_rng([s, MINIBATCH_STREAM]) for s in seeds]
+        self.buffer = RolloutBuffer(cfg.num_steps, self.k, self.pipeline.in_dim, self.pipeline.act_dim,
+                                    self.agent.initial_state(1))
+        self.iteration = 0
+        self.global_step = 0
+        self.next_obs = torch.as_tensor(self.pipeline.reset())
+        self.next_start = torch.ones(self.k, dtype=torch.bool)
+        self.state = self.agent.initial_state(1)
+
+    # ---- checkpoint ----
+    def payload(self) -> dict:
+        return {
+            "config": self.cfg.to_dict(), "iteration": self.iteration, "global_step": self.global_step,
+            "in_dim": self.pipeline.in_dim, "act_dim": self.pipeline.act_dim,
+            "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "pipeline": self.pipeline.state_dict(),
+            "noise_gens": [g.get_state() for g in self.noise_gens],
+            "mb_rngs": [g.bit_generator.state for g in self.mb_rngs],
+            "next_obs": self.next_obs, "next_start": self.next_start, "state": self.state,
+        }
+
+    def restore(self, data: dict) -> None:
+        self.iteration, self.global_step = int(data["iteration"]), int(data["global_step"])
+        self.agent.load_state_dict(data["agent"])
+        self.optimizer.load_state_dict(data["optimizer"])
+        self.pipeline.load_state_dict(data["pipeline"])
+        for g, s in zip(self.noise_gens, data["noise_gens"], strict=True):
+            g.set_state(s)
+        for g, s in zip(self.mb_rngs, data["mb_rngs"], strict=True):
+            g.bit_generator.state = s
+        self.next_obs, self.next_start, self.state = data["next_obs"], data["next_start"], data["state"]
+
+    def checkpoint(self) -> None:
+        save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self.payload())
+
+    # ---- one iteration ----
+    def rollout(self) -> tuple[list[tuple[int, float, int]], float]:
+        cfg, agent, buf, k = self.cfg, self.agent, self.buffer, self.k
+        agent.eval()  # no dropout in rollouts
+        noise = torch.stack([torch.randn(cfg.num_steps, agent.act_dim, generator=g) for g in self.noise_gens], 1)
+        std = agent.log_std.detach().exp()
+        obs, start, state = self.next_obs, self.next_start, self.state
+        episodes: list[tuple[int, float, int]] = []
+        t_start = time.perf_counter()
+        with torch.no_grad():
+            for t in range(cfg.num_steps):
+                buf.store(t, obs, start, state)
+                mean, value, state = agent(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
+                mean = mean.view(k, -1)
+                action = mean + std * noise[t]
+                buf.actions[t] = action
+                buf.logprobs[t] = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
+                buf.values[t] = value.view(k)
+                res = self.pipeline.step(action.numpy())
+                reward = torch.as_tensor(res.reward, dtype=torch.float32)
+                if cfg.bootstrap_truncated and (res.truncated & ~res.terminated).any():
+                    boot = torch.as_tensor(res.truncated & ~res.terminated)
+                    final = torch.as_tensor(res.final_obs).view(1, k, 1, -1)
+                    v_final, _ = agent.value(final, state, torch.zeros(1, k, 1, dtype=torch.bool))
+                    reward = reward + cfg.gamma * v_final.view(k) * boot
+                buf.rewards[t] = reward
+                for ep in res.episodes:
+                    episodes.append((ep[0], ep[1], ep[2], self.global_step + t + 1))
+                obs = torch.as_tensor(res.obs)
+                start = torch.as_tensor(res.done)
+            next_value, _ = agent.value(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
+        buf.advantages, buf.returns = compute_gae(buf.rewards, buf.values, buf.starts, next_value.view(k),
+                                                  start, cfg.gamma, cfg.gae_lambda)
+        self.next_obs, self.next_start, self.state = obs, start, state
+        return episodes, time.perf_counter() - t_start
+
+    def run(self, logger: RunLogger, max_iterations: int | None = None) -> None:
+        cfg = self.cfg
+        num_iterations = cfg.num_iterations
+        done_here = 0
+        while self.iteration < num_iterations and (max_iterations is None or done_here < max_iterations):
+            t0 = time.perf_counter()
+            frac = 1.0 - self.iteration / num_iterations
+            lr = frac * cfg.learning_rate if cfg.anneal_lr else cfg.learning_rate
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            episodes, rollout_time = self.rollout()
+            self.iteration += 1
+            self.global_step += cfg.num_steps
+            t1 = time.perf_counter()
+            stats = ppo_update(self.agent, self.optimizer, self.buffer, cfg, self.mb_rngs, self.iteration)
+            update_time = time.perf_counter() - t1
+            wall = time.perf_counter() - t0
+            for k, ret, length, step in episodes:
+                logger.log_episodes([(k, ret, length)], step)
+            logger.log_iteration(self.iteration, num_iterations, self.global_step,
+                                 self._per_seed_rows(episodes, stats, lr, rollout_time, update_time, wall))
+            done_here += 1
+            if self.iteration % cfg.checkpoint_every == 0 or self.iteration == num_iterations:
+                self.checkpoint()
+            write_status(self.run_dir, "running", iteration=self.iteration, num_iterations=num_iterations,
+                         global_step=self.global_step)
+
+    def _per_seed_rows(self, episodes, stats, lr, rollout_time, update_time, wall) -> list[dict]:
+        buf = self.buffer
+        rows = []
+        for k in range(self.k):
+            mine = [(r, n) for kk, r, n, _ in episodes if kk == k]
+            y, v = buf.returns[:, k].numpy(), buf.values[:, k].numpy()
+            var_y = np.var(y)
+            rows.append({
+                "episodic_return": float(np.mean([r for r, _ in mine])) if mine else float("nan"),
+                "episodic_length": float(np.mean([n for _, n in mine])) if mine else float("nan"),
+                "episodes": len(mine),
+                "policy_loss": float(stats.policy_loss[k]), "value_loss": float(stats.value_loss[k]),
+                "entropy": float(stats.entropy[k]), "approx_kl": float(stats.approx_kl[k]),
+                "clipfrac": float(stats.clipfrac[k]), "first_approx_kl": float(stats.first_approx_kl[k]),
+                "first_clipfrac": float(stats.first_clipfrac[k]),
+                "explained_variance": float("nan") if var_y == 0 else float(1 - np.var(y - v) / var_y),
+                "learning_rate": lr, "sps": self.k * self.cfg.num_steps / wall,
+                "rollout_time": rollout_time, "update_time": update_time, "wall_time": wall,
+            })
+        return rows
+
+
+def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
+    """Train ``cfg``; returns the run directory. ``max_iterations`` stops early (checkpointed, resumable)."""
+    params, _ = check_config(cfg)
+    run_dir, resuming = prepare_run_dir(cfg)
+    trainer = Trainer(cfg, run_dir, params)
+    if resuming:
+        trainer.restore(load_checkpoint(run_dir / "checkpoints" / "last.pt"))
+        step = trainer.global_step
+        truncate_csv(run_dir / "metrics.csv", lambda r: int(r["global_step"]) <= step)
+        truncate_csv(run_dir / "episodes.csv", lambda r: int(r["global_step"]) <= step)
+    write_status(run_dir, "running", iteration=trainer.iteration, num_iterations=cfg.num_iterations,
+                 global_step=trainer.global_step, error=None, traceback=None)
+    logger = RunLogger(run_dir, cfg.seeds, cfg.total_steps, tensorboard=cfg.tensorboard,
+                       progress=cfg.progress, start_step=trainer.global_step)
+    try:
+        trainer.run(logger, max_iterations)
+    except BaseException as err:
+        write_status(run_dir, "failed", error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc(),
+                     iteration=trainer.iteration, global_step=trainer.global_step)
+        raise
+    finally:
+        logger.close()
+        trainer.pipeline.close()
+    if trainer.iteration >= cfg.num_iterations:
+        save_checkpoint(run_dir / "model.pt", trainer.payload())
+        write_status(run_dir, "done", iteration=trainer.iteration, global_step=trainer.global_step)
+        if cfg.progress:
+            print(f"run finished: {run_dir.resolve()}", flush=True)
+    else:
+        trainer.checkpoint()
+        write_status(run_dir, "stopped", iteration=trainer.iteration, global_step=trainer.global_step)
+    return run_dir
+
+
+def read_status(run_dir: Path) -> dict:
+    path = Path(run_dir) / "status.json"
+    return json.loads(path.read_text()) if path.exists() else {"state": "missing"}

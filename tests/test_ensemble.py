@@ -1,0 +1,52 @@
+"""A seed trained inside an ensemble equals the same seed trained alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from sensorppo.config import TrainConfig
+from sensorppo.envs.pipeline import EnvPipeline
+from sensorppo.failure import get_preset
+from sensorppo.train import train
+
+LOSS_COLUMNS = ["policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"]
+
+
+def _cfg(tmp_path, name, seed, num_seeds, encoder="mlp", **kw):
+    return TrainConfig(env="Hopper-v4", encoder=encoder, failure="paper", seed=seed, num_seeds=num_seeds,
+                       total_steps=512, num_steps=256, num_minibatches=4, update_epochs=2,
+                       run_dir=str(tmp_path / name), progress=False, tensorboard=False, **kw)
+
+
+def test_masks_and_observations_match_solo():
+    ens = EnvPipeline("Hopper-v4", [5, 6, 7], get_preset("paper"))
+    solo = EnvPipeline("Hopper-v4", [6], get_preset("paper"))
+    o_e, o_s = ens.reset(), solo.reset()
+    np.testing.assert_array_equal(o_e[1], o_s[0])
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        a = rng.uniform(-1, 1, size=(3, 3))
+        r_e, r_s = ens.step(a), solo.step(a[1:2])
+        np.testing.assert_array_equal(r_e.obs[1], r_s.obs[0])
+        np.testing.assert_array_equal(r_e.reward[1], r_s.reward[0])
+        np.testing.assert_array_equal(ens.last_mask[1], solo.last_mask[0])
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "gru"])
+def test_seed_in_ensemble_trains_like_solo(tmp_path, encoder):
+    torch.manual_seed(0)
+    ens_dir = train(_cfg(tmp_path, "ens", 1, 3, encoder))
+    solo_dir = train(_cfg(tmp_path, "solo", 2, 1, encoder))
+    ens = pd.read_csv(ens_dir / "metrics.csv")
+    solo = pd.read_csv(solo_dir / "metrics.csv")
+    ens2 = ens[ens.seed == 2].reset_index(drop=True)
+    assert len(ens2) == len(solo) == 2  # two iterations
+    np.testing.assert_allclose(ens2[LOSS_COLUMNS].to_numpy(), solo[LOSS_COLUMNS].to_numpy(), rtol=1e-4, atol=1e-5)
+    ep_e = pd.read_csv(ens_dir / "episodes.csv")
+    ep_s = pd.read_csv(solo_dir / "episodes.csv")
+    ep_e = ep_e[ep_e.seed == 2].reset_index(drop=True)
+    np.testing.assert_allclose(ep_e[["return", "length"]].to_numpy(), ep_s[["return", "length"]].to_numpy(),
+                               rtol=1e-5)
