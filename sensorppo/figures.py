@@ -60,9 +60,10 @@ def encoder_color(name: str) -> tuple[float, float, float]:
     return _PALETTE[sum(map(ord, name)) % len(_PALETTE)]
 
 
-def condition_title(failure: str, kind: str) -> str:
-    """Column title: full observability or the partial condition named by its failure preset."""
-    return f"{kind} full observability" if failure == FULL else f"{kind} partial: {failure}"
+def condition_title(failure: str, verb: str = "") -> str:
+    """Panel title: "full observability" or "partial observability (<failure preset>)", after ``verb``."""
+    what = "full observability" if failure == FULL else f"partial observability ({failure})"
+    return f"{verb} {what}".strip()
 
 
 def save_figure(fig: plt.Figure, path: Path | str) -> list[Path]:
@@ -102,8 +103,9 @@ def _legend(fig: plt.Figure, encoders: list[str], kind: str = "patch") -> None:
         handles = [plt.Line2D([], [], color=encoder_color(e), lw=2) for e in encoders]
     else:
         handles = [plt.Rectangle((0, 0), 1, 1, color=encoder_color(e), alpha=0.7) for e in encoders]
-    fig.legend(handles, [encoder_label(e) for e in encoders], loc="lower center", ncol=min(len(encoders), 9),
-               frameon=False, bbox_to_anchor=(0.5, 1.0))
+    ncol = min(len(encoders), max(2, int(fig.get_figwidth() / 1.4)))  # wrap rather than overhang
+    fig.legend(handles, [encoder_label(e) for e in encoders], loc="lower center", ncol=ncol, frameon=False,
+               bbox_to_anchor=(0.5, 1.0))
 
 
 # ------------------------------------------------------------------------------------------ violins
@@ -148,12 +150,13 @@ def violin_figure(
             ax.set_xlim(-0.6, len(encoders) - 0.4)
             ax.grid(axis="y", alpha=0.3)
             if r == 0:
-                trained = "" if train_failure is None else f" (trained: {train_failure})"
-                ax.set_title(condition_title(cond, "evaluated:") + trained, fontsize=10)
+                ax.set_title(condition_title(cond, "evaluated under"), fontsize=10)
             if c == 0:
                 ax.set_ylabel(f"{env}\nepisodic return")
             if r < len(envs) - 1:
                 ax.tick_params(labelbottom=False)
+    if train_failure is not None:
+        fig.suptitle("agents " + condition_title(train_failure, "trained under"), fontsize=11)
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -224,7 +227,7 @@ def training_curves_figure(
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
             ax.grid(alpha=0.3)
             if r == 0:
-                ax.set_title(condition_title(cond, "trained:"), fontsize=10)
+                ax.set_title(condition_title(cond, "trained under"), fontsize=10)
             if c == 0:
                 ax.set_ylabel(f"{env}\nepisodic return")
             if r == len(envs) - 1:
@@ -276,7 +279,7 @@ def retention_figure(table: pd.DataFrame, path: Path | str) -> list[Path]:
                         ecolor="black", capsize=2, lw=1)
         ax.axhline(1.0, color="gray", ls="--", lw=1)
         ax.set_xticks(range(len(envs)), envs)
-        ax.set_title(f"partial: {cond}", fontsize=10)
+        ax.set_title(condition_title(cond), fontsize=10)
         ax.grid(axis="y", alpha=0.3)
         if c == 0:
             ax.set_ylabel("retention (partial / full)")

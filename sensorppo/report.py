@@ -22,13 +22,18 @@ from typing import Any
 
 import pandas as pd
 
-from sensorppo import figures, stats
-from sensorppo.report_claims import FULL, check_claims, partial_conditions, probability_of_improvement_table
+from sensorppo import figures
+from sensorppo.report_claims import (
+    CELL,
+    FULL,
+    check_claims,
+    evaluation_summary,
+    probability_of_improvement_table,
+    retention_table,
+)
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
-CELL = ["env", "encoder", "train_failure", "eval_failure"]
-RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
-                     "n_seeds_partial", "n_seeds_full"]
+FAILURE_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "groups")
 
 
 @dataclass
@@ -80,17 +85,22 @@ def read_run(path: Path, root: Path) -> RunRecord:
     except (OSError, ValueError) as exc:
         return RunRecord(path, name, "bad-config", error=f"config.json unreadable: {exc}")
     seed, num_seeds = int(config.get("seed", 0)), int(config.get("num_seeds", 1))
-    rec = RunRecord(path, name, "no-status", env=config.get("env"), encoder=config.get("encoder"),
+    encoder, preset = config.get("encoder"), config.get("preset", "paper")
+    # A CleanRL-preset agent is a different agent from the paper's encoder of the same name.
+    agent = encoder if preset == "paper" else f"{encoder}-{preset}"
+    rec = RunRecord(path, name, "no-status", env=config.get("env"), encoder=agent,
                     failure=config.get("failure"), seeds=list(range(seed, seed + num_seeds)),
                     total_steps=config.get("total_steps"), config=config)
+    overrides = {k: config[k] for k in FAILURE_OVERRIDES if config.get(k) is not None}
+    if overrides:
+        rec.notes.append(f"failure preset {rec.failure!r} overridden: {overrides}")
     _read_status(rec)
     rec.metrics = _read_table(rec, "metrics.csv", ("seed", "global_step", "episodic_return"))
     if rec.metrics is not None:
-        rec.metrics = rec.metrics.assign(env=rec.env, encoder=rec.encoder, train_failure=rec.failure,
-                                         run=name)
+        rec.metrics = rec.metrics.assign(env=rec.env, encoder=agent, train_failure=rec.failure, run=name)
     rec.eval = _read_table(rec, "eval.csv", EVAL_COLUMNS)
     if rec.eval is not None:
-        rec.eval = rec.eval.assign(run=name)
+        rec.eval = rec.eval.assign(encoder=agent, run=name)
     return rec
 
 
@@ -122,7 +132,10 @@ def _read_table(rec: RunRecord, filename: str, required: Sequence[str]) -> pd.Da
     if missing:
         rec.notes.append(f"{filename} lacks columns {missing}")
         return None
-    return df if len(df) else None
+    if df.empty:
+        rec.notes.append(f"{filename} has no rows")
+        return None
+    return df
 
 
 # -------------------------------------------------------------------------------------------- tables
@@ -141,72 +154,10 @@ def runs_table(records: Sequence[RunRecord]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _seed_groups(df: pd.DataFrame) -> list:
-    return [g["return"].to_numpy(float) for _, g in df.groupby(["run", "seed"])]
+REPORT_RESAMPLES = 2000  # Monte Carlo error of the CI bounds ~1-2% of the CI width (docs/statistics.md)
 
 
-def evaluation_summary(eval_df: pd.DataFrame, n_resamples: int = 10_000, seed: int = 0) -> pd.DataFrame:
-    """Per env x encoder x train condition x eval condition: pooled median CI, stratified median, IQM and
-    mean CIs, seeds and episodes. Method labels are in the ``*_method`` columns."""
-    rows = []
-    for key, cell in eval_df.groupby(CELL, sort=False):
-        groups = _seed_groups(cell)
-        pooled = stats.median_ci_pooled(groups, n_resamples=n_resamples, seed=seed)
-        row = dict(zip(CELL, key, strict=True))
-        row.update(median=pooled.estimate, median_low=pooled.low, median_high=pooled.high,
-                   median_method=pooled.method)
-        for name in stats.STATISTICS:
-            est = stats.stratified_bootstrap_ci(groups, name, n_resamples=n_resamples, seed=seed)
-            prefix = "median_strat" if name == "median" else name
-            if name != "median":
-                row[name] = est.estimate
-            row.update({f"{prefix}_low": est.low, f"{prefix}_high": est.high, f"{prefix}_method": est.method})
-        row.update(n_seeds=pooled.n_seeds, n_episodes=pooled.n_episodes)
-        rows.append(row)
-    return _sorted(pd.DataFrame(rows))
-
-
-def _sorted(df: pd.DataFrame) -> pd.DataFrame:
-    """Rows in the figures' order: env, train condition, eval condition, encoder."""
-    if df.empty:
-        return df
-    ranks = {"env": figures.env_order, "encoder": figures.encoder_order,
-             "train_failure": figures.condition_order, "eval_failure": figures.condition_order,
-             "condition": figures.condition_order}
-    keys = [k for k in ("env", "train_failure", "eval_failure", "condition", "encoder") if k in df.columns]
-    order = {k: {v: i for i, v in enumerate(ranks[k](df[k]))} for k in keys}
-    return df.sort_values(keys, key=lambda col: col.map(order[col.name])).reset_index(drop=True)
-
-
-def retention_table(eval_df: pd.DataFrame, n_resamples: int = 10_000, seed: int = 0) -> pd.DataFrame:
-    """Retention of the median, partial / full, per env x encoder x partial condition.
-
-    ``trained`` says which agents give the partial returns: ``matched`` = trained and evaluated under the
-    partial condition (what the paper compares); ``full`` = trained under full observability, evaluated
-    under the partial condition. The full returns are always trained and evaluated under "none".
-    """
-    rows = []
-    for (env, enc), g in eval_df.groupby(["env", "encoder"], sort=False):
-        full = g[(g["train_failure"] == FULL) & (g["eval_failure"] == FULL)]
-        if full.empty:
-            continue
-        for cond in partial_conditions(g):
-            for trained, part in (("matched", g[(g["train_failure"] == cond) & (g["eval_failure"] == cond)]),
-                                  ("full", g[(g["train_failure"] == FULL) & (g["eval_failure"] == cond)])):
-                if part.empty:
-                    continue
-                est = stats.retention(_seed_groups(part), _seed_groups(full), n_resamples=n_resamples,
-                                      seed=seed)
-                rows.append({"env": env, "encoder": enc, "condition": cond, "trained": trained,
-                             "estimate": est.estimate, "low": est.low, "high": est.high, "method": est.method,
-                             "n_seeds_partial": est.n_seeds[0], "n_seeds_full": est.n_seeds[1]})
-    return _sorted(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
-
-
-# -------------------------------------------------------------------------------------------- report
-
-
-def write_report(root: Path | str, out_dir: Path | str | None = None, n_resamples: int = 10_000,
+def write_report(root: Path | str, out_dir: Path | str | None = None, n_resamples: int = REPORT_RESAMPLES,
                  seed: int = 0) -> Path:
     """Write report.md, report.html (self-contained), figures/ and tables/ for the runs under ``root``.
 
@@ -415,7 +366,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(prog="sensorppo report", description=__doc__.splitlines()[0])
     parser.add_argument("root", type=Path, help="directory holding run directories")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: ROOT)")
-    parser.add_argument("--n-resamples", type=int, default=10_000, help="bootstrap resamples")
+    parser.add_argument("--n-resamples", type=int, default=REPORT_RESAMPLES, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     args = parser.parse_args(argv)
     path = write_report(args.root, args.out, args.n_resamples, args.seed)

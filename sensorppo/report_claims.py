@@ -1,4 +1,5 @@
-"""The paper's empirical claims, checked one by one on the evaluation tables present.
+"""The numbers the report shows: evaluation summary, retention, probability of improvement, and the
+paper's empirical claims checked one by one on the evaluation tables present.
 
 Each check returns a :class:`Claim` whose verdict is "holds", "does not hold" or "not enough data",
 with its definition and the numbers behind it. Settings: "full" = trained and evaluated under failure
@@ -14,10 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from sensorppo import stats
+from sensorppo import figures, stats
 from sensorppo.figures import condition_order, encoder_label, env_order
 
 FULL = "none"
+CELL = ["env", "encoder", "train_failure", "eval_failure"]
+RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
+                     "n_seeds_partial", "n_seeds_full"]
 HOLDS, FAILS, NO_DATA = "holds", "does not hold", "not enough data"
 VERDICTS = (HOLDS, FAILS, NO_DATA)
 
@@ -64,6 +68,10 @@ def _matched_retention(retention: pd.DataFrame, cond: str) -> pd.DataFrame:
     return retention[(retention["condition"] == cond) & (retention["trained"] == "matched")]
 
 
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
+
+
 def _verdict(results: list[bool]) -> str:
     return NO_DATA if not results else (HOLDS if all(results) else FAILS)
 
@@ -74,6 +82,74 @@ def _suffix(cond: str) -> str:
 
 def _skipped(envs: list[str], what: str) -> str:
     return f" Skipped envs ({what}): {', '.join(envs)}." if envs else ""
+
+
+# -------------------------------------------------------------------------------------------- tables
+
+
+def _seed_groups(df: pd.DataFrame) -> list:
+    return [g["return"].to_numpy(float) for _, g in df.groupby(["run", "seed"])]
+
+
+def evaluation_summary(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """Per env x encoder x train condition x eval condition: pooled median CI, stratified median, IQM and
+    mean CIs, seeds and episodes. Method labels are in the ``*_method`` columns."""
+    rows = []
+    for key, cell in eval_df.groupby(CELL, sort=False):
+        groups = _seed_groups(cell)
+        pooled = stats.median_ci_pooled(groups, n_resamples=n_resamples, seed=seed)
+        row = dict(zip(CELL, key, strict=True))
+        row.update(median=pooled.estimate, median_low=pooled.low, median_high=pooled.high,
+                   median_method=pooled.method)
+        for name in stats.STATISTICS:
+            est = stats.stratified_bootstrap_ci(groups, name, n_resamples=n_resamples, seed=seed)
+            prefix = "median_strat" if name == "median" else name
+            if name != "median":
+                row[name] = est.estimate
+            row.update({f"{prefix}_low": est.low, f"{prefix}_high": est.high, f"{prefix}_method": est.method})
+        row.update(n_seeds=pooled.n_seeds, n_episodes=pooled.n_episodes)
+        rows.append(row)
+    return _sorted(pd.DataFrame(rows))
+
+
+def _sorted(df: pd.DataFrame) -> pd.DataFrame:
+    """Rows in the figures' order: env, train condition, eval condition, encoder."""
+    if df.empty:
+        return df
+    ranks = {"env": figures.env_order, "encoder": figures.encoder_order,
+             "train_failure": figures.condition_order, "eval_failure": figures.condition_order,
+             "condition": figures.condition_order}
+    keys = [k for k in ("env", "train_failure", "eval_failure", "condition", "encoder") if k in df.columns]
+    order = {k: {v: i for i, v in enumerate(ranks[k](df[k]))} for k in keys}
+    return df.sort_values(keys, key=lambda col: col.map(order[col.name])).reset_index(drop=True)
+
+
+def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """Retention of the median, partial / full, per env x encoder x partial condition.
+
+    ``trained`` says which agents give the partial returns: ``matched`` = trained and evaluated under the
+    partial condition (what the paper compares); ``full`` = trained under full observability, evaluated
+    under the partial condition. The full returns are always trained and evaluated under "none".
+    """
+    rows = []
+    for (env, enc), g in eval_df.groupby(["env", "encoder"], sort=False):
+        full = g[(g["train_failure"] == FULL) & (g["eval_failure"] == FULL)]
+        if full.empty:
+            continue
+        for cond in partial_conditions(g):
+            for trained, part in (("matched", g[(g["train_failure"] == cond) & (g["eval_failure"] == cond)]),
+                                  ("full", g[(g["train_failure"] == FULL) & (g["eval_failure"] == cond)])):
+                if part.empty:
+                    continue
+                est = stats.retention(_seed_groups(part), _seed_groups(full), n_resamples=n_resamples,
+                                      seed=seed)
+                rows.append({"env": env, "encoder": enc, "condition": cond, "trained": trained,
+                             "estimate": est.estimate, "low": est.low, "high": est.high, "method": est.method,
+                             "n_seeds_partial": est.n_seeds[0], "n_seeds_full": est.n_seeds[1]})
+    return _sorted(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
+
+
+# -------------------------------------------------------------------------------------------- report
 
 
 # -------------------------------------------------------------------------------------------- checks
@@ -92,8 +168,8 @@ def check_transformer_best(summary: pd.DataFrame, cond: str) -> Claim:
         holds = bool(tr["median"] > others.loc[best, "median"])
         ok.append(holds)
         rows.append({"env": env, "Transformer median [CI]": _med(tr), "best other": encoder_label(best),
-                     "its median [CI]": _med(others.loc[best]), "holds": holds,
-                     "CIs apart": bool(tr["median_strat_low"] > others.loc[best, "median_strat_high"])})
+                     "its median [CI]": _med(others.loc[best]), "holds": _yes(holds),
+                     "CIs apart": _yes(bool(tr["median_strat_low"] > others.loc[best, "median_strat_high"]))})
     return Claim(
         TITLE_TRANSFORMER + _suffix(cond), _verdict(ok),
         "on every env with a Transformer and at least one other encoder under this condition, the "
@@ -139,13 +215,14 @@ def check_all_lose(summary: pd.DataFrame, retention: pd.DataFrame, cond: str) ->
                          "partial median": round(p.loc[enc, "median"], 1),
                          "retention [CI]": (f"{r['estimate'].iloc[0]:.3f} [{r['low'].iloc[0]:.3f}, "
                                             f"{r['high'].iloc[0]:.3f}]") if len(r) else "",
-                         "loses": loses, "CI below 1": bool(len(r) and r["high"].iloc[0] < 1.0)})
+                         "loses": _yes(loses), "CI below 1": _yes(bool(len(r) and r["high"].iloc[0] < 1.0))})
     return Claim(
         TITLE_ALL_LOSE + _suffix(cond), _verdict(ok),
         "for every env x encoder evaluated under both settings, the pooled median under the partial "
         "condition (trained and evaluated there) is below the one under full observability. 'CI below 1' "
         "adds whether the retention CI (stratified over seeds) excludes 1.",
-        "", pd.DataFrame(rows))
+        "" if ok else "Needs an encoder evaluated under both full observability and this condition.",
+        pd.DataFrame(rows))
 
 
 def check_units(summary: pd.DataFrame) -> Claim:
@@ -161,7 +238,7 @@ def check_units(summary: pd.DataFrame) -> Claim:
             ok.append(below)
             rows.append({"setting": "full" if cond == FULL else f"partial: {cond}", "env": env,
                          "UniTS median [CI]": _med(cell.loc["units"]),
-                         "median of other encoders' medians": round(others, 1), "below": below})
+                         "median of other encoders' medians": round(others, 1), "below": _yes(below)})
     return Claim(
         TITLE_UNITS, _verdict(ok),
         "in every setting (full and each partial condition) and env with UniTS and at least one other "
@@ -183,12 +260,13 @@ def check_mlp_drop(retention: pd.DataFrame, cond: str) -> Claim:
         ok.append(lower)
         rows.append({"encoder": encoder_label(enc), "shared envs": len(shared),
                      "MLP mean retention": round(float(mlp.loc[shared].mean()), 3),
-                     "encoder mean retention": round(float(other), 3), "MLP lower": lower})
+                     "encoder mean retention": round(float(other), 3), "MLP lower": _yes(lower)})
     return Claim(
         TITLE_MLP_DROP + _suffix(cond), _verdict(ok),
         "for every other encoder, the MLP's retention of the median (partial / full), averaged over the "
         "envs both were evaluated on, is lower than that encoder's.",
-        "", pd.DataFrame(rows))
+        "" if ok else "Needs the MLP and another encoder with a defined retention on a shared env.",
+        pd.DataFrame(rows))
 
 
 def check_claims(summary: pd.DataFrame, retention: pd.DataFrame) -> list[Claim]:
@@ -209,7 +287,7 @@ def check_claims(summary: pd.DataFrame, retention: pd.DataFrame) -> list[Claim]:
 # ------------------------------------------------------------------------------ probability of improvement
 
 
-def probability_of_improvement_table(eval_df: pd.DataFrame, summary: pd.DataFrame, n_resamples: int = 10_000,
+def probability_of_improvement_table(eval_df: pd.DataFrame, summary: pd.DataFrame, n_resamples: int = 2000,
                                      seed: int = 0) -> pd.DataFrame:
     """P(best > other) over seeds for the encoder with the highest pooled median against each other
     encoder, per env and partial condition (trained and evaluated under it)."""

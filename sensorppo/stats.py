@@ -98,13 +98,23 @@ def _statistic_fn(statistic: str, nan_aware: bool = False) -> Callable[[np.ndarr
     if statistic not in STATISTICS:
         raise ValueError(f"unknown statistic {statistic!r}; allowed: {', '.join(STATISTICS)}")
     if statistic == "iqm":
-        return _nan_iqm
+        return _nan_iqm if nan_aware else _iqm_rows
     # The NaN-aware reductions are several times slower, so they are used only where padding exists.
     if statistic == "median":
         reduce = np.nanmedian if nan_aware else np.median
     else:
         reduce = np.nanmean if nan_aware else np.mean
     return lambda a: reduce(a, axis=-1)
+
+
+def _iqm_rows(a: np.ndarray) -> np.ndarray:
+    """Row-wise interquartile mean of a NaN-free array (a partial sort: faster than :func:`_nan_iqm`)."""
+    n = a.shape[-1]
+    cut = int(n * 0.25)
+    if cut == 0:
+        return a.mean(axis=-1)
+    middle = np.partition(a, [cut, n - cut - 1], axis=-1)[..., cut : n - cut]
+    return middle.mean(axis=-1)
 
 
 def _nan_iqm(a: np.ndarray) -> np.ndarray:

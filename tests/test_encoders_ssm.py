@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from sensorppo.encoders import EncoderConfig, build_encoder
 from sensorppo.encoders.linoss import IMEX_MAX_DT2A
-from sensorppo.encoders.mamba import conv_tap_masks
+from sensorppo.encoders.mamba import conv_tap_masks, selective_scan
 from sensorppo.nn.ensemble import SeedInit
 
 TOL = {"atol": 1e-5, "rtol": 1e-5}
@@ -330,3 +330,40 @@ def test_dropout_only_in_train_mode(name, cfg):
         y_train, _ = dropped(x, dropped.initial_state(B), starts)
     torch.testing.assert_close(y_eval, y_plain, **TOL)
     assert (y_train - y_plain).abs().max() > 1e-3
+
+
+def _scan_by_autograd(delta, dx, a, b_sel, c_sel, keep, h):
+    """The selective scan as a plain loop that autograd differentiates."""
+    ys = []
+    for t in range(delta.shape[0]):
+        decay = torch.exp(delta[t].unsqueeze(-1) * a.unsqueeze(1)) * keep[t][..., None, None]
+        h = decay * h + dx[t].unsqueeze(-1) * b_sel[t].unsqueeze(-2)
+        ys.append((h * c_sel[t].unsqueeze(-2)).sum(-1))
+    return torch.stack(ys), h
+
+
+def test_selective_scan_backward_matches_autograd():
+    g = torch.Generator().manual_seed(7)
+    t_len, k, b, e, n = 6, 2, 3, 5, 4
+    shapes = [(t_len, k, b, e), (t_len, k, b, e), (k, e, n), (t_len, k, b, n), (t_len, k, b, n)]
+    args = [torch.randn(s, generator=g, dtype=torch.double) for s in shapes]
+    args[0] = args[0].abs() * 0.3  # delta > 0
+    args[2] = -args[2].abs()  # A < 0
+    keep = torch.ones(t_len, k, b, dtype=torch.double)
+    keep[2, 0, 1] = keep[4, 1, 2] = 0.0
+    h0 = torch.randn(k, b, e, n, generator=g, dtype=torch.double)
+    leaves = [v.requires_grad_() for v in (*args, h0)]
+
+    def ours(d, x, a, bs, cs, h):
+        return selective_scan(d, x, a, bs, cs, keep, h)
+
+    assert torch.autograd.gradcheck(ours, leaves)
+    y1, h1 = ours(*leaves)
+    y2, h2 = _scan_by_autograd(*leaves[:5], keep, leaves[5])
+    torch.testing.assert_close(y1, y2)
+    torch.testing.assert_close(h1, h2)
+    w = torch.randn(y1.shape, generator=g, dtype=torch.double)
+    g1 = torch.autograd.grad((y1 * w).sum() + h1.sum(), leaves)
+    g2 = torch.autograd.grad((y2 * w).sum() + h2.sum(), leaves)
+    for a, b_ in zip(g1, g2, strict=True):
+        torch.testing.assert_close(a, b_)

@@ -22,7 +22,7 @@ def test_hand_computed_median_and_iqm():
     assert S.stratified_bootstrap_ci(ragged, "iqm", n_resamples=10).estimate == pytest.approx(1 / 3)
 
 
-def test_nan_iqm_matches_trim_mean_rowwise():
+def test_rowwise_iqm_matches_trim_mean():
     rng = np.random.default_rng(3)
     x = rng.normal(size=(4, 13))
     padded = np.full((4, 20), np.nan)
@@ -30,6 +30,8 @@ def test_nan_iqm_matches_trim_mean_rowwise():
     expected = [trim_mean(row, 0.25) for row in x]
     np.testing.assert_allclose(S._nan_iqm(x), expected)
     np.testing.assert_allclose(S._nan_iqm(padded), expected)
+    np.testing.assert_allclose(S._iqm_rows(x), expected)
+    np.testing.assert_allclose(S._iqm_rows(x[:, :3]), x[:, :3].mean(axis=1))  # int(0.75) = 0: nothing cut
 
 
 @pytest.mark.parametrize("statistic", S.STATISTICS)

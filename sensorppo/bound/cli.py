@@ -2,21 +2,23 @@
 
 Without ``--run`` every constant (B, h, L_pi, L_Q) is given on the command line; pi_x and tau come from
 the failure model (a preset plus overrides) unless given. With ``--run RUN_DIR`` the constants are
-estimated from the run's agent (:mod:`sensorppo.bound.run_estimate`) and any constant given on the
-command line replaces its estimate. ``--sweep`` evaluates the bound over failure severities with pi_x
-from 1.0 down to ``--sweep-min-pi-x``.
+estimated from the run's agent (:func:`sensorppo.bound.run_estimate.bound_from_run`) and any constant
+given on the command line replaces its estimate. ``--sweep`` evaluates the bound over failure severities
+with pi_x from 1.0 down to ``--sweep-min-pi-x``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 import numpy as np
 
 from sensorppo.bound.estimate import TAU_NOTE, tau_for_mask_chain
+from sensorppo.bound.run_estimate import bound_from_run
 from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import compute_bound
 from sensorppo.failure import FailureParams, resolve_failure
@@ -24,17 +26,17 @@ from sensorppo.failure import FailureParams, resolve_failure
 
 @dataclass
 class BoundArgs:
-    """Evaluate the robustness bound (Theorem 5.1). Per-sensor lists take one value per feature or one for all."""
+    """Evaluate the robustness bound (Theorem 5.1). Per-sensor lists: one value each, or one for all."""
 
-    gamma: float = 0.99
-    """Discount factor (with --run: None of this default is used unless given; the run's gamma is)."""
+    gamma: float | None = None
+    """Discount factor; default 0.99, or the run's gamma with --run."""
     delta: float = 0.05
     """The bound holds with probability at least 1 - delta."""
     pi_x: list[float] | None = None
-    """Per-sensor stationary availability; default: the failure model's pi_x (then --tau is needed if
-    no failure model is meant)."""
-    failure: str = "paper"
-    """Failure preset that pi_x and tau come from when --pi-x is not given."""
+    """Per-sensor stationary availability; default: the failure model's. Given without failure settings,
+    no failure model is used and --tau is required."""
+    failure: str | None = None
+    """Failure preset that pi_x and tau come from; default paper, or the run's training failure with --run."""
     p_fail: float | None = None
     """Override the preset's per-sensor failure probability."""
     p_recover: float | None = None
@@ -90,27 +92,30 @@ class BoundArgs:
 
 
 _FAILURE_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "groups")
+__all__ = ["BoundArgs", "bound_from_run", "format_terms", "main", "main_bound", "run_bound", "sweep_figure",
+           "sweep_severities"]
 
 
 def _per_sensor(name: str, values: list[float] | None, d: int) -> np.ndarray | None:
     if values is None:
         return None
     if len(values) not in (1, d):
-        raise ValueError(f"--{name} takes one value for all sensors or {d} values (obs_dim), got {len(values)}")
+        raise ValueError(f"--{name} takes one value for all sensors or {d} values, got {len(values)}")
     return np.broadcast_to(np.asarray(values, dtype=np.float64), (d,)).copy()
 
 
 def failure_params(args: BoundArgs) -> FailureParams | None:
     """The failure model the arguments describe, or None when --pi-x is given without failure settings."""
     overrides = {k: getattr(args, k) for k in _FAILURE_OVERRIDES if getattr(args, k) is not None}
-    if args.pi_x is not None and not overrides:
+    given = sorted(overrides) + (["failure"] if args.failure is not None else [])
+    if args.pi_x is not None and not given:
         return None
     if args.pi_x is not None:
         raise ValueError(
-            f"give either --pi-x or failure-model settings ({', '.join(sorted(overrides))}), not both: "
+            f"give either --pi-x or failure-model settings ({', '.join(given)}), not both: "
             "pi_x is a closed form of the failure model"
         )
-    return resolve_failure(args.failure, **overrides)
+    return resolve_failure(args.failure or "paper", **overrides)
 
 
 def _tau(args: BoundArgs, params: FailureParams | None, obs_dim: int) -> tuple[float, dict[str, Any]]:
@@ -139,13 +144,11 @@ def run_bound(args: BoundArgs) -> dict[str, Any]:
     """Evaluate the bound as the arguments ask and return every term (and the sweep rows with --sweep)."""
     _check_args(args)
     if args.run is not None:
-        from sensorppo.bound.run_estimate import bound_from_run  # needs the trained-run API
-
         return bound_from_run(args.run, args)
     d = args.obs_dim
-    missing = [n for n in ("B", "h", "L_pi", "L_Q") if getattr(args, n) is None]
+    missing = ["--" + n.replace("_", "-") for n in ("B", "h", "L_pi", "L_Q") if getattr(args, n) is None]
     if missing:
-        raise ValueError(f"without --run, give the constants {', '.join('--' + m for m in missing)}")
+        raise ValueError(f"without --run, give the constants {', '.join(missing)}")
     params = failure_params(args)
     pi_x = _per_sensor("pi-x", args.pi_x, d)
     if pi_x is None:
@@ -153,18 +156,19 @@ def run_bound(args: BoundArgs) -> dict[str, Any]:
         pi_x = np.full(d, params.pi_x)
     tau, tau_info = _tau(args, params, d)
     B, h = _per_sensor("B", args.B, d), _per_sensor("h", args.h, d)
-    terms = compute_bound(args.gamma, args.delta, pi_x, B, h, args.L_pi, args.L_Q, tau)
+    gamma = 0.99 if args.gamma is None else args.gamma
+    terms = compute_bound(gamma, args.delta, pi_x, B, h, args.L_pi, args.L_Q, tau)
     result: dict[str, Any] = {
         "terms": terms.to_json(),
         "tau": tau_info,
-        "inputs": {"pi_x": pi_x.tolist(), "B": B.tolist(), "h": h.tolist(), "L_pi": args.L_pi, "L_Q": args.L_Q,
-                   "failure": None if params is None else asdict(params)},
+        "inputs": {"pi_x": pi_x.tolist(), "B": B.tolist(), "h": h.tolist(), "L_pi": args.L_pi,
+                   "L_Q": args.L_Q, "failure": None if params is None else asdict(params)},
     }
     if args.sweep:
         if params is None:
             raise ValueError("--sweep needs a failure model (a preset and overrides), not --pi-x")
         rows = sweep_severities(
-            params, d, B=B, h=h, L_pi=args.L_pi, L_Q=args.L_Q, gamma=args.gamma, delta=args.delta,
+            params, d, B=B, h=h, L_pi=args.L_pi, L_Q=args.L_Q, gamma=gamma, delta=args.delta,
             pi_x_values=np.linspace(1.0, args.sweep_min_pi_x, args.sweep_points), tau_source=args.tau_source,
         )
         result["sweep"] = rows
@@ -203,8 +207,9 @@ def format_terms(result: dict[str, Any]) -> str:
     tau = result.get("tau")
     if tau:
         lines.append(
-            f"  tau used: {_num(tau.get('tau'))} ({tau.get('tau_source', '-')}); mask chain: spectral-gap bound "
-            f"ln4/min(gap) = {_num(tau.get('tau_spectral'))}, exact t_mix(1/8) = {_num(tau.get('tau_exact'))}"
+            f"  tau used: {_num(tau.get('tau'))} ({tau.get('tau_source', '-')}); mask chain: "
+            f"spectral-gap bound ln4/min(gap) = {_num(tau.get('tau_spectral'))}, "
+            f"exact t_mix(1/8) = {_num(tau.get('tau_exact'))}"
         )
         lines.append("  note: " + tau["note"])
     consts = result.get("constants")
@@ -236,15 +241,23 @@ def format_terms(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Parse ``BoundArgs`` with tyro, evaluate and print; returns the result."""
+def main_bound(args: BoundArgs) -> int:
+    """Evaluate and print (JSON with ``--json``); returns the exit status (2 with a message on bad input)."""
+    try:
+        result = run_bound(args)
+    except ValueError as err:  # bad input: a one-line message, not a traceback
+        print(f"sensorppo bound: error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(result, indent=2, default=str) if args.json else format_terms(result))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sensorppo.bound.cli``: parse ``BoundArgs`` with tyro and run :func:`main_bound`."""
     import tyro
 
-    args = tyro.cli(BoundArgs, args=argv)
-    result = run_bound(args)
-    print(json.dumps(result, indent=2, default=str) if args.json else format_terms(result))
-    return result
+    return main_bound(tyro.cli(BoundArgs, args=argv, prog="sensorppo bound"))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -186,13 +186,13 @@ def lipschitz_policy(
         action_norm=action_norm,
         jacobian_method=(
             f"max over {len(pts)} points ({n} visited inputs"
-            + (f", {len(pa)} pairs and {segment_points} points on each pair's segment" if pa is not None else "")
+            + (f", {len(pa)} pairs, {segment_points} points on each pair's segment" if pa is not None else "")
             + f") of the L1->{norm_name} operator norm (max column norm) of the autograd Jacobian of the "
             "policy mean; W1 between equal-covariance Gaussians equals the mean distance"
         ),
         sampled_method=(
             f"max of ||mu(o)-mu(o')||_{action_norm[1]}/||o-o'||_1 over {n_ratios} pairs "
-            f"(given pairs, random pairs of visited inputs, random masks with drop {drop_prob}); a lower bound"
+            f"(given pairs, random pairs of visited inputs, random masks, drop {drop_prob}); a lower bound"
         ),
         details={"jacobian_points": len(pts), "sampled_pairs": n_ratios},
     )
@@ -245,11 +245,11 @@ def lipschitz_q(
         raise ValueError(f"states and actions must have the same length, got {len(idx)} and {len(acts)}")
     a_dim = acts.shape[1]
     p = 2 if action_norm == "l2" else 1
-    low = None if action_low is None else np.broadcast_to(np.asarray(action_low, dtype=np.float64), (a_dim,))
-    high = None if action_high is None else np.broadcast_to(np.asarray(action_high, dtype=np.float64), (a_dim,))
+    low = np.broadcast_to(np.asarray(-np.inf if action_low is None else action_low, np.float64), (a_dim,))
+    high = np.broadcast_to(np.asarray(np.inf if action_high is None else action_high, np.float64), (a_dim,))
 
     def clip(a: np.ndarray) -> np.ndarray:
-        return np.clip(a, low if low is not None else -np.inf, high if high is not None else np.inf)
+        return np.clip(a, low, high)
 
     def unit(v: np.ndarray) -> np.ndarray:
         return v / np.linalg.norm(v, ord=p)
@@ -272,13 +272,13 @@ def lipschitz_q(
                 span = ap[j] - am[j]
                 grad[j] = (qp - qm) / span if span > 0 else 0.0
                 for a1, q1 in ((ap, qp), (am, qm)):
-                    dist = np.linalg.norm(a1 - a0, ord=p)
+                    dist = float(np.linalg.norm(a1 - a0, ord=p))
                     if dist > 0:
                         per_scale[float(scale)] = max(per_scale[float(scale)], abs(q1 - q0) / dist)
             if scale == min(scales):
                 grad_norm = max(grad_norm, float(np.linalg.norm(grad, ord=2 if p == 2 else np.inf)))
             if np.any(grad != 0):
-                # Steepest direction for the chosen norm: the gradient itself (l2), or its largest coordinate (l1).
+                # Steepest direction for the norm: the gradient (l2), or its largest coordinate (l1).
                 if p == 2:
                     dirs.append(unit(grad))
                 else:
@@ -292,7 +292,7 @@ def lipschitz_q(
                     dist = np.linalg.norm(a1 - a0, ord=p)
                     if dist > 0:
                         n_evals += 1
-                        ratio = abs(float(q_fn(s_idx, a1)) - q0) / dist
+                        ratio = abs(float(q_fn(s_idx, a1)) - q0) / float(dist)
                         per_scale[float(scale)] = max(per_scale[float(scale)], ratio)
     return QLipschitz(
         value=max(per_scale.values()),

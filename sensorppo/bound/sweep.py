@@ -25,7 +25,8 @@ def scaled_failure(base: FailureParams, scale: float) -> FailureParams:
     """``base`` with p_fail and p_group_fail multiplied by ``scale`` (capped at 1)."""
     if not scale >= 0.0:
         raise ValueError(f"scale must be >= 0, got {scale}")
-    return replace(base, p_fail=min(1.0, base.p_fail * scale), p_group_fail=min(1.0, base.p_group_fail * scale))
+    return replace(base, p_fail=min(1.0, base.p_fail * scale),
+                   p_group_fail=min(1.0, base.p_group_fail * scale))
 
 
 def severity_for_pi_x(base: FailureParams, target: float, tol: float = 1e-10) -> FailureParams:
@@ -36,7 +37,7 @@ def severity_for_pi_x(base: FailureParams, target: float, tol: float = 1e-10) ->
         return scaled_failure(base, 0.0)
     rates = [p for p in (base.p_fail, base.p_group_fail) if p > 0.0]
     if not rates:
-        raise ValueError("the base failure model never fails (p_fail = p_group_fail = 0), so it cannot be scaled")
+        raise ValueError("the base failure model never fails (p_fail = p_group_fail = 0); nothing to scale")
     hi = 1.0 / min(rates)  # every nonzero failure probability reaches 1 here
     floor = scaled_failure(base, hi).pi_x
     if target < floor:

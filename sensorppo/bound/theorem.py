@@ -2,7 +2,7 @@
 
 With probability at least ``1 - delta`` the discounted loss ``S = sum_t gamma^t |Delta_t|`` satisfies
 
-    S <= mu_S + C_max * min{ sqrt(2 tau / (1 - gamma^2) * ln(2/delta)) + (4/3) tau ln(2/delta), 1/(1 - gamma) }
+    S <= mu_S + C_max * min{sqrt(2 tau / (1 - gamma^2) ln(2/delta)) + (4/3) tau ln(2/delta), 1/(1 - gamma)}
 
     C_max = L_Q * L_pi * sum_i B_i,        mu_S <= L_Q * L_pi / (1 - gamma) * sum_i (1 - pi_x,i) * h_i.
 
@@ -149,7 +149,8 @@ def compute_bound(
     # h_i is a mean of |h_i(S)| and B_i its bound (Assumption 1), so h_i <= B_i.
     bad = np.flatnonzero(hh > b * (1 + 1e-9) + 1e-12)
     if bad.size:
-        raise ValueError(f"h_i must not exceed B_i (h is a mean of |h_i|, B its bound); violated at {bad.tolist()}")
+        raise ValueError(f"h_i must not exceed B_i (h is a mean of |h_i|, B its bound); violated at "
+                         f"sensors {bad.tolist()}")
 
     lipschitz = L_Q * L_pi
     c_max = lipschitz * float(b.sum())
@@ -166,7 +167,10 @@ def compute_bound(
 
 
 def bernstein_tail(u: float, c_max: float, gamma: float, tau: float) -> float:
-    """The Step-2 tail ``exp(-u^2 / (2 tau C_max^2/(1-gamma^2) + (4/3) C_max tau u))`` bounding P(S - mu_S >= u)."""
+    """The Step-2 tail bound on P(S - mu_S >= u).
+
+    exp(-u^2 / (2 tau C_max^2 / (1 - gamma^2) + (4/3) C_max tau u)); 1 for u <= 0.
+    """
     gamma = _check_open_unit("gamma", gamma)
     c_max = _check_nonneg("c_max", c_max)
     tau = _check_nonneg("tau", tau, allow_inf=True)
@@ -196,7 +200,8 @@ def bernstein_u(c_max: float, gamma: float, tau: float, delta: float) -> float:
 def bernstein_u_exact(c_max: float, gamma: float, tau: float, delta: float) -> float:
     """The smallest u with ``bernstein_tail(u) = delta/2``: the positive root of u^2 = L (a + b u).
 
-    With L = ln(2/delta), a = 2 tau C_max^2/(1-gamma^2) and b = (4/3) C_max tau, u = (L b + sqrt(L^2 b^2 + 4 L a))/2.
+    With L = ln(2/delta), a = 2 tau C_max^2/(1-gamma^2), b = (4/3) C_max tau:
+    u = (L b + sqrt(L^2 b^2 + 4 L a)) / 2.
     """
     gamma = _check_open_unit("gamma", gamma)
     delta = _check_open_unit("delta", delta)

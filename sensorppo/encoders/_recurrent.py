@@ -33,8 +33,8 @@ def check_sizes(name: str, in_dim: int, hidden: int, layers: int, dropout: float
 
 def check_inputs(name: str, x: Tensor, episode_start: Tensor, k: int, in_dim: int) -> None:
     """``x`` must be ``[T, K, B, in_dim]`` and ``episode_start`` a bool ``[T, K, B]``."""
-    if x.dim() != 4 or x.shape[1] != k or x.shape[3] != in_dim:
-        raise ValueError(f"{name}: x must be [T, K={k}, B, D={in_dim}], got {list(x.shape)}")
+    if x.dim() != 4 or x.shape[0] < 1 or x.shape[1] != k or x.shape[3] != in_dim:
+        raise ValueError(f"{name}: x must be [T >= 1, K={k}, B, D={in_dim}], got {list(x.shape)}")
     if episode_start.shape != x.shape[:3] or episode_start.dtype != torch.bool:
         raise ValueError(
             f"{name}: episode_start must be a bool tensor shaped {list(x.shape[:3])}, "
@@ -59,6 +59,17 @@ def reset_plan(episode_start: Tensor) -> tuple[Tensor, list[bool]]:
     """
     keep = (~episode_start).transpose(0, 1).unsqueeze(-1).float()
     return keep, episode_start.flatten(1).any(dim=1).tolist()
+
+
+def needs_grad(*tensors: Tensor) -> bool:
+    """Whether autograd will record an op on ``tensors`` (else the plain forward loop is used)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def previous_states(h0: Tensor, hs: Tensor, keep: Tensor, resets: list[bool]) -> Tensor:
+    """The state each step consumed, after its reset: ``(1 - d_t) h_{t-1}`` as ``[K, T, B, ...]``."""
+    prev = torch.cat([h0.unsqueeze(1), hs[:, :-1]], dim=1)
+    return prev * keep if any(resets) else prev
 
 
 # ---- weights ----

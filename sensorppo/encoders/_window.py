@@ -36,7 +36,7 @@ from sensorppo.nn.ensemble import (
 
 
 def sinusoid_table(length: int, dim: int) -> Tensor:
-    """``P[j, 2i] = sin(j * 10^(-4*2i/dim))``, ``P[j, 2i+1] = cos(...)`` for ``j < length`` -> ``[length, dim]``."""
+    """Sinusoid ``[length, dim]``: ``P[j, 2i] = sin(j * 10^(-4*2i/dim))``, ``P[j, 2i+1] = cos(...)``."""
     pos = torch.arange(length, dtype=torch.float32).unsqueeze(1)
     div = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
     table = torch.zeros(length, dim)
@@ -53,7 +53,9 @@ def window_initial_state(k: int, batch: int, window: int, dim: int) -> State:
     }
 
 
-def unfold_windows(x: Tensor, state: State, episode_start: Tensor, window: int) -> tuple[Tensor, Tensor, State]:
+def unfold_windows(
+    x: Tensor, state: State, episode_start: Tensor, window: int
+) -> tuple[Tensor, Tensor, State]:
     """Cut one length-``window`` window per step from the carried prefix and ``x``.
 
     Args:
@@ -71,7 +73,9 @@ def unfold_windows(x: Tensor, state: State, episode_start: Tensor, window: int) 
         raise ValueError(f"x must be [T, K, B, D], got shape {tuple(x.shape)}")
     t_len, k, b, d = x.shape
     if episode_start.shape != (t_len, k, b):
-        raise ValueError(f"episode_start must be [T, K, B] = {(t_len, k, b)}, got {tuple(episode_start.shape)}")
+        raise ValueError(
+            f"episode_start must be [T, K, B] = {(t_len, k, b)}, got {tuple(episode_start.shape)}"
+        )
     missing = {"window", "valid"} - state.keys()
     if missing:
         raise ValueError(f"window state lacks {sorted(missing)}; build it with initial_state()")
@@ -99,7 +103,7 @@ def unfold_windows(x: Tensor, state: State, episode_start: Tensor, window: int) 
 
 
 def fold_mask(key_valid: Tensor | None) -> Tensor | None:
-    """``[K, N, L]`` key validity -> SDPA bool mask ``[K*N, 1, 1, L]`` (True = attend); None when all valid."""
+    """Key validity ``[K, N, L]`` -> SDPA bool mask ``[K*N, 1, 1, L]`` (True = attend); None if all valid."""
     if key_valid is None or bool(key_valid.all()):
         return None
     return key_valid.reshape(-1, 1, 1, key_valid.shape[-1])

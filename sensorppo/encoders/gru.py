@@ -7,6 +7,9 @@ Per layer, with ``h <- (1 - d_t) h`` applied first:
     n = tanh(W_in x + b_in + r * (W_hn h + b_hn))
     h' = (1 - z) * n + z * h
 
+The hidden-to-hidden loop has a hand-written backward (:class:`GRUScan`): autograd through the
+Python loop would form one weight gradient per step and sum them, which costs more than the rest of
+the update; here the weight gradient is one batched matmul over all steps.
 See docs/encoders/gru.md for the init and the choices made.
 """
 
@@ -14,9 +17,79 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
-from sensorppo.encoders._recurrent import GateWeights, StackedCellEncoder
+from sensorppo.encoders._recurrent import GateWeights, StackedCellEncoder, needs_grad, previous_states
 from sensorppo.encoders.base import register_encoder
+
+
+def gru_scan_forward(
+    gi: Tensor, h: Tensor, w_hh: Tensor, b_hh: Tensor, keep: Tensor, resets: list[bool], keep_gh: bool = False
+) -> tuple[Tensor, Tensor | None]:
+    """One GRU layer over T steps.
+
+    ``gi`` ``[K, T, B, 3H]`` (input projection incl. ``b_ih``), ``h`` ``[K, B, H]``, ``w_hh``
+    ``[K, H, 3H]``, ``b_hh`` ``[K, 3H]``, ``keep`` ``[K, T, B, 1]``. Returns all ``h_t``
+    ``[K, T, B, H]`` and, if ``keep_gh``, the recurrent pre-activations ``W_hh h + b_hh`` per step.
+    """
+    hid = h.shape[-1]
+    bias = b_hh.unsqueeze(1)
+    outs, ghs = [], []
+    for t, g in enumerate(gi.unbind(1)):
+        if resets[t]:
+            h = h * keep[:, t]
+        gh = torch.baddbmm(bias, h, w_hh)  # [K, B, 3H]
+        r, z = torch.sigmoid(g[..., : 2 * hid] + gh[..., : 2 * hid]).chunk(2, dim=-1)
+        n = torch.tanh(torch.addcmul(g[..., 2 * hid :], r, gh[..., 2 * hid :]))
+        h = torch.lerp(n, h, z)  # (1 - z) n + z h
+        outs.append(h)
+        if keep_gh:
+            ghs.append(gh)
+    return torch.stack(outs, dim=1), (torch.stack(ghs, dim=1) if keep_gh else None)
+
+
+class GRUScan(torch.autograd.Function):
+    """:func:`gru_scan_forward` with a backward that forms the weight gradient in one matmul."""
+
+    @staticmethod
+    def forward(ctx, gi, h0, w_hh, b_hh, keep, resets):  # noqa: D102
+        hs, gh = gru_scan_forward(gi, h0, w_hh, b_hh, keep, resets, keep_gh=True)
+        ctx.resets = resets
+        ctx.save_for_backward(gi, h0, w_hh, keep, hs, gh)
+        return hs
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, d_hs):  # noqa: D102
+        gi, h0, w_hh, keep, hs, gh = ctx.saved_tensors
+        resets = ctx.resets
+        k, t_len, b, hid = hs.shape
+        h_prev = previous_states(h0, hs, keep, resets)  # the h each step consumed (after its reset)
+        r, z = torch.sigmoid(gi[..., : 2 * hid] + gh[..., : 2 * hid]).chunk(2, dim=-1)
+        gh_n = gh[..., 2 * hid :]
+        n = torch.tanh(torch.addcmul(gi[..., 2 * hid :], r, gh_n))
+        # Local derivatives for all steps at once: d(pre-activation)/dh_t per gate.
+        d_an = (1.0 - z) * (1.0 - n * n)  # candidate pre-activation
+        d_az = (h_prev - n) * z * (1.0 - z)
+        d_ar = d_an * gh_n * r * (1.0 - r)
+        m = torch.cat([d_ar, d_az, d_an * r], dim=-1).view(k, t_len, b, 3, hid)
+        w_t = w_hh.transpose(1, 2).contiguous()
+        d_gh = [None] * t_len
+        d_h = [None] * t_len
+        carry = None
+        for t in range(t_len - 1, -1, -1):
+            dh = d_hs[:, t] if carry is None else d_hs[:, t] + carry
+            d_h[t] = dh
+            dgh = (dh.unsqueeze(-2) * m[:, t]).view(k, b, 3 * hid)
+            d_gh[t] = dgh
+            carry = torch.baddbmm(dh * z[:, t], dgh, w_t)
+            if resets[t]:
+                carry = carry * keep[:, t]
+        d_gh_all = torch.stack(d_gh, dim=1)
+        d_gi = torch.cat([d_gh_all[..., : 2 * hid], torch.stack(d_h, dim=1) * d_an], dim=-1)
+        d_w = torch.bmm(h_prev.reshape(k, t_len * b, hid).transpose(1, 2), d_gh_all.view(k, t_len * b, -1))
+        d_b = d_gh_all.sum(dim=(1, 2))
+        return d_gi, carry, d_w, d_b, None, None
 
 
 class GRUEncoder(StackedCellEncoder):
@@ -32,22 +105,12 @@ class GRUEncoder(StackedCellEncoder):
     def _scan(
         self, cell: GateWeights, gi: Tensor, keep: Tensor, resets: list[bool], carried: tuple[Tensor, ...]
     ) -> tuple[Tensor, tuple[Tensor, ...]]:
-        (h,) = carried
-        hid = self.hidden_size
-        w_hh = cell.weight_hh
-        b_hh = cell.bias_hh.unsqueeze(1)
-        outs = []
-        # unbind/split (not indexing) so that autograd gathers the step gradients in one node each
-        gi_rz, gi_n = gi.split([2 * hid, hid], dim=-1)
-        for t, (g_rz, g_n) in enumerate(zip(gi_rz.unbind(1), gi_n.unbind(1), strict=True)):
-            if resets[t]:
-                h = h * keep[:, t]
-            gh_rz, gh_n = torch.baddbmm(b_hh, h, w_hh).split([2 * hid, hid], dim=-1)
-            r, z = torch.sigmoid(g_rz + gh_rz).chunk(2, dim=-1)
-            n = torch.tanh(torch.addcmul(g_n, r, gh_n))
-            h = torch.lerp(n, h, z)  # (1 - z) n + z h
-            outs.append(h)
-        return torch.stack(outs, dim=1), (h,)
+        (h0,) = carried
+        if needs_grad(gi, h0, cell.weight_hh, cell.bias_hh):
+            hs = GRUScan.apply(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)
+        else:
+            hs, _ = gru_scan_forward(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)
+        return hs, (hs[:, -1],)
 
 
 register_encoder("gru")(GRUEncoder)

@@ -63,6 +63,75 @@ def conv_tap_masks(starts: Tensor, d_conv: int) -> tuple[list[Tensor], Tensor]:
     return taps, export
 
 
+class _SelectiveScan(torch.autograd.Function):
+    """The S6 recurrence with a hand-written backward.
+
+    Inputs are time-major: ``delta``, ``dx`` (= delta * x) ``[T, K, B, E]``; ``a`` (= A <= 0)
+    ``[K, E, N]``; ``b_sel``, ``c_sel`` ``[T, K, B, N]``; ``keep`` ``[T, K, B]`` (0 at episode starts);
+    ``h0`` ``[K, B, E, N]``. Returns ``(y [T, K, B, E], h_T)``.
+
+    All work on ``[K, B, E, N]`` tensors happens one step at a time, so each step's operands stay in cache.
+    It stores the hidden states and the decays ``exp(delta A)`` (recomputing them was ~15% slower here);
+    against autograd through the same loop it is about 2x faster.
+    """
+
+    @staticmethod
+    def forward(ctx, delta, dx, a, b_sel, c_sel, keep, h0):
+        delta, dx, b_sel, c_sel, keep = (v.contiguous() for v in (delta, dx, b_sel, c_sel, keep))
+        t_len, k, b, e = delta.shape
+        n = a.shape[-1]
+        a_b = a.unsqueeze(1)  # [K, 1, E, N]
+        hs = h0.new_empty((t_len + 1, k, b, e, n))
+        hs[0] = h0
+        decays = torch.empty_like(hs[1:])
+        y = delta.new_empty((t_len, k * b, 1, e))
+        resets = (keep.reshape(t_len, -1) < 1).any(1).tolist()  # steps with an episode start somewhere
+        for t in range(t_len):
+            decay = torch.exp(delta[t].unsqueeze(-1) * a_b, out=decays[t])
+            if resets[t]:
+                decay.mul_(keep[t].view(k, b, 1, 1))
+            torch.mul(decay, hs[t], out=hs[t + 1])
+            hs[t + 1].addcmul_(dx[t].unsqueeze(-1), b_sel[t].unsqueeze(-2))
+            # y_t^T = C_t^T h_t^T: this form of the bmm is ~4x faster here than h_t @ C_t.
+            torch.bmm(c_sel[t].view(k * b, 1, n), hs[t + 1].view(k * b, e, n).transpose(1, 2), out=y[t])
+        ctx.save_for_backward(hs, decays, delta, dx, a, b_sel, c_sel)
+        return y.view(t_len, k, b, e), hs[t_len].clone()
+
+    @staticmethod
+    def backward(ctx, dy, dh_last):
+        hs, decays, delta, dx, a, b_sel, c_sel = ctx.saved_tensors
+        t_len, k, b, e = delta.shape
+        n = a.shape[-1]
+        kb, a_b = k * b, a.unsqueeze(1)
+        dy = torch.zeros_like(delta) if dy is None else dy.contiguous()
+        carry = torch.zeros_like(hs[0]) if dh_last is None else dh_last.clone()  # dL/dh_t from later steps
+        ddelta, ddx = torch.empty_like(delta), torch.empty_like(dx)
+        db, dc = torch.empty_like(b_sel), torch.empty_like(c_sel)
+        da_kb = torch.zeros_like(hs[0])  # summed over B at the end
+        ones = delta.new_ones(n)
+        for t in range(t_len - 1, -1, -1):
+            g = torch.addcmul(carry, dy[t].unsqueeze(-1), c_sel[t].unsqueeze(-2)).view(kb, e, n)
+            # Every contraction as row vector @ matrix: batched matrix @ column vector is much slower here.
+            torch.bmm(dy[t].view(kb, 1, e), hs[t + 1].view(kb, e, n), out=dc[t].view(kb, 1, n))
+            torch.bmm(b_sel[t].view(kb, 1, n), g.transpose(1, 2), out=ddx[t].view(kb, 1, e))
+            torch.bmm(dx[t].view(kb, 1, e), g, out=db[t].view(kb, 1, n))
+            carry = decays[t] * g.view(k, b, e, n)  # dL/dh_{t-1}
+            dexp = carry * hs[t]  # dL/d(delta A): decay = keep * exp(delta A) is its own derivative
+            torch.mv((dexp * a_b).view(-1, n), ones, out=ddelta[t].view(-1))  # sum over N, faster as mv
+            da_kb.addcmul_(dexp, delta[t].unsqueeze(-1))
+        return ddelta, ddx, da_kb.sum(1), db, dc, None, carry
+
+
+def selective_scan(
+    delta: Tensor, dx: Tensor, a: Tensor, b_sel: Tensor, c_sel: Tensor, keep: Tensor, h0: Tensor
+) -> tuple[Tensor, Tensor]:
+    """``h_t = keep_t exp(delta_t A) h_{t-1} + (delta_t x_t) B_t^T``, ``y_t = h_t C_t``.
+
+    Shapes and layout as in :class:`_SelectiveScan` (time-major); returns ``(y, h_T)``.
+    """
+    return _SelectiveScan.apply(delta, dx, a, b_sel, c_sel, keep, h0)
+
+
 class MambaMixer(nn.Module):
     """One selective SSM mixer (the ``Mamba`` module of the reference), K seeds at once."""
 
@@ -112,16 +181,10 @@ class MambaMixer(nn.Module):
         dt_in, b_sel, c_sel = self.x_proj(xc).split([self.dt_rank, n, n], dim=-1)
         # softplus and exp(delta * A) in fp32 (the encoder is fp32 throughout).
         delta = F.softplus(self.dt_proj(dt_in).float())
-        a = -torch.exp(self.A_log.float()).view(k, 1, 1, e, n)
-        decay = torch.exp(delta.unsqueeze(-1) * a) * keep.view(k, t_len, b, 1, 1)
-        drive = (delta * xc).unsqueeze(-1) * b_sel.unsqueeze(-2)  # Euler B: (delta x) outer B
-        hs = []
-        # unbind, not indexing: the backward of t slices would fill a full-size zero gradient per step.
-        for drive_t, decay_t in zip(drive.unbind(1), decay.unbind(1), strict=True):
-            h = torch.addcmul(drive_t, decay_t, h)
-            hs.append(h)
-        y = torch.matmul(torch.stack(hs, 1), c_sel.unsqueeze(-1)).squeeze(-1)
-        y = torch.addcmul(y, xc, self.D.view(k, 1, 1, e))
+        a = -torch.exp(self.A_log.float())
+        tm = [v.transpose(0, 1) for v in (delta, delta * xc, b_sel, c_sel, keep)]  # time-major views
+        y, h = selective_scan(tm[0], tm[1], a, tm[2], tm[3], tm[4], h)
+        y = torch.addcmul(y.transpose(0, 1), xc, self.D.view(k, 1, 1, e))
         out = self.out_proj(y * F.silu(z))
         if self.d_conv > 1:
             new_conv = torch.cat([conv_state, x], 1)[:, t_len:] * export

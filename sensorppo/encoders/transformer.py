@@ -1,7 +1,8 @@
 """Transformer encoder with attention pooling over a window of recent observations (paper §4.1).
 
 Per step ``t``: window ``X_t`` of the last ``L`` observations (invalid slots zeroed and key-masked),
-``H = Enc(X_t W_in + b_in + P)``, ``alpha = softmax over valid slots of w^T h_j``, ``z_t = sum_j alpha_j h_j``.
+``H = Enc(X_t W_in + b_in + P)``, ``alpha = softmax over valid slots of w^T h_j``,
+``z_t = sum_j alpha_j h_j``.
 See docs/encoders/transformer.md for every choice.
 """
 
@@ -48,9 +49,9 @@ class TransformerEncoder(Encoder):
         self.w_in = EnsembleLinear(seed_init, in_dim, hidden, weight_init=torch_default_linear(in_dim),
                                    bias_init=torch_default_linear(in_dim))
         # Each layer draws its own weights from the seed generators (no deep-copied identical layers).
+        ff = default(cfg.ff_size, 4 * hidden)
         self.layers = nn.ModuleList(
-            EnsembleTransformerEncoderLayer(seed_init, hidden, cfg.num_heads, default(cfg.ff_size, 4 * hidden),
-                                            dropout)
+            EnsembleTransformerEncoderLayer(seed_init, hidden, cfg.num_heads, ff, dropout)
             for _ in range(layers)
         )
         # Pooling score e_j = w^T h_j; its bias b is dropped because it cancels in the softmax.
@@ -68,11 +69,12 @@ class TransformerEncoder(Encoder):
         tokens, valid, new_state = unfold_windows(x, state, episode_start, self.window)
         n = b * t_len
         valid = valid.reshape(k, n, self.window)
-        z = self.pool_windows(self.encode_windows(tokens.reshape(k, n, self.window, self.in_dim), valid), valid)
+        h = self.encode_windows(tokens.reshape(k, n, self.window, self.in_dim), valid)
+        z = self.pool_windows(h, valid)
         return z.view(k, b, t_len, -1).permute(2, 0, 1, 3), new_state
 
     def encode_windows(self, tokens: Tensor, valid: Tensor) -> Tensor:
-        """``tokens [K, N, L, in_dim]`` (invalid rows zeroed), ``valid [K, N, L]`` bool -> ``H [K, N, L, hidden]``."""
+        """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, L, H]``."""
         h = self.w_in(tokens) + self.positions(valid)
         mask = fold_mask(valid)
         for layer in self.layers:
@@ -95,7 +97,9 @@ class TransformerEncoder(Encoder):
         return torch.einsum("knl,knlh->knh", alpha, h)
 
 
-def _validate(in_dim: int, window: int, hidden: int, heads: int, layers: int, dropout: float, align: str) -> None:
+def _validate(
+    in_dim: int, window: int, hidden: int, heads: int, layers: int, dropout: float, align: str
+) -> None:
     if in_dim < 1:
         raise ValueError(f"transformer in_dim must be >= 1, got {in_dim}")
     if window < 1:

@@ -63,8 +63,8 @@ class _SeqAttention(nn.Module):
 
     def forward(self, u: Tensor, mask: Tensor | None) -> Tensor:
         q, k, v = self.qkv(u).chunk(3, dim=-1)
-        out = F.scaled_dot_product_attention(_heads(q, self.heads), _heads(k, self.heads), _heads(v, self.heads),
-                                             attn_mask=mask)
+        h = self.heads
+        out = F.scaled_dot_product_attention(_heads(q, h), _heads(k, h), _heads(v, h), attn_mask=mask)
         return self.drop(self.proj(out.transpose(1, 2).reshape(u.shape)))
 
 
@@ -87,7 +87,8 @@ class _VarAttention(nn.Module):
         count = tok_weight.sum(3, keepdim=True)
         qk = ((qkv[..., : 2 * d] * tok_weight).sum(3, keepdim=True) / count).view(k_ * n, v_, 2, h, dh)
         q, k = qk.permute(2, 0, 3, 1, 4)  # [K*N, h, V, dh]
-        val = qkv[..., 2 * d :].reshape(k_ * n, v_, t, h, dh).permute(0, 3, 1, 2, 4).reshape(k_ * n, h, v_, t * dh)
+        val = qkv[..., 2 * d :].reshape(k_ * n, v_, t, h, dh).permute(0, 3, 1, 2, 4)
+        val = val.reshape(k_ * n, h, v_, t * dh)
         out = F.scaled_dot_product_attention(q, k, val, scale=dh**-0.5)
         out = out.view(k_, n, h, v_, t, dh).permute(0, 1, 3, 4, 2, 5).reshape(u.shape)
         return self.drop(self.proj(out))
@@ -101,7 +102,8 @@ class _DynamicMlp(nn.Module):
     def __init__(self, seed_init: SeedInit, dim: int, hidden: int, prompts: int, window: int, dropout: float):
         super().__init__()
         self.prompts, self.window, self.hidden = prompts, window, hidden
-        self.conv = _linear(seed_init, 3 * dim, hidden)  # kernel-3 conv as a linear over [u_{t-1}, u_t, u_{t+1}]
+        # The kernel-3 conv over tokens, as one linear map of [u_{t-1}, u_t, u_{t+1}].
+        self.conv = _linear(seed_init, 3 * dim, hidden)
         quarter = hidden // 4
         bound = torch_default_linear(quarter)
         # DynamicLinear weights at their stored size; resized to the token counts in token_mixer().
@@ -119,9 +121,11 @@ class _DynamicMlp(nn.Module):
         def resize(w: Tensor, rows: int, cols: int) -> Tensor:
             if w.shape[-2:] == (rows, cols):
                 return w
-            return F.interpolate(w.unsqueeze(1), size=(rows, cols), mode="bilinear", align_corners=False).squeeze(1)
+            out = F.interpolate(w.unsqueeze(1), size=(rows, cols), mode="bilinear", align_corners=False)
+            return out.squeeze(1)
 
-        seq = torch.cat([resize(self.seq_w[..., :p], length, p), resize(self.seq_w[..., p:], length, length)], -1)
+        seq = torch.cat([resize(self.seq_w[..., :p], length, p), resize(self.seq_w[..., p:], length, length)],
+                        -1)
         prm = torch.cat([resize(self.prompt_w[..., :p], p, p), resize(self.prompt_w[..., p:], p, length)], -1)
         seq_b = resize(self.seq_b.unsqueeze(1), 1, length).squeeze(1)
         k = seq.shape[0]
@@ -185,7 +189,8 @@ class _ClsHead(nn.Module):
         z = self.proj_in(z)
         keys, values = self.kv(z).chunk(2, dim=-1)
         q = _heads(self.q(z[..., -1:, :]), HEAD_HEADS)
-        c = F.scaled_dot_product_attention(q, _heads(keys, HEAD_HEADS), _heads(values, HEAD_HEADS), attn_mask=mask)
+        keys, values = _heads(keys, HEAD_HEADS), _heads(values, HEAD_HEADS)
+        c = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
         c = self.proj(c.transpose(1, 2).reshape(z.shape[:-2] + (z.shape[-1],)))
         mlp = self.drop(self.fc2(self.drop(F.gelu(self.fc1(self.norm(c))))))
         return c + self.gate(mlp)
@@ -225,7 +230,8 @@ class UnitsEncoder(Encoder):
         self.cls = seed_init.param((self.n_vars, 1, dim), normal(0.0, 0.02))
         self.embed_drop = nn.Dropout(dropout)
         self.blocks = nn.ModuleList(
-            _Block(seed_init, dim, cfg.num_heads, ff, cfg.prompt_tokens, cfg.window, dropout) for _ in range(layers)
+            _Block(seed_init, dim, cfg.num_heads, ff, cfg.prompt_tokens, cfg.window, dropout)
+            for _ in range(layers)
         )
         self.head = _ClsHead(seed_init, dim, dropout)
         self.out_proj = _linear(seed_init, self.n_vars * dim, dim) if self.pool == "flatten" else None
@@ -240,11 +246,12 @@ class UnitsEncoder(Encoder):
         t_len, k, b, _ = x.shape
         tokens, valid, new_state = unfold_windows(x, state, episode_start, self.window)
         n = b * t_len
-        feats = self.encode_windows(tokens.reshape(k, n, self.window, self.in_dim), valid.reshape(k, n, self.window))
+        windows = tokens.reshape(k, n, self.window, self.in_dim)
+        feats = self.encode_windows(windows, valid.reshape(k, n, self.window))
         return feats.view(k, b, t_len, -1).permute(2, 0, 1, 3), new_state
 
     def encode_windows(self, tokens: Tensor, valid: Tensor) -> Tensor:
-        """``tokens [K, N, L, in_dim]`` (invalid rows zeroed), ``valid [K, N, L]`` bool -> ``[K, N, hidden]``."""
+        """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, H]``."""
         k, n = tokens.shape[:2]
         z = self.tokenize(tokens, valid)
         tok_valid = torch.cat([valid.new_ones(k, n, self.prompts), valid, valid.new_ones(k, n, 1)], -1)
@@ -298,7 +305,9 @@ def _validate(in_dim: int, cfg: EncoderConfig, dim: int, ff: int, dropout: float
     if in_dim < 1:
         raise ValueError(f"units in_dim must be >= 1, got {in_dim}")
     if has_mask and in_dim % 2 != 0:
-        raise ValueError(f"units expects [features; mask] (even in_dim) unless units_has_mask=False, got {in_dim}")
+        raise ValueError(
+            f"units expects [features; mask] (even in_dim) unless units_has_mask=False, got {in_dim}"
+        )
     if cfg.window < 1:
         raise ValueError(f"window must be >= 1, got {cfg.window}")
     if cfg.num_heads < 1 or dim % cfg.num_heads != 0:
@@ -315,7 +324,9 @@ def _validate(in_dim: int, cfg: EncoderConfig, dim: int, ff: int, dropout: float
     if not 0.0 <= dropout < 1.0:
         raise ValueError(f"dropout must be in [0, 1), got {dropout}")
     if cfg.units_instance_norm not in INSTANCE_NORMS:
-        raise ValueError(f"units_instance_norm must be one of {INSTANCE_NORMS}, got {cfg.units_instance_norm!r}")
+        raise ValueError(
+            f"units_instance_norm must be one of {INSTANCE_NORMS}, got {cfg.units_instance_norm!r}"
+        )
     if pool not in POOLS:
         raise ValueError(f"units_pool must be one of {POOLS}, got {pool!r}")
 

@@ -53,7 +53,7 @@ class Backend(ABC):
     def outstanding(self) -> int:
         """Jobs submitted that have not yet been returned by :meth:`wait`."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (optional hook)
         """Release resources (kill what still runs when the grid is interrupted)."""
 
 

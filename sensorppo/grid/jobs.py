@@ -291,7 +291,8 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
     if not finished:
         from sensorppo.train import train
 
-        cfg = TrainConfig.from_dict({**cfg.to_dict(), "resume": step is not None})
+        # resume=True also when a run started but wrote no checkpoint yet: train then starts it over.
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "resume": (run_dir / "config.json").exists()})
         train(cfg)
     if job.eval_episodes > 0:
         from sensorppo.evaluate import evaluate_run

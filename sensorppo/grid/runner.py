@@ -130,7 +130,7 @@ class Summary:
         if self.interrupted:
             lines.append("[grid] interrupted; rerun the same command to resume")
         elif self.failed:
-            lines.append("[grid] see each job's job.json/job.log; rerun with --retry-failed to run them again")
+            lines.append("[grid] see each job's job.json and job.log; --retry-failed runs them again")
         return "\n".join(lines)
 
 
@@ -171,9 +171,10 @@ def run_plan(plan: Plan, backend: Backend, out: Path, total_jobs: int, *,
     for job in plan.run:
         kind = plan.kinds.get(job.name, "pending")
         record = read_record(job.run_dir) or {}
-        if record.get("state") != "running":  # a running record marks an interrupted job: keep it
-            update_record(job.run_dir, name=job.name, state="pending", queued=now_iso(),
-                          attempts=int(record.get("attempts", 0)))
+        if record.get("attempts"):  # keep the last attempt's outcome until the job starts again
+            update_record(job.run_dir, queued=now_iso())
+        else:
+            update_record(job.run_dir, name=job.name, state="pending", queued=now_iso(), attempts=0)
         log(f"queued  {job.name} ({kind})", echo=False)
     progress = Progress(plan.run, total_jobs, len(plan.done))
     submitted_at = now_iso()
@@ -285,7 +286,8 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
         train_s = sum(j.total_steps for j in mine) / sps
         max_len = gymnasium.spec(env).max_episode_steps or 1000
         # Upper bound: every episode runs to the time limit, at the rollout rate.
-        eval_s = sum(j.eval_episodes * len(j.eval_failures) * max_len * j.num_seeds for j in mine) / rollout_sps
+        eval_steps = sum(j.eval_episodes * len(j.eval_failures) * max_len * j.num_seeds for j in mine)
+        eval_s = eval_steps / rollout_sps
         rows.append({"encoder": encoder, "sps": sps, "num_seeds": probe.num_seeds, "jobs": len(mine),
                      "core_hours": (train_s + eval_s) * cpus_per_job / 3600,
                      "eval_core_hours": eval_s * cpus_per_job / 3600})

@@ -26,9 +26,17 @@ SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "se
              "total_steps", "train", "eval")
 EVAL_KEYS = ("episodes", "failures", "seed")
 # TrainConfig fields the grid itself sets for every job.
-GRID_OWNED = {"env": "envs", "encoder": "encoders", "failure": "failures", "seed": "seeds",
-              "num_seeds": "seeds_per_job", "total_steps": "total_steps (top level)",
-              "run_dir": "--out", "resume": "(decided per job)"}
+GRID_OWNED = {
+    "env": "the grid sets it from the envs axis",
+    "encoder": "the grid sets it from the encoders axis",
+    "failure": "the grid sets it from the failures axis",
+    "seed": "the grid sets it from seeds / seed_start",
+    "num_seeds": "the grid sets it from seeds_per_job",
+    "total_steps": "set total_steps at the top level of the spec",
+    "run_dir": "the grid sets it from --out",
+    "resume": "the grid resumes interrupted jobs by itself",
+    "force": "delete a job's directory to start it over",
+}
 
 
 class SpecError(ValueError):
@@ -201,7 +209,17 @@ def _type_ok(value: Any, hint: Any) -> bool:
 
 
 def _describe(hint: Any) -> str:
-    return str(hint).replace("typing.", "")
+    """``int``, ``float | None``, ``'paper' | 'cleanrl'``: the annotation in spec terms."""
+    origin = typing.get_origin(hint)
+    if origin is typing.Annotated:
+        return _describe(typing.get_args(hint)[0])
+    if origin is typing.Literal:
+        return " | ".join(repr(a) for a in typing.get_args(hint))
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join(_describe(a) for a in typing.get_args(hint))
+    if hint is type(None):
+        return "None (omit the key)"
+    return getattr(hint, "__name__", str(hint))
 
 
 def _check_train_table(train: dict[str, Any], source: str) -> dict[str, Any]:
@@ -209,8 +227,7 @@ def _check_train_table(train: dict[str, Any], source: str) -> dict[str, Any]:
     fields, arch_fields = _train_fields()
     for key, value in train.items():
         if key in GRID_OWNED:
-            raise SpecError(f"{source}: [train] sets {key!r}, which the grid sets per job from "
-                            f"{GRID_OWNED[key]}")
+            raise SpecError(f"{source}: [train] cannot set {key!r}: {GRID_OWNED[key]}")
         if key not in fields:
             known = sorted(set(fields) - set(GRID_OWNED))
             raise SpecError(f"{source}: unknown [train] key {key!r}{_close(key, known)}; "
@@ -220,7 +237,8 @@ def _check_train_table(train: dict[str, Any], source: str) -> dict[str, Any]:
                 raise SpecError(f"{source}: [train.arch] must be a table of EncoderConfig fields")
             for akey, avalue in value.items():
                 if akey not in arch_fields:
-                    raise SpecError(f"{source}: unknown [train.arch] key {akey!r}{_close(akey, arch_fields)}; "
+                    hint = _close(akey, arch_fields)
+                    raise SpecError(f"{source}: unknown [train.arch] key {akey!r}{hint}; "
                                     f"known: {', '.join(sorted(arch_fields))}")
                 if not _type_ok(avalue, arch_fields[akey]):
                     raise SpecError(f"{source}: train.arch.{akey} = {avalue!r} is not "
@@ -239,7 +257,7 @@ def _close(word: str, options: Iterable[str]) -> str:
 
 
 def parse_set(item: str) -> tuple[list[str], Any]:
-    """``key=value`` -> (key path, value); the value is read as TOML (numbers, booleans, lists) or a string."""
+    """``key=value`` -> (key path, value); the value is read as TOML (numbers, booleans, lists) or text."""
     if "=" not in item:
         raise SpecError(f"--set {item!r}: expected key=value, e.g. learning_rate=1e-4 or arch.hidden_size=64")
     key, text = item.split("=", 1)
@@ -266,7 +284,7 @@ def with_overrides(
     total_steps: int | None = None,
     sets: Sequence[str] = (),
 ) -> GridSpec:
-    """Apply command-line overrides to a spec (axes replace the spec's; ``sets`` edit ``[train]``/``[eval]``)."""
+    """Apply command-line overrides (axes replace the spec's; ``sets`` edit ``[train]``/``[eval]``)."""
     src = "command line"
 
     def split(values: Sequence[str]) -> list[str]:  # accept both "--envs a b" and "--envs a,b"

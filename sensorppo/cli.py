@@ -1,0 +1,149 @@
+"""The ``sensorppo`` command: train, evaluate, report, grid, bound, failure.
+
+Each subcommand is one dataclass parsed by tyro, so every setting is a documented flag
+(``sensorppo train --help``). Bad input is reported in one line naming what was wrong, with exit code 2.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+USAGE = """usage: sensorppo COMMAND [OPTIONS]
+
+commands:
+  train      train K seeds of PPO on one env/encoder/failure condition (writes a run directory)
+  evaluate   deterministic evaluation of a run under failure conditions (writes RUN_DIR/eval.csv)
+  report     collect every run under DIR into report.md / report.html with figures and claim checks
+  grid       run an experiment grid (local process pool, Ray or Slurm), resumable
+  bound      the robustness bound (Theorem 5.1) from constants or from a trained run
+  failure    print a failure preset's closed forms (pi_x, effective rates, mixing times)
+
+`sensorppo COMMAND --help` lists every option of a command.
+"""
+
+
+@dataclass(frozen=True)
+class EvaluateArgs:
+    """Evaluate a trained run: policy-mean actions, frozen training statistics."""
+
+    run_dir: Annotated[str, tyro.conf.Positional]
+    """The run directory to evaluate."""
+    failure: tuple[str, ...] = ("none", "paper")
+    """Failure conditions to evaluate under (presets), e.g. --failure none paper fast-group."""
+    episodes: int = 100
+    """Episodes per seed and condition."""
+    eval_seed: int = 1_000_000
+    """Base of the evaluation seeds (training seed s is evaluated on eval_seed + s)."""
+    which: str = "final"
+    """final (model.pt) or last (latest checkpoint, for unfinished runs)."""
+
+
+@dataclass(frozen=True)
+class ReportArgs:
+    """Write report.md, report.html and figures/ for every run under DIR."""
+
+    dir: Annotated[str, tyro.conf.Positional]
+    """Directory holding run directories (searched recursively)."""
+
+
+@dataclass(frozen=True)
+class FailureArgs:
+    """Print the closed forms of a failure preset (with optional overrides)."""
+
+    preset: str = "paper"
+    """Failure preset name."""
+    obs_dim: int = 11
+    """Observation size, for the exact mixing time (Hopper-v4: 11)."""
+    p_fail: float | None = None
+    p_recover: float | None = None
+    p_group_fail: float | None = None
+    p_group_recover: float | None = None
+    groups: int | None = None
+
+
+def _train(args: list[str]) -> int:
+    from sensorppo.config import TrainConfig
+    from sensorppo.train import train
+
+    cfg = tyro.cli(TrainConfig, args=args, prog="sensorppo train")
+    run_dir = train(cfg)
+    print(f"results in {Path(run_dir).resolve()}  (config.json, metrics.csv, episodes.csv, tb/, model.pt)")
+    return 0
+
+
+def _evaluate(args: list[str]) -> int:
+    from sensorppo.evaluate import evaluate_run, summarize
+
+    a = tyro.cli(EvaluateArgs, args=args, prog="sensorppo evaluate")
+    table = evaluate_run(a.run_dir, list(a.failure), episodes=a.episodes, eval_seed=a.eval_seed, which=a.which)
+    print(summarize(table).to_string(index=False))
+    print(f"per-episode returns in {(Path(a.run_dir) / 'eval.csv').resolve()}")
+    return 0
+
+
+def _report(args: list[str]) -> int:
+    from sensorppo.report import write_report
+
+    a = tyro.cli(ReportArgs, args=args, prog="sensorppo report")
+    path = write_report(Path(a.dir))
+    print(f"report: {Path(path).resolve()}")
+    return 0
+
+
+def _grid(args: list[str]) -> int:
+    from sensorppo.grid.cli import GridArgs, run_grid
+
+    return run_grid(tyro.cli(GridArgs, args=args, prog="sensorppo grid"))
+
+
+def _bound(args: list[str]) -> int:
+    from sensorppo.bound.cli import BoundArgs, main_bound
+
+    return main_bound(tyro.cli(BoundArgs, args=args, prog="sensorppo bound"))
+
+
+def _failure(args: list[str]) -> int:
+    import json
+
+    from sensorppo.failure import resolve_failure
+
+    a = tyro.cli(FailureArgs, args=args, prog="sensorppo failure")
+    params = resolve_failure(a.preset, p_fail=a.p_fail, p_recover=a.p_recover, p_group_fail=a.p_group_fail,
+                             p_group_recover=a.p_group_recover, groups=a.groups)
+    print(json.dumps(params.describe(a.obs_dim), indent=2, default=str))
+    return 0
+
+
+COMMANDS = {"train": _train, "evaluate": _evaluate, "report": _report, "grid": _grid, "bound": _bound,
+            "failure": _failure}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``sensorppo`` console script."""
+    import torch
+
+    torch.set_num_threads(1)  # one thread per process: two made an update several times slower here
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"sensorppo: unknown command {command!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    try:
+        return COMMANDS[command](rest)
+    except (ValueError, FileNotFoundError, TypeError) as err:
+        print(f"sensorppo {command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
