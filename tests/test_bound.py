@@ -300,6 +300,8 @@ def test_run_bound_errors():
         run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, pi_x=[0.6], p_fail=0.1, tau=2.0))
     with pytest.raises(ValueError, match="11 values"):
         run_bound(BoundArgs(B=[3.0, 2.0], h=[0.8], L_pi=0.5, L_Q=2.0))
+    with pytest.raises(ValueError, match="episodes must be >= 2"):
+        run_bound(BoundArgs(run="some-run", episodes=1))
     ok = run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, pi_x=[0.6], tau=2.0, obs_dim=4))
     assert ok["terms"]["n_sensors"] == 4 and ok["tau"]["tau_source"] == "given"
 

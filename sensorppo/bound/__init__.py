@@ -20,6 +20,8 @@ from sensorppo.bound.estimate import (
     tau_for_mask_chain,
 )
 from sensorppo.bound.measure import PolicyRollout, measured_degradation
+from sensorppo.bound.run_estimate import bound_from_run
+from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import (
     BoundTerms,
     bernstein_tail,
@@ -36,11 +38,14 @@ __all__ = [
     "bernstein_tail",
     "bernstein_u",
     "bernstein_u_exact",
+    "bound_from_run",
     "compute_bound",
     "estimate_B_h",
     "lipschitz_policy",
     "lipschitz_q",
     "measured_degradation",
     "mujoco_q_lookahead",
+    "sweep_figure",
+    "sweep_severities",
     "tau_for_mask_chain",
 ]

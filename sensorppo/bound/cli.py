@@ -138,6 +138,12 @@ def _check_args(args: BoundArgs) -> None:
         raise ValueError(f"sweep_points must be >= 2, got {args.sweep_points}")
     if not 0.0 < args.sweep_min_pi_x < 1.0:
         raise ValueError(f"sweep_min_pi_x must be in (0, 1), got {args.sweep_min_pi_x}")
+    if args.run is not None:
+        need = 2 if args.measure else 1  # a bootstrap interval needs two paired episodes
+        for name, value, low in (("episodes", args.episodes, need), ("max_steps", args.max_steps, 1),
+                                 ("q_states", args.q_states, 1), ("seed_index", args.seed_index, 0)):
+            if value < low:
+                raise ValueError(f"{name} must be >= {low}, got {value}")
 
 
 def run_bound(args: BoundArgs) -> dict[str, Any]:
@@ -245,7 +251,7 @@ def main_bound(args: BoundArgs) -> int:
     """Evaluate and print (JSON with ``--json``); returns the exit status (2 with a message on bad input)."""
     try:
         result = run_bound(args)
-    except ValueError as err:  # bad input: a one-line message, not a traceback
+    except (ValueError, FileNotFoundError) as err:  # bad input: a one-line message, not a traceback
         print(f"sensorppo bound: error: {err}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2, default=str) if args.json else format_terms(result))

@@ -96,9 +96,11 @@ def check_lru_config(r_min: float, r_max: float, max_phase: float, state_size: i
 class EnsembleLRU(nn.Module):
     """K independent LRUs of width ``H`` and complex state size ``N``.
 
-    Parameters (leading seed axis K): ``nu_log``, ``theta_log``, ``gamma_log`` ``[K, N]``;
-    ``B_re``, ``B_im`` ``[K, H, N]`` and ``C_re``, ``C_im`` ``[K, N, H]`` (stored transposed, as the
-    right operands of the batched matmuls); ``D`` ``[K, H]``.
+    Parameters (leading seed axis K): ``nu_log``, ``theta_log``, ``gamma_log`` ``[K, N]``; ``D``
+    ``[K, H]``; ``B`` ``[K, H, N, 2]`` and ``C`` ``[K, N, 2, H]``, which hold the reference's real and
+    imaginary parts side by side (``B[k, :, :, 0] = B_re[k].T``, ``C[k, :, 1, :] = C_im[k].T``; see the
+    ``B_re``/``B_im``/``C_re``/``C_im`` views). This layout makes ``B u`` and ``Re(C h)`` one real matmul
+    each on ``torch.view_as_real`` data.
     """
 
     def __init__(self, seed_init: SeedInit, width: int, state_size: int, r_min: float, r_max: float,
@@ -110,11 +112,31 @@ class EnsembleLRU(nn.Module):
         self.theta_log = seed_init.param((state_size,), theta_log_init(max_phase))
         # gamma = sqrt(1 - |lambda|^2) at init only; afterwards a free parameter (as in the reference).
         self.gamma_log = nn.Parameter(0.5 * torch.log1p(-torch.exp(-2.0 * torch.exp(self.nu_log.detach()))))
-        self.B_re = seed_init.param((width, state_size), normal(0.0, 1.0 / math.sqrt(2 * width)))
-        self.B_im = seed_init.param((width, state_size), normal(0.0, 1.0 / math.sqrt(2 * width)))
-        self.C_re = seed_init.param((state_size, width), normal(0.0, 1.0 / math.sqrt(state_size)))
-        self.C_im = seed_init.param((state_size, width), normal(0.0, 1.0 / math.sqrt(state_size)))
+        self.B = seed_init.param((width, state_size, 2), normal(0.0, 1.0 / math.sqrt(2 * width)))
+        self.C = seed_init.param((state_size, 2, width), normal(0.0, 1.0 / math.sqrt(state_size)))
         self.D = seed_init.param((width,), normal(0.0, 1.0))
+        # Re(C h) = C_re Re(h) - C_im Im(h): the sign applied to the (re, im) pairs of h.
+        self.register_buffer("_re_minus_im", torch.tensor([1.0, -1.0]), persistent=False)
+
+    @property
+    def B_re(self) -> Tensor:
+        """``[K, N, H]`` view, the reference's ``B_re``."""
+        return self.B[..., 0].transpose(1, 2)
+
+    @property
+    def B_im(self) -> Tensor:
+        """``[K, N, H]`` view, the reference's ``B_im``."""
+        return self.B[..., 1].transpose(1, 2)
+
+    @property
+    def C_re(self) -> Tensor:
+        """``[K, H, N]`` view, the reference's ``C_re``."""
+        return self.C[:, :, 0].transpose(1, 2)
+
+    @property
+    def C_im(self) -> Tensor:
+        """``[K, H, N]`` view, the reference's ``C_im``."""
+        return self.C[:, :, 1].transpose(1, 2)
 
     def diag_lambda(self) -> Tensor:
         """``lambda`` ``[K, N]`` complex64."""
@@ -123,20 +145,16 @@ class EnsembleLRU(nn.Module):
     def forward(self, u: Tensor, h: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
         """``u`` ``[K, T, B, H]`` real, ``h`` ``[K, B, N]`` complex -> (``y`` like ``u``, last ``h``)."""
         k, t_len, b, _ = u.shape
+        n = self.state_size
         flat = u.reshape(k, t_len * b, self.width)
-        gamma = torch.exp(self.gamma_log).unsqueeze(1)
-        # diag(gamma) B u == gamma * (B u): scale the [K, T*B, N] products, not the matrices.
-        bu = torch.complex(torch.bmm(flat, self.B_re) * gamma, torch.bmm(flat, self.B_im) * gamma)
-        bu = bu.view(k, t_len, b, self.state_size)
+        bu = torch.view_as_complex(torch.bmm(flat, self.B.view(k, self.width, 2 * n)).view(k, t_len, b, n, 2))
+        # diag(gamma) B u == gamma * (B u): scale the products, not the matrices.
+        bu = bu * torch.exp(self.gamma_log).view(k, 1, 1, n)
         # Autograd through this short loop is as fast as a hand-written reverse scan (measured).
         hs = linear_scan_forward(bu, h, self.diag_lambda(), keep, resets)
-        h = hs[:, -1]
-        hs = hs.view(k, t_len * b, self.state_size)
-        # Re(C h) = C_re Re(h) - C_im Im(h); D * u is the diagonal skip.
-        # (contiguous copies: bmm on the strided real/imag views falls back to a slow per-seed loop)
-        y = torch.baddbmm(flat * seed_view(self.D, flat), hs.real.contiguous(), self.C_re)
-        y = torch.baddbmm(y, hs.imag.contiguous(), self.C_im, alpha=-1.0)
-        return y.view(k, t_len, b, self.width), h
+        pairs = (torch.view_as_real(hs) * self._re_minus_im).view(k, t_len * b, 2 * n)
+        y = torch.baddbmm(flat * seed_view(self.D, flat), pairs, self.C.view(k, 2 * n, self.width))
+        return y.view(k, t_len, b, self.width), hs[:, -1]
 
 
 class LRUBlock(nn.Module):
@@ -163,7 +181,8 @@ class LRUBlock(nn.Module):
 class LRUEncoder(Encoder):
     """Dense(in -> H) then ``num_layers`` LRU blocks; features = the last block's output ``[.., H]``.
 
-    State: ``{"h": [K, B, layers, 2N]}``, per layer the complex state as ``[Re h (N) | Im h (N)]``.
+    State: ``{"h": [K, B, layers, 2N]}``: per layer the complex state as interleaved (re, im) pairs
+    (``torch.view_as_real`` layout).
     """
 
     stateless = False
@@ -196,11 +215,12 @@ class LRUEncoder(Encoder):
         check_state("lru", state, self.k, x.shape[2], {"h": (self.num_layers, 2 * n)})
         keep, resets = reset_plan(episode_start)
         z = self.encoder(x.transpose(0, 1))  # [K, T, B, H]
+        k, b = self.k, x.shape[2]
         finals = []
         for layer, block in enumerate(self.blocks):
-            s = state["h"][:, :, layer]
-            z, h = block(z, torch.complex(s[..., :n], s[..., n:]), keep, resets)
-            finals.append(torch.cat([h.real, h.imag], dim=-1))
+            h0 = torch.view_as_complex(state["h"][:, :, layer].reshape(k, b, n, 2))
+            z, h = block(z, h0, keep, resets)
+            finals.append(torch.view_as_real(h).reshape(k, b, 2 * n))
         return z.transpose(0, 1), {"h": torch.stack(finals, dim=2)}
 
 

@@ -79,21 +79,24 @@ class _SelectiveScan(torch.autograd.Function):
     def forward(ctx, delta, dx, a, b_sel, c_sel, keep, h0):
         delta, dx, b_sel, c_sel, keep = (v.contiguous() for v in (delta, dx, b_sel, c_sel, keep))
         t_len, k, b, e = delta.shape
-        n = a.shape[-1]
+        n, kb = a.shape[-1], k * b
         a_b = a.unsqueeze(1)  # [K, 1, E, N]
         hs = h0.new_empty((t_len + 1, k, b, e, n))
         hs[0] = h0
         decays = torch.empty_like(hs[1:])
-        y = delta.new_empty((t_len, k * b, 1, e))
+        y = delta.new_empty((t_len, kb, 1, e))
         resets = (keep.reshape(t_len, -1) < 1).any(1).tolist()  # steps with an episode start somewhere
-        for t in range(t_len):
-            decay = torch.exp(delta[t].unsqueeze(-1) * a_b, out=decays[t])
+        h_t, dec_t = hs.unbind(0), decays.unbind(0)
+        steps = zip(delta.unsqueeze(-1).unbind(0), dx.unsqueeze(-1).unbind(0), b_sel.unsqueeze(-2).unbind(0),
+                    c_sel.view(t_len, kb, 1, n).unbind(0), keep.view(t_len, k, b, 1, 1).unbind(0), strict=True)
+        for t, (d_t, x_t, b_t, c_t, keep_t) in enumerate(steps):
+            decay = torch.exp(d_t * a_b, out=dec_t[t])
             if resets[t]:
-                decay.mul_(keep[t].view(k, b, 1, 1))
-            torch.mul(decay, hs[t], out=hs[t + 1])
-            hs[t + 1].addcmul_(dx[t].unsqueeze(-1), b_sel[t].unsqueeze(-2))
+                decay.mul_(keep_t)
+            torch.mul(decay, h_t[t], out=h_t[t + 1])
+            h_t[t + 1].addcmul_(x_t, b_t)
             # y_t^T = C_t^T h_t^T: this form of the bmm is ~4x faster here than h_t @ C_t.
-            torch.bmm(c_sel[t].view(k * b, 1, n), hs[t + 1].view(k * b, e, n).transpose(1, 2), out=y[t])
+            torch.bmm(c_t, h_t[t + 1].view(kb, e, n).transpose(1, 2), out=y[t])
         ctx.save_for_backward(hs, decays, delta, dx, a, b_sel, c_sel)
         return y.view(t_len, k, b, e), hs[t_len].clone()
 
@@ -101,24 +104,30 @@ class _SelectiveScan(torch.autograd.Function):
     def backward(ctx, dy, dh_last):
         hs, decays, delta, dx, a, b_sel, c_sel = ctx.saved_tensors
         t_len, k, b, e = delta.shape
-        n = a.shape[-1]
-        kb, a_b = k * b, a.unsqueeze(1)
+        n, kb = a.shape[-1], k * b
+        a_b = a.unsqueeze(1)
         dy = torch.zeros_like(delta) if dy is None else dy.contiguous()
         carry = torch.zeros_like(hs[0]) if dh_last is None else dh_last.clone()  # dL/dh_t from later steps
         ddelta, ddx = torch.empty_like(delta), torch.empty_like(dx)
         db, dc = torch.empty_like(b_sel), torch.empty_like(c_sel)
         da_kb = torch.zeros_like(hs[0])  # summed over B at the end
         ones = delta.new_ones(n)
+        h_t, dec_t = hs.view(t_len + 1, kb, e, n).unbind(0), decays.unbind(0)
+        dy_row, dy_col = dy.view(t_len, kb, 1, e).unbind(0), dy.unsqueeze(-1).unbind(0)
+        b_row, c_row = b_sel.view(t_len, kb, 1, n).unbind(0), c_sel.unsqueeze(-2).unbind(0)
+        x_row, d_col = dx.view(t_len, kb, 1, e).unbind(0), delta.unsqueeze(-1).unbind(0)
+        ddelta_t, ddx_t = ddelta.view(t_len, -1).unbind(0), ddx.view(t_len, kb, 1, e).unbind(0)
+        db_t, dc_t = db.view(t_len, kb, 1, n).unbind(0), dc.view(t_len, kb, 1, n).unbind(0)
         for t in range(t_len - 1, -1, -1):
-            g = torch.addcmul(carry, dy[t].unsqueeze(-1), c_sel[t].unsqueeze(-2)).view(kb, e, n)
+            g = torch.addcmul(carry, dy_col[t], c_row[t]).view(kb, e, n)
             # Every contraction as row vector @ matrix: batched matrix @ column vector is much slower here.
-            torch.bmm(dy[t].view(kb, 1, e), hs[t + 1].view(kb, e, n), out=dc[t].view(kb, 1, n))
-            torch.bmm(b_sel[t].view(kb, 1, n), g.transpose(1, 2), out=ddx[t].view(kb, 1, e))
-            torch.bmm(dx[t].view(kb, 1, e), g, out=db[t].view(kb, 1, n))
-            carry = decays[t] * g.view(k, b, e, n)  # dL/dh_{t-1}
-            dexp = carry * hs[t]  # dL/d(delta A): decay = keep * exp(delta A) is its own derivative
-            torch.mv((dexp * a_b).view(-1, n), ones, out=ddelta[t].view(-1))  # sum over N, faster as mv
-            da_kb.addcmul_(dexp, delta[t].unsqueeze(-1))
+            torch.bmm(dy_row[t], h_t[t + 1], out=dc_t[t])
+            torch.bmm(b_row[t], g.transpose(1, 2), out=ddx_t[t])
+            torch.bmm(x_row[t], g, out=db_t[t])
+            carry = dec_t[t] * g.view(k, b, e, n)  # dL/dh_{t-1}
+            dexp = carry * h_t[t].view(k, b, e, n)  # dL/d(delta A); decay = keep * exp(delta A) is its derivative
+            torch.mv((dexp * a_b).view(-1, n), ones, out=ddelta_t[t])  # the sum over N, faster as mv
+            da_kb.addcmul_(dexp, d_col[t])
         return ddelta, ddx, da_kb.sum(1), db, dc, None, carry
 
 

@@ -83,12 +83,13 @@ class _VarAttention(nn.Module):
         """``u [K, N, V, T, D]``; ``tok_weight [K, N, 1, T, 1]`` float 0/1 token validity."""
         k_, n, v_, t, d = u.shape
         h, dh = self.heads, d // self.heads
-        qkv = self.qkv(u)
-        count = tok_weight.sum(3, keepdim=True)
-        qk = ((qkv[..., : 2 * d] * tok_weight).sum(3, keepdim=True) / count).view(k_ * n, v_, 2, h, dh)
+        w = self.qkv.weight  # [K, D, 3D], columns q | k | v
+        # The projections have no bias, so mean_t(q_t) = W_q^T mean_t(u_t): pool first, project V vectors.
+        u_mean = (u * tok_weight).sum(3) / tok_weight.sum(3)  # [K, N, V, D]
+        qk = torch.bmm(u_mean.reshape(k_, n * v_, d), w[..., : 2 * d]).view(k_ * n, v_, 2, h, dh)
         q, k = qk.permute(2, 0, 3, 1, 4)  # [K*N, h, V, dh]
-        val = qkv[..., 2 * d :].reshape(k_ * n, v_, t, h, dh).permute(0, 3, 1, 2, 4)
-        val = val.reshape(k_ * n, h, v_, t * dh)
+        val = torch.bmm(u.reshape(k_, -1, d), w[..., 2 * d :]).view(k_ * n, v_, t, h, dh)
+        val = val.permute(0, 3, 1, 2, 4).reshape(k_ * n, h, v_, t * dh)
         out = F.scaled_dot_product_attention(q, k, val, scale=dh**-0.5)
         out = out.view(k_, n, h, v_, t, dh).permute(0, 1, 3, 4, 2, 5).reshape(u.shape)
         return self.drop(self.proj(out))
