@@ -52,6 +52,7 @@ class LoadedRun:
     config: TrainConfig
     agent: Agent
     obs_rms: dict[str, np.ndarray]  # mean, var [K, obs_dim]; count [K]
+    ret_rms: dict[str, np.ndarray]  # reward-normalization statistics (var [K]): critic values are in these units
     global_step: int
     in_dim: int
     act_dim: int
@@ -70,5 +71,6 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     agent = build_agent(cfg, data["in_dim"], data["act_dim"])
     agent.load_state_dict(data["agent"])
     agent.eval()
-    return LoadedRun(run_dir, cfg, agent, data["pipeline"]["obs_rms"], int(data["global_step"]),
+    return LoadedRun(run_dir, cfg, agent, data["pipeline"]["obs_rms"], data["pipeline"]["ret_rms"],
+                     int(data["global_step"]),
                      int(data["in_dim"]), int(data["act_dim"]))

@@ -87,8 +87,10 @@ class _SelectiveScan(torch.autograd.Function):
         y = delta.new_empty((t_len, kb, 1, e))
         resets = (keep.reshape(t_len, -1) < 1).any(1).tolist()  # steps with an episode start somewhere
         h_t, dec_t = hs.unbind(0), decays.unbind(0)
-        steps = zip(delta.unsqueeze(-1).unbind(0), dx.unsqueeze(-1).unbind(0), b_sel.unsqueeze(-2).unbind(0),
-                    c_sel.view(t_len, kb, 1, n).unbind(0), keep.view(t_len, k, b, 1, 1).unbind(0), strict=True)
+        steps = zip(
+            delta.unsqueeze(-1).unbind(0), dx.unsqueeze(-1).unbind(0), b_sel.unsqueeze(-2).unbind(0),
+            c_sel.view(t_len, kb, 1, n).unbind(0), keep.view(t_len, k, b, 1, 1).unbind(0), strict=True,
+        )
         for t, (d_t, x_t, b_t, c_t, keep_t) in enumerate(steps):
             decay = torch.exp(d_t * a_b, out=dec_t[t])
             if resets[t]:
@@ -125,7 +127,7 @@ class _SelectiveScan(torch.autograd.Function):
             torch.bmm(b_row[t], g.transpose(1, 2), out=ddx_t[t])
             torch.bmm(x_row[t], g, out=db_t[t])
             carry = dec_t[t] * g.view(k, b, e, n)  # dL/dh_{t-1}
-            dexp = carry * h_t[t].view(k, b, e, n)  # dL/d(delta A); decay = keep * exp(delta A) is its derivative
+            dexp = carry * h_t[t].view(k, b, e, n)  # dL/d(delta A): keep * exp(delta A) is its own derivative
             torch.mv((dexp * a_b).view(-1, n), ones, out=ddelta_t[t])  # the sum over N, faster as mv
             da_kb.addcmul_(dexp, d_col[t])
         return ddelta, ddx, da_kb.sum(1), db, dc, None, carry

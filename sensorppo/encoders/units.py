@@ -139,15 +139,24 @@ class _DynamicMlp(nn.Module):
         return mix, bias
 
     def forward(self, u: Tensor, tok_weight: Tensor) -> Tensor:
+        """``u [K, N, V, T, D]`` (LN output); ``tok_weight [K, N, 1, T, 1]`` float 0/1 token validity."""
+        k, n, _, t, _ = u.shape
         u = u * tok_weight
         padded = F.pad(u, (0, 0, 1, 1))
-        h = self.conv(torch.cat([padded[..., :-2, :], u, padded[..., 2:, :]], -1)) * tok_weight
+        h = self.conv(torch.cat([padded[..., :-2, :], u, padded[..., 2:, :]], -1))
         mix, bias = self.token_mixer()
+        # Zeroing the masked conv columns before the token mixing = zeroing those columns of the mixing
+        # matrix (per window, [K, N, T, T]); the other half is per token and needs no zeroing.
+        mix = mix.unsqueeze(1) * tok_weight.view(k, n, 1, t)
         half = self.hidden // 2
-        k, t = bias.shape
-        mixed = torch.matmul(mix.view(k, 1, 1, t, t), h[..., :half]) + bias.view(k, 1, 1, t, 1)
-        h = F.gelu(torch.cat([mixed, h[..., half:]], -1))
-        return self.drop(self.fc2(self.drop(h)))
+        mixed = torch.matmul(mix.unsqueeze(2), h[..., :half]) + bias.view(k, 1, 1, t, 1)
+        # GELU and fc2 on the two halves separately (no concatenated copy of the wide activation).
+        g1 = self.drop(F.gelu(mixed)).reshape(k, -1, half)
+        g2 = self.drop(F.gelu(h[..., half:])).reshape(k, -1, self.hidden - half)
+        w2 = self.fc2.weight
+        out = torch.baddbmm(self.fc2.bias.unsqueeze(1), g1, w2[:, :half])
+        out = torch.baddbmm(out, g2, w2[:, half:])
+        return self.drop(out.view(u.shape))
 
 
 class _Block(nn.Module):

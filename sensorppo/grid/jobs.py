@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +52,6 @@ class Job:
     eval_failures: tuple[str, ...] = ("none", "paper")
     eval_episodes: int = 100
     eval_seed: int = 1_000_000
-    meta: dict[str, Any] = field(default_factory=dict)
 
     @property
     def num_seeds(self) -> int:
@@ -113,11 +112,16 @@ def _try_lock(run_dir: Path) -> int | None:
     except BlockingIOError:
         os.close(fd)
         return None
+    except OSError:
+        # A filesystem without flock (e.g. Lustre mounted without it): run unlocked; liveness then
+        # rests on job.json alone.
+        pass
     return fd
 
 
 def _unlock(fd: int) -> None:
-    fcntl.flock(fd, fcntl.LOCK_UN)
+    with contextlib.suppress(OSError):
+        fcntl.flock(fd, fcntl.LOCK_UN)
     os.close(fd)
 
 
