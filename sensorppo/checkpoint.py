@@ -8,6 +8,7 @@ format, so evaluation can load either.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,9 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def build_agent(cfg: TrainConfig, in_dim: int, act_dim: int) -> Agent:
     """The agent a config describes (weights initialized from the config's seeds)."""
-    return Agent(cfg.seeds, in_dim, act_dim, encoder=cfg.encoder, arch=cfg.arch, preset=cfg.preset,
+    # UniTS splits its input into features and mask bits only when the mask is appended.
+    arch = dataclasses.replace(cfg.arch, units_has_mask=cfg.mask_appended)
+    return Agent(cfg.seeds, in_dim, act_dim, encoder=cfg.encoder, arch=arch, preset=cfg.preset,
                  init_log_std=cfg.init_log_std)
 
 

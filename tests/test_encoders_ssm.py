@@ -98,9 +98,10 @@ def test_mamba_matches_reference_without_resets():
                 torch.testing.assert_close(y[:, k, b], mamba_reference(enc, k, x[:, k, b]), **TOL)
 
 
-def test_mamba_resets_equal_restart_from_zero_state():
+@pytest.mark.parametrize("d_conv", [4, 2, 1])
+def test_mamba_resets_equal_restart_from_zero_state(d_conv):
     """A start in mid-segment equals a fresh run: neither h nor conv taps of the old episode leak."""
-    enc = _build("mamba", MAMBA_CFG)
+    enc = _build("mamba", dataclasses.replace(MAMBA_CFG, mamba_d_conv=d_conv))
     x = _inputs(len(SEEDS), seed=1)
     x[:6] *= 10.0  # loud previous episodes so that any leak is visible
     starts = torch.zeros(T, len(SEEDS), B, dtype=torch.bool)
@@ -139,7 +140,7 @@ def test_mamba_conv_taps_match_conv1d_without_resets():
     starts = torch.zeros(k, T, B, dtype=torch.bool)
     taps, _ = conv_tap_masks(starts, m.d_conv)
     with torch.no_grad():
-        ours = m._conv(xi, torch.zeros(k, m.d_conv - 1, B, m.d_inner), taps)
+        ours = m._conv(torch.cat([torch.zeros(k, m.d_conv - 1, B, m.d_inner), xi], 1), taps)
         for s in range(k):
             seq = xi[s].permute(1, 2, 0)  # [B, E, T]
             ref = F.conv1d(seq, m.conv_weight[s].unsqueeze(1), m.conv_bias[s], padding=m.d_conv - 1,
@@ -367,3 +368,19 @@ def test_selective_scan_backward_matches_autograd():
     g2 = torch.autograd.grad((y2 * w).sum() + h2.sum(), leaves)
     for a, b_ in zip(g1, g2, strict=True):
         torch.testing.assert_close(a, b_)
+
+
+@pytest.mark.parametrize("name,cfg", [("mamba", MAMBA_CFG), ("linoss", LINOSS_CFG)])
+def test_bad_inputs_are_named(name, cfg):
+    enc = _build(name, cfg)
+    x = _inputs(len(SEEDS))
+    starts = torch.zeros(T, len(SEEDS), B, dtype=torch.bool)
+    state = enc.initial_state(B)
+    with pytest.raises(ValueError, match="x must be"):
+        enc(x[..., :-1], state, starts)
+    with pytest.raises(ValueError, match="episode_start must be"):
+        enc(x, state, starts.float())
+    with pytest.raises(ValueError, match="state"):
+        enc(x, enc.initial_state(B + 1), starts)
+    with pytest.raises(ValueError, match="state keys"):
+        enc(x, {}, starts)

@@ -108,8 +108,15 @@ def test_unfold_rejects_bad_shapes():
     state = {"window": torch.zeros(1, 2, (L - 1) * 3), "valid": torch.zeros(1, 2, L - 1)}
     with pytest.raises(ValueError, match="episode_start"):
         unfold_windows(x, state, torch.zeros(4, 1, 3, dtype=torch.bool), L)
+    starts = torch.zeros(4, 1, 2, dtype=torch.bool)
+    with pytest.raises(ValueError, match="episode_start"):
+        unfold_windows(x, state, starts.float(), L)
     with pytest.raises(ValueError, match="window state"):
-        unfold_windows(x, {"valid": state["valid"]}, torch.zeros(4, 1, 2, dtype=torch.bool), L)
+        unfold_windows(x, {"valid": state["valid"]}, starts, L)
+    with pytest.raises(ValueError, match="'window' must have shape"):
+        unfold_windows(x, {**state, "window": torch.zeros(1, 2, L * 3)}, starts, L)
+    with pytest.raises(ValueError, match="T >= 1"):
+        unfold_windows(x[:0], state, starts[:0], L)
 
 
 # ---------------------------------------------------------------- transformer known answers

@@ -144,14 +144,15 @@ class StackedCellEncoder(Encoder):
                 in_dim if layer == 0 else self.hidden_size,
                 self.hidden_size,
                 self.gates,
-                self._bias_ih_init(),
+                self._bias_ih_init(cfg),
                 constant(0.0),
             )
             for layer in range(self.num_layers)
         )
         self.out_dim = self.hidden_size
 
-    def _bias_ih_init(self) -> InitFn:
+    def _bias_ih_init(self, cfg: EncoderConfig) -> InitFn:
+        """Init of ``bias_ih`` (``bias_hh`` always starts at zero)."""
         return constant(0.0)
 
     def initial_state(self, batch: int) -> State:

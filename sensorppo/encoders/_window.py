@@ -69,16 +69,21 @@ def unfold_windows(
         always True, valid slots always a suffix), and the new state (the last ``L - 1`` observations,
         validity relative to the last step, invalid rows zeroed).
     """
-    if x.dim() != 4:
-        raise ValueError(f"x must be [T, K, B, D], got shape {tuple(x.shape)}")
+    if x.dim() != 4 or x.shape[0] < 1:
+        raise ValueError(f"x must be [T >= 1, K, B, D], got shape {tuple(x.shape)}")
     t_len, k, b, d = x.shape
-    if episode_start.shape != (t_len, k, b):
+    if episode_start.shape != (t_len, k, b) or episode_start.dtype != torch.bool:
         raise ValueError(
-            f"episode_start must be [T, K, B] = {(t_len, k, b)}, got {tuple(episode_start.shape)}"
+            f"episode_start must be a bool tensor [T, K, B] = {(t_len, k, b)}, "
+            f"got {episode_start.dtype} {tuple(episode_start.shape)}"
         )
     missing = {"window", "valid"} - state.keys()
     if missing:
         raise ValueError(f"window state lacks {sorted(missing)}; build it with initial_state()")
+    want = {"window": (k, b, (window - 1) * d), "valid": (k, b, window - 1)}
+    for key, shape in want.items():
+        if tuple(state[key].shape) != shape:
+            raise ValueError(f"window state {key!r} must have shape {shape}, got {tuple(state[key].shape)}")
     prev = state["window"].view(k, b, window - 1, d)
     prev_valid = state["valid"] > 0.5
     seq = torch.cat([prev, x.permute(1, 2, 0, 3)], dim=2)  # S: [K, B, L-1+T, D]

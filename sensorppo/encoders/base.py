@@ -43,7 +43,8 @@ class EncoderConfig:
     num_heads: int = 2
     """Attention heads (Transformer, GTrXL, UniTS)."""
     ff_size: int | None = None
-    """Feed-forward width of attention blocks; default 4 x hidden_size (PyTorch's layer default is 2048)."""
+    """Feed-forward width of attention blocks; default 4 x hidden_size (PyTorch's layer default is 2048;
+    UniTS: 8 x hidden_size)."""
     dropout: float | None = None
     """Encoder dropout in PPO updates; default per encoder (Transformer/UniTS 0.1, others 0). Rollouts never use it."""
     activation: str = "tanh"
@@ -57,7 +58,16 @@ class EncoderConfig:
     prompt_tokens: int = 6
     """UniTS learnable prompt tokens per variable."""
     units_instance_norm: str = "none"
-    """UniTS per-window instance norm: none | masked | detached (see docs/encoders.md)."""
+    """UniTS per-window instance norm: none | masked | detached (see docs/encoders/units.md)."""
+    units_has_mask: bool = True
+    """UniTS: the input is [features; mask] (set from the run's append_mask); False: no mask half."""
+    units_mask_as_channel: bool = True
+    """UniTS: one variable per sensor with a (value, mask) 2-channel patch; False: every input column is a variable."""
+    units_pool: str = "flatten"
+    """UniTS output: flatten (learned projection of the V*D per-variable features) | mean."""
+    transformer_align: str = "right"
+    """Transformer window slot alignment: right ("now" is slot L-1) | left (valid tokens first, the paper's
+    rolled buffer)."""
     lru_r_min: float = 0.9
     lru_r_max: float = 0.999
     lru_max_phase: float = 6.28

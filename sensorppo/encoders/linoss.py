@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.mamba import check_inputs
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
     EnsembleLinear,
@@ -71,27 +72,29 @@ class LinOSSLayer(nn.Module):
         c = torch.complex(self.C[:, :p], -self.C[:, p:]).transpose(1, 2)
         return b, c
 
-    def forward(self, u: Tensor, w: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
-        """``u`` [K, T, B, H]; ``w`` [K, B, 4P] = [z (2P); y (2P)]; ``keep`` [K, T, B], 0 at episode starts.
-
-        Returns (output [K, T, B, H], new w)."""
+    def forward(self, u: Tensor, w: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
+        """``u`` [K, T, B, H]; ``w`` [K, B, 4P] = [z (2P); y (2P)]; ``keep`` [K, T, B, 1], 0 at episode
+        starts; ``resets[t]`` is True where step t has a start in any stream. Returns (out [K, T, B, H], w)."""
         k, t_len, b, _ = u.shape
-        m11, m12, m21, m22, f1, f2 = (torch.cat([v, v], -1) for v in self.transition())  # [K, 2P]
-        bu = torch.bmm(u.reshape(k, t_len * b, self.width), self.B).view(k, t_len, b, -1)
-        drive_z, drive_y = bu * f1.view(k, 1, 1, -1), bu * f2.view(k, 1, 1, -1)
-        # Reset: M_t = 0 where s_t = 1, so w_t = F_t. Fold keep into M once for all steps.
-        m = torch.stack([m11, m12, m21, m22]).view(4, k, 1, 1, -1) * keep.view(1, k, t_len, b, 1)
-        z, y = w.split(2 * self.state, dim=-1)
+        p2 = 2 * self.state
+        m11, m12, m21, m22, f1, f2 = (torch.cat([v, v], -1).unsqueeze(1) for v in self.transition())
+        # Both drives F_t = [f1; f2] * (B u_t) from one matmul: scale the columns of B, not the activations.
+        w_in = torch.cat([self.B * f1, self.B * f2], -1)  # [K, H, 4P]
+        drive = torch.bmm(u.reshape(k, t_len * b, self.width), w_in).view(k, t_len, b, 2 * p2)
+        z, y = w.split(p2, dim=-1)
         ys = []
         # unbind, not indexing: the backward of t slices would fill a full-size zero gradient per step.
-        steps = zip(drive_z.unbind(1), drive_y.unbind(1), *(mi.unbind(1) for mi in m), strict=True)
-        for dz, dy, m11_t, m12_t, m21_t, m22_t in steps:
+        drive_z, drive_y = drive.split(p2, -1)
+        steps = zip(drive_z.unbind(1), drive_y.unbind(1), keep.unbind(1), strict=True)
+        for t, (dz, dy, keep_t) in enumerate(steps):
+            if resets[t]:  # M_t = 0 where s_t = 1, so w_t = F_t; the same as zeroing w_{t-1} there
+                z, y = z * keep_t, y * keep_t
             z, y = (
-                torch.addcmul(torch.addcmul(dz, m11_t, z), m12_t, y),
-                torch.addcmul(torch.addcmul(dy, m21_t, z), m22_t, y),
+                torch.addcmul(torch.addcmul(dz, m11, z), m12, y),
+                torch.addcmul(torch.addcmul(dy, m21, z), m22, y),
             )
             ys.append(y)
-        out = torch.bmm(torch.stack(ys, 1).view(k, t_len * b, -1), self.C).view(k, t_len, b, self.width)
+        out = torch.bmm(torch.stack(ys, 1).view(k, t_len * b, p2), self.C).view(k, t_len, b, self.width)
         out = torch.addcmul(out, u, self.D.view(k, 1, 1, -1))
         return out, torch.cat([z, y], -1)
 
@@ -107,8 +110,8 @@ class LinOSSBlock(nn.Module):
         self.glu = EnsembleLinear(seed_init, width, 2 * width, weight_init=lin, bias_init=lin)
         self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
 
-    def forward(self, x: Tensor, w: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
-        v, w = self.ssm(self.norm(x), w, keep)
+    def forward(self, x: Tensor, w: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
+        v, w = self.ssm(self.norm(x), w, keep, resets)
         v = self.drop(F.gelu(v, approximate="tanh"))
         g1, g2 = self.glu(v).chunk(2, dim=-1)
         return x + self.drop(g1 * torch.sigmoid(g2)), w
@@ -138,7 +141,7 @@ class LinOSSEncoder(Encoder):
             raise ValueError(f"linoss: unknown linoss_discretization {disc!r}; allowed: {allowed}")
         if not 0.0 <= drop < 1.0:
             raise ValueError(f"linoss: dropout must be in [0, 1), got {drop!r}")
-        self.k, self.num_layers, self.state_size = seed_init.k, layers, p_state
+        self.k, self.in_dim, self.num_layers, self.state_size = seed_init.k, in_dim, layers, p_state
         lin = torch_default_linear(in_dim)
         self.embed = EnsembleLinear(seed_init, in_dim, h, weight_init=lin, bias_init=lin)
         self.blocks = nn.ModuleList(LinOSSBlock(seed_init, h, p_state, disc, drop) for _ in range(layers))
@@ -148,11 +151,14 @@ class LinOSSEncoder(Encoder):
         return {"w": torch.zeros(self.k, batch, self.num_layers, 4 * self.state_size)}
 
     def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
-        keep = (~episode_start.transpose(0, 1)).float()  # [K, T, B]
+        check_inputs("linoss", x, state, episode_start, self.in_dim, self.initial_state(0))
+        starts = episode_start.transpose(0, 1)  # [K, T, B]
+        keep = (~starts).float().unsqueeze(-1)
+        resets = starts.any(2).any(0).tolist()
         hid = self.embed(x.transpose(0, 1))
         ws = []
         for i, block in enumerate(self.blocks):
-            hid, w_i = block(hid, state["w"][:, :, i], keep)
+            hid, w_i = block(hid, state["w"][:, :, i], keep, resets)
             ws.append(w_i)
         return hid.transpose(0, 1), {"w": torch.stack(ws, 2)}
 

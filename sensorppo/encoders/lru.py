@@ -178,6 +178,13 @@ class LRUBlock(nn.Module):
         return x + F.dropout(v, self.dropout, self.training), h
 
 
+def _as_complex(pairs: Tensor) -> Tensor:
+    """``[..., 2]`` (re, im) pairs -> complex, as a view when the memory layout allows one."""
+    if pairs.storage_offset() % 2 or pairs.stride(-1) != 1:
+        pairs = pairs.clone(memory_format=torch.contiguous_format)
+    return torch.view_as_complex(pairs)
+
+
 class LRUEncoder(Encoder):
     """Dense(in -> H) then ``num_layers`` LRU blocks; features = the last block's output ``[.., H]``.
 
@@ -218,7 +225,7 @@ class LRUEncoder(Encoder):
         k, b = self.k, x.shape[2]
         finals = []
         for layer, block in enumerate(self.blocks):
-            h0 = torch.view_as_complex(state["h"][:, :, layer].reshape(k, b, n, 2))
+            h0 = _as_complex(state["h"][:, :, layer].reshape(k, b, n, 2))
             z, h = block(z, h0, keep, resets)
             finals.append(torch.view_as_real(h).reshape(k, b, 2 * n))
         return z.transpose(0, 1), {"h": torch.stack(finals, dim=2)}

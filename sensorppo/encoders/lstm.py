@@ -18,11 +18,11 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from sensorppo.encoders._recurrent import GateWeights, StackedCellEncoder, needs_grad, previous_states
-from sensorppo.encoders.base import register_encoder
+from sensorppo.encoders.base import EncoderConfig, register_encoder
 from sensorppo.nn.ensemble import InitFn
 
 FORGET_BIAS = 1.0
-"""Initial forget-gate bias (put in ``bias_ih``; ``bias_hh`` starts at zero, so the sum is 1.0)."""
+"""Default initial forget-gate bias (``cfg.lstm_forget_bias``); it goes in ``bias_ih``, ``bias_hh`` starts at 0."""
 
 
 def _forget_bias_init(value: float) -> InitFn:
@@ -118,8 +118,8 @@ class LSTMEncoder(StackedCellEncoder):
     gates = 4
     state_keys = ("h", "c")
 
-    def _bias_ih_init(self) -> InitFn:
-        return _forget_bias_init(FORGET_BIAS)
+    def _bias_ih_init(self, cfg: EncoderConfig) -> InitFn:
+        return _forget_bias_init(float(getattr(cfg, "lstm_forget_bias", FORGET_BIAS)))
 
     def _input_bias(self, cell: GateWeights) -> Tensor:
         # Every LSTM gate is a plain sum, so both biases fold into the batched input projection.

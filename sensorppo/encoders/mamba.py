@@ -46,6 +46,23 @@ def _s4d_real_log(t: Tensor, g: torch.Generator) -> None:
     t.copy_(torch.log(torch.arange(1, n + 1, dtype=t.dtype)).expand_as(t))
 
 
+def check_inputs(name: str, x: Tensor, state: State, episode_start: Tensor, in_dim: int, like: State) -> None:
+    """Raise a ValueError naming the bad input unless x ``[T, K, B, in_dim]``, episode_start ``[T, K, B]``
+    bool and every state tensor ``[K, B, ...]`` match the shapes of ``like`` (an ``initial_state(0)``)."""
+    k = next(iter(like.values())).shape[0]
+    if x.dim() != 4 or x.shape[1] != k or x.shape[3] != in_dim:
+        raise ValueError(f"{name}: x must be [T, K={k}, B, D={in_dim}], got {tuple(x.shape)}")
+    if episode_start.shape != x.shape[:3] or episode_start.dtype != torch.bool:
+        raise ValueError(f"{name}: episode_start must be bool {tuple(x.shape[:3])}, "
+                         f"got {episode_start.dtype} {tuple(episode_start.shape)}")
+    if state.keys() != like.keys():
+        raise ValueError(f"{name}: state keys must be {sorted(like)}, got {sorted(state)}")
+    for key, ref in like.items():
+        want = (k, x.shape[2], *ref.shape[2:])
+        if tuple(state[key].shape) != want:
+            raise ValueError(f"{name}: state[{key!r}] must be {want}, got {tuple(state[key].shape)}")
+
+
 def conv_tap_masks(starts: Tensor, d_conv: int) -> tuple[list[Tensor], Tensor]:
     """Validity of the causal conv taps under episode resets.
 
@@ -168,16 +185,14 @@ class MambaMixer(nn.Module):
         bound = 1.0 / math.sqrt(e) / math.sqrt(n_layers)
         self.out_proj = EnsembleLinear(seed_init, e, d_model, bias=False, weight_init=uniform(-bound, bound))
 
-    def _conv(self, x: Tensor, carry: Tensor, taps: list[Tensor]) -> Tensor:
-        """Causal depthwise conv over ``[carry; x]`` with the cross-episode taps masked out."""
-        k, e, kc = x.shape[0], self.d_inner, self.d_conv
+    def _conv(self, xp: Tensor, taps: list[Tensor]) -> Tensor:
+        """Causal depthwise conv over ``xp = [carried d_conv-1 steps; x]`` with cross-episode taps masked."""
+        k, e, kc = xp.shape[0], self.d_inner, self.d_conv
+        t_len = xp.shape[1] - (kc - 1)
         w = self.conv_weight.view(k, 1, 1, e, kc)
-        acc = torch.addcmul(self.conv_bias.view(k, 1, 1, e), x, w[..., kc - 1])
-        if kc > 1:
-            xp = torch.cat([carry, x], 1)
-            t_len = x.shape[1]
-            for i in range(kc - 1):
-                acc = torch.addcmul(acc, xp[:, i : i + t_len] * taps[i], w[..., i])
+        acc = torch.addcmul(self.conv_bias.view(k, 1, 1, e), xp[:, kc - 1 :], w[..., kc - 1])
+        for i in range(kc - 1):
+            acc = torch.addcmul(acc, xp[:, i : i + t_len] * taps[i], w[..., i])
         return acc
 
     def forward(
@@ -188,7 +203,8 @@ class MambaMixer(nn.Module):
         k, t_len, b, _ = u.shape
         e, n = self.d_inner, self.d_state
         x, z = self.in_proj(u).split(e, dim=-1)
-        xc = F.silu(self._conv(x, conv_state, taps))
+        xp = torch.cat([conv_state, x], 1) if self.d_conv > 1 else x
+        xc = F.silu(self._conv(xp, taps))
         dt_in, b_sel, c_sel = self.x_proj(xc).split([self.dt_rank, n, n], dim=-1)
         # softplus and exp(delta * A) in fp32 (the encoder is fp32 throughout).
         delta = F.softplus(self.dt_proj(dt_in).float())
@@ -197,11 +213,8 @@ class MambaMixer(nn.Module):
         y, h = selective_scan(tm[0], tm[1], a, tm[2], tm[3], tm[4], h)
         y = torch.addcmul(y.transpose(0, 1), xc, self.D.view(k, 1, 1, e))
         out = self.out_proj(y * F.silu(z))
-        if self.d_conv > 1:
-            new_conv = torch.cat([conv_state, x], 1)[:, t_len:] * export
-        else:
-            new_conv = conv_state
-        return out, new_conv, h
+        # The last d_conv-1 pre-conv inputs, zeroed where they precede the last step's episode.
+        return out, xp[:, t_len:] * export, h
 
 
 class MambaEncoder(Encoder):
@@ -228,7 +241,7 @@ class MambaEncoder(Encoder):
                 raise ValueError(f"mamba: {field} must be an integer >= 1, got {value!r}")
         if not 0.0 <= p < 1.0:
             raise ValueError(f"mamba: dropout must be in [0, 1), got {p!r}")
-        self.k, self.num_layers, self.d_conv = seed_init.k, layers, d_conv
+        self.k, self.in_dim, self.num_layers, self.d_conv = seed_init.k, in_dim, layers, d_conv
         self.d_inner, self.d_state = expand * h, n
         self.embed = EnsembleLinear(seed_init, in_dim, h, weight_init=torch_default_linear(in_dim),
                                     bias_init=torch_default_linear(in_dim))
@@ -248,6 +261,7 @@ class MambaEncoder(Encoder):
         }
 
     def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
+        check_inputs("mamba", x, state, episode_start, self.in_dim, self.initial_state(0))
         t_len, k, b, _ = x.shape
         e, n, kc = self.d_inner, self.d_state, self.d_conv
         starts = episode_start.transpose(0, 1)  # [K, T, B]

@@ -65,8 +65,8 @@ class TransformerEncoder(Encoder):
     def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"transformer expects {self.in_dim} input features, got {x.shape[-1]}")
-        t_len, k, b, _ = x.shape
         tokens, valid, new_state = unfold_windows(x, state, episode_start, self.window)
+        t_len, k, b, _ = x.shape
         n = b * t_len
         valid = valid.reshape(k, n, self.window)
         h = self.encode_windows(tokens.reshape(k, n, self.window, self.in_dim), valid)

@@ -36,7 +36,7 @@ def _linear(seed_init: SeedInit, i: int, o: int, bias: bool = True) -> EnsembleL
 
 def _heads(x: Tensor, heads: int) -> Tensor:
     """``[K, N, V, T, D] -> [K*N*V, heads, T, D/heads]``."""
-    *lead, t, d = x.shape
+    t, d = x.shape[-2:]
     return x.reshape(-1, t, heads, d // heads).transpose(1, 2)
 
 
@@ -253,8 +253,8 @@ class UnitsEncoder(Encoder):
     def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"units expects {self.in_dim} input features, got {x.shape[-1]}")
-        t_len, k, b, _ = x.shape
         tokens, valid, new_state = unfold_windows(x, state, episode_start, self.window)
+        t_len, k, b, _ = x.shape
         n = b * t_len
         windows = tokens.reshape(k, n, self.window, self.in_dim)
         feats = self.encode_windows(windows, valid.reshape(k, n, self.window))

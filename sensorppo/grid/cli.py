@@ -6,6 +6,7 @@ done; 1: some job failed; 2: invalid spec or arguments; 130: interrupted).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -23,7 +24,6 @@ from sensorppo.grid.spec import (
     expand_jobs,
     load_spec,
     seed_chunks,
-    spec_to_dict,
     with_overrides,
 )
 
@@ -133,7 +133,7 @@ def run_grid(args: GridArgs) -> int:
         print(estimate_cost(todo, workers, args.cpus_per_job).text())
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    (out / "grid.json").write_text(json.dumps({"spec": spec_to_dict(spec), "backend": args.backend,
+    (out / "grid.json").write_text(json.dumps({"spec": dataclasses.asdict(spec), "backend": args.backend,
                                                "jobs": [j.name for j in jobs]}, indent=2) + "\n")
     try:
         backend = make_backend(args, out)

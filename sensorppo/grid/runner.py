@@ -232,13 +232,15 @@ class Estimate:
         lines = [f"[grid] cost estimate: EXTRAPOLATED from a short measured training on {self.env} "
                  "(2 iterations per encoder, steady-state iteration timed); other envs, machine load and "
                  "learning dynamics change it (Ant is slower than Hopper)"]
-        for r in self.rows:
-            lines.append(f"[grid]   {r['encoder']:<12} {r['sps']:>9,.0f} steps/s per process "
-                         f"({r['num_seeds']} seeds)  {r['jobs']:>3} jobs  {r['core_hours']:8.2f} core-h "
-                         f"(eval <= {r['eval_core_hours']:.2f})")
+        lines += [row_text(r) for r in self.rows]
         lines.append(f"[grid]   total ~{self.core_hours:,.2f} core-hours; ~{self.wall_hours:,.2f} h wall "
                      f"on {self.workers} workers if perfectly packed")
         return "\n".join(lines)
+
+
+def row_text(r: dict[str, Any]) -> str:
+    return (f"[grid]   {r['encoder']:<12} {r['sps']:>9,.0f} steps/s per process ({r['num_seeds']} seeds)  "
+            f"{r['jobs']:>3} jobs  {r['core_hours']:8.2f} core-h (eval <= {r['eval_core_hours']:.2f})")
 
 
 def _measure(job: Job, steps: int) -> tuple[float, float]:
@@ -291,5 +293,6 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
         rows.append({"encoder": encoder, "sps": sps, "num_seeds": probe.num_seeds, "jobs": len(mine),
                      "core_hours": (train_s + eval_s) * cpus_per_job / 3600,
                      "eval_core_hours": eval_s * cpus_per_job / 3600})
+        echo(row_text(rows[-1]))
     core_hours = sum(r["core_hours"] for r in rows)
     return Estimate(env, rows, core_hours, core_hours / (max(workers, 1) * cpus_per_job), workers)

@@ -155,7 +155,7 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
     bad_eval = sorted(set(ev) - set(EVAL_KEYS))
     if bad_eval:
         raise SpecError(f"{source}: unknown [eval] key(s) {bad_eval}; known: {', '.join(EVAL_KEYS)}")
-    spec = GridSpec(
+    return GridSpec(
         name=str(data.get("name", default_name)),
         description=str(data.get("description", "")),
         envs=_str_list(data["envs"], "envs", source),
@@ -169,7 +169,6 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
         eval_failures=_str_list(ev.get("failures", ["none", "paper"]), "eval.failures", source),
         eval_seed=_int(ev.get("seed", 1_000_000), "eval.seed", source, 0),
     )
-    return spec
 
 
 # ---------------------------------------------------------------- train table checks
@@ -372,10 +371,6 @@ def seed_chunks(seeds: Sequence[int], per_job: int) -> list[tuple[int, int]]:
     return [(c[0], len(c)) for c in chunks]
 
 
-def _dir_part(text: str) -> str:
-    return text.replace("/", "_").replace(":", "_")
-
-
 def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job]:
     """All jobs of ``spec`` under grid directory ``out``, each with a constructed (validated) TrainConfig."""
     from sensorppo.config import TrainConfig
@@ -385,10 +380,11 @@ def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job
     out = Path(out)
     jobs = []
     for env in spec.envs:
+        env_dir = env.replace("/", "_").replace(":", "_")
         for encoder in spec.encoders:
             for failure in spec.failures:
                 for first, count in seed_chunks(spec.seeds, spec.seeds_per_job):
-                    name = f"{_dir_part(env)}/{encoder}/{failure}/seeds-{first}-{first + count - 1}"
+                    name = f"{env_dir}/{encoder}/{failure}/seeds-{first}-{first + count - 1}"
                     values = {**spec.train, "env": env, "encoder": encoder, "failure": failure,
                               "seed": first, "num_seeds": count, "total_steps": spec.total_steps,
                               "run_dir": str(out / name)}
@@ -400,8 +396,3 @@ def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job
                                     eval_failures=spec.eval_failures, eval_episodes=spec.eval_episodes,
                                     eval_seed=spec.eval_seed))
     return jobs
-
-
-def spec_to_dict(spec: GridSpec) -> dict[str, Any]:
-    """A JSON-ready view of the resolved spec (written to ``OUT/grid.json``)."""
-    return dataclasses.asdict(spec)

@@ -1,0 +1,507 @@
+"""Throughput benchmark: environment steps per second of sensorppo, its peers and the env ceiling.
+
+One invocation measures every configuration (Stable-Baselines3 PPO and sb3-contrib RecurrentPPO, each
+sensorppo encoder at each seed count, the env pipeline alone and raw gymnasium) on Hopper-v4 with the
+paper's PPO settings, each in a fresh subprocess (``--one CONFIG_JSON``), interleaved over repeats, and
+writes medians, ratios and targets to ``OUT/throughput.json`` and ``OUT/throughput.md``.
+See benchmarks/README.md for what each row and ratio means.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+import warnings
+from collections.abc import Iterator
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+ENV_ID = "Hopper-v4"
+ENCODERS = ("mlp", "mlp-cleanrl", "gru", "lstm", "lru", "transformer", "gtrxl", "units", "mamba", "linoss")
+PEERS = ("sb3-ppo", "sb3-recurrentppo")
+MINIBATCHES = 32
+RESULT_TAG = "THROUGHPUT-RESULT "
+DISTRIBUTIONS = ("torch", "gymnasium", "mujoco", "numpy", "stable-baselines3", "sb3-contrib", "sensorppo",
+                 "pyinstrument")
+# (label, numerator, denominator, target or None for information only); {K} is the largest seed count.
+RATIOS = (
+    ("MLP K={K} / SB3 PPO", "sensorppo/mlp/K{K}", "sb3-ppo", 10.0),
+    ("MLP K={K} / env pipeline K={K}", "sensorppo/mlp/K{K}", "env-pipeline/K{K}", 0.5),
+    ("MLP (cleanrl preset) K={K} / SB3 PPO", "sensorppo/mlp-cleanrl/K{K}", "sb3-ppo", None),
+    ("GRU K={K} / RecurrentPPO", "sensorppo/gru/K{K}", "sb3-recurrentppo", 10.0),
+    ("LSTM K={K} / RecurrentPPO", "sensorppo/lstm/K{K}", "sb3-recurrentppo", 10.0),
+    ("Transformer K={K} / SB3 PPO", "sensorppo/transformer/K{K}", "sb3-ppo", 1.0),
+    ("GTrXL K={K} / SB3 PPO", "sensorppo/gtrxl/K{K}", "sb3-ppo", 1.0),
+    ("UniTS K={K} / SB3 PPO", "sensorppo/units/K{K}", "sb3-ppo", 1.0),
+    ("LRU K={K} / RecurrentPPO", "sensorppo/lru/K{K}", "sb3-recurrentppo", None),
+    ("Mamba K={K} / RecurrentPPO", "sensorppo/mamba/K{K}", "sb3-recurrentppo", None),
+    ("LinOSS K={K} / RecurrentPPO", "sensorppo/linoss/K{K}", "sb3-recurrentppo", None),
+)
+
+
+# ======================================================================================================
+# Measurement of one configuration (runs in the child process)
+# ======================================================================================================
+
+@contextlib.contextmanager
+def timed_section(out: dict[str, Any], profile: bool) -> Iterator[None]:
+    """Record wall and CPU seconds of the block in ``out``; with ``profile``, also a pyinstrument profile."""
+    profiler = None
+    if profile:
+        from pyinstrument import Profiler
+
+        profiler = Profiler()
+        profiler.start()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    try:
+        yield
+    finally:
+        out["wall_s"] = time.perf_counter() - wall0
+        out["cpu_s"] = time.process_time() - cpu0
+        if profiler is not None:
+            profiler.stop()
+            out["profile_text"] = profiler.output_text(unicode=False, color=False)
+
+
+def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
+    """K seeds of one encoder through ``Trainer.rollout`` and ``ppo_update``, rollout and update timed apart."""
+    import torch
+
+    from sensorppo.checkpoint import build_agent
+    from sensorppo.config import TrainConfig
+    from sensorppo.ppo.update import ppo_update
+    from sensorppo.train import Trainer, check_config
+
+    torch.set_num_threads(1)
+    encoder, preset = ("mlp", "cleanrl") if c["encoder"] == "mlp-cleanrl" else (c["encoder"], "paper")
+    tmp = Path(tempfile.mkdtemp(prefix="sensorppo-bench-"))
+    iterations = c["iterations"] + int(c["warmup"])
+    cfg = TrainConfig(env=ENV_ID, encoder=encoder, preset=preset, failure="paper", num_seeds=c["seeds"],
+                      num_steps=c["num_steps"], update_epochs=c["epochs"], num_minibatches=c["minibatches"],
+                      total_steps=c["num_steps"] * iterations, run_dir=str(tmp), tensorboard=False,
+                      progress=False)
+    out: dict[str, Any] = {}
+    # Shrunk rollouts (--quick) can hold fewer segments than minibatches; use the largest count that fits.
+    if not build_agent(dataclasses.replace(cfg, num_seeds=1), 4, 1).stateless:
+        fitted = math.gcd(cfg.num_minibatches, cfg.num_steps // cfg.seq_len)
+        if fitted != cfg.num_minibatches:
+            out["note"] = f"num_minibatches {cfg.num_minibatches} -> {fitted} (segments of a rollout)"
+            cfg = dataclasses.replace(cfg, num_minibatches=fitted)
+    params, _ = check_config(cfg)
+    trainer = Trainer(cfg, tmp, params)
+    k = trainer.k
+    out["params_per_seed"] = sum(p.numel() for p in trainer.agent.parameters()) // k
+    out["num_minibatches"] = cfg.num_minibatches
+
+    def iteration(i: int) -> tuple[float, float]:
+        t0 = time.perf_counter()
+        trainer.rollout()  # includes GAE, like SB3's collect_rollouts
+        t1 = time.perf_counter()
+        ppo_update(trainer.agent, trainer.optimizer, trainer.buffer, cfg, trainer.mb_rngs, i)
+        return t1 - t0, time.perf_counter() - t1
+
+    if c["warmup"]:
+        out["warmup_s"] = sum(iteration(1))
+    rollout_s = update_s = 0.0
+    with timed_section(out, c.get("profile", False)):
+        for i in range(c["iterations"]):
+            r, u = iteration(i + 1 + int(c["warmup"]))
+            rollout_s, update_s = rollout_s + r, update_s + u
+    trainer.pipeline.close()
+    shutil.rmtree(tmp, ignore_errors=True)
+    return out | {"steps": k * cfg.num_steps * c["iterations"], "rollout_s": rollout_s, "update_s": update_s}
+
+
+def measure_sb3(c: dict[str, Any]) -> dict[str, Any]:
+    """One seed of SB3 PPO (MlpPolicy) or RecurrentPPO (MlpLstmPolicy, 128 hidden) with VecNormalize."""
+    import torch
+
+    torch.set_num_threads(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        venv = VecNormalize(make_vec_env(ENV_ID, n_envs=1, seed=1), gamma=0.99, clip_obs=10.0,
+                            clip_reward=10.0)
+
+    class RolloutTimer(BaseCallback):
+        """Sums the time between SB3's rollout-start and rollout-end hooks (rollout plus GAE)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.total, self._start = 0.0, 0.0
+
+        def _on_rollout_start(self) -> None:
+            self._start = time.perf_counter()
+
+        def _on_rollout_end(self) -> None:
+            self.total += time.perf_counter() - self._start
+
+        def _on_step(self) -> bool:
+            return True
+
+    n = c["num_steps"]
+    kwargs = dict(n_steps=n, batch_size=n // c["minibatches"], n_epochs=c["epochs"], learning_rate=3e-4,
+                  gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
+                  seed=1, device="cpu", verbose=0)
+    if c["kind"] == "sb3-recurrentppo":
+        from sb3_contrib import RecurrentPPO
+
+        model = RecurrentPPO("MlpLstmPolicy", venv, policy_kwargs={"lstm_hidden_size": 128}, **kwargs)
+    else:
+        model = PPO("MlpPolicy", venv, **kwargs)
+    out: dict[str, Any] = {"params_per_seed": sum(p.numel() for p in model.policy.parameters()),
+                           "num_minibatches": c["minibatches"]}
+    if c["warmup"]:
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=n)
+        out["warmup_s"] = time.perf_counter() - t0
+    timer = RolloutTimer()
+    with timed_section(out, c.get("profile", False)):
+        model.learn(total_timesteps=c["iterations"] * n, callback=timer, reset_num_timesteps=False)
+    venv.close()
+    return out | {"steps": c["iterations"] * n, "rollout_s": timer.total, "update_s": out["wall_s"] - timer.total}
+
+
+def measure_env_pipeline(c: dict[str, Any]) -> dict[str, Any]:
+    """``EnvPipeline`` with K envs, paper failure preset, uniform random actions: the rollout ceiling."""
+    import numpy as np
+
+    from sensorppo.envs.pipeline import EnvPipeline
+    from sensorppo.failure import resolve_failure
+
+    k, steps = c["seeds"], c["env_steps"]
+    pipe = EnvPipeline(ENV_ID, list(range(1, k + 1)), resolve_failure("paper"))
+    actions = np.random.default_rng(0).uniform(pipe.act_low, pipe.act_high, size=(steps, k, pipe.act_dim))
+    pipe.reset()
+    for t in range(min(200, steps)):  # warm-up
+        pipe.step(actions[t])
+    out: dict[str, Any] = {"params_per_seed": 0}
+    episodes = 0
+    with timed_section(out, c.get("profile", False)):
+        for t in range(steps):
+            episodes += len(pipe.step(actions[t]).episodes)
+    pipe.close()
+    return out | {"steps": k * steps, "rollout_s": out["wall_s"], "update_s": 0.0, "episodes": episodes}
+
+
+def measure_raw_gym(c: dict[str, Any]) -> dict[str, Any]:
+    """Plain ``gym.make(ENV_ID)`` stepped with uniform random actions, reset when an episode ends."""
+    import gymnasium as gym
+    import numpy as np
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(ENV_ID)
+    steps = c["env_steps"]
+    space = env.action_space
+    actions = np.random.default_rng(0).uniform(space.low, space.high, (steps, *space.shape)).astype(space.dtype)
+    env.reset(seed=1)
+    out: dict[str, Any] = {"params_per_seed": 0}
+    episodes = 0
+    with timed_section(out, c.get("profile", False)):
+        for t in range(steps):
+            _, _, terminated, truncated, _ = env.step(actions[t])
+            if terminated or truncated:
+                episodes += 1
+                env.reset()
+    env.close()
+    return out | {"steps": steps, "rollout_s": out["wall_s"], "update_s": 0.0, "episodes": episodes}
+
+
+MEASURES = {"sensorppo": measure_sensorppo, "sb3-ppo": measure_sb3, "sb3-recurrentppo": measure_sb3,
+            "env-pipeline": measure_env_pipeline, "raw-gym": measure_raw_gym}
+
+
+def run_one(config_json: str) -> None:
+    """Child entry point: measure one configuration and print its result as one tagged JSON line."""
+    c = json.loads(config_json)
+    try:
+        out = MEASURES[c["kind"]](c) | {"ok": True}
+    except Exception as err:  # one broken configuration must not stop the benchmark
+        out = {"ok": False, "error": f"{type(err).__name__}: {err}", "traceback": traceback.format_exc()}
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    print(RESULT_TAG + json.dumps(out), flush=True)
+
+
+# ======================================================================================================
+# Orchestration (parent process)
+# ======================================================================================================
+
+def spawn(c: dict[str, Any], timeout: float) -> dict[str, Any]:
+    """Measure ``c`` in a fresh interpreter; failures come back as ``{"ok": False, "error": ...}``."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    load = os.getloadavg()[0]
+    try:
+        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--one", json.dumps(c)],
+                              capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return {"ok": False, "error": f"timed out after {timeout:.0f} s", "loadavg_1m": load}
+    tagged = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_TAG)]
+    if tagged:
+        res = json.loads(tagged[-1][len(RESULT_TAG):])
+    else:
+        res = {"ok": False, "error": f"exit status {proc.returncode} and no result; stderr: "
+                                     f"{proc.stderr.strip()[-600:]}"}
+    res["loadavg_1m"] = load
+    if res.get("ok"):
+        busy = res["rollout_s"] + res["update_s"]
+        res["sps"] = res["steps"] / busy
+        res["sps_per_seed"] = res["sps"] / c["seeds"]
+        res["cpu_per_wall"] = res["cpu_s"] / res["wall_s"] if res["wall_s"] > 0 else float("nan")
+        # Steps per CPU second: less sensitive than wall time to other processes sharing the cores.
+        res["sps_cpu"] = res["steps"] / res["cpu_s"] if res["cpu_s"] > 0 else float("nan")
+    return res
+
+
+def plan(args: argparse.Namespace, settings: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every configuration of this invocation, in the order each repeat runs them."""
+    configs: list[dict[str, Any]] = []
+    if args.ceiling:
+        configs.append({"name": "raw-gym", "kind": "raw-gym", "seeds": 1})
+        configs += [{"name": f"env-pipeline/K{k}", "kind": "env-pipeline", "seeds": k} for k in args.seeds]
+    if args.peers:
+        configs += [{"name": p, "kind": p, "seeds": 1} for p in PEERS]
+    configs += [{"name": f"sensorppo/{e}/K{k}", "kind": "sensorppo", "encoder": e, "seeds": k}
+                for e in args.encoders for k in args.seeds]
+    return [c | settings for c in configs]
+
+
+def summarize(configs: list[dict[str, Any]], runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Medians over the successful repeats of each configuration, plus its errors."""
+    rows = []
+    for c in configs:
+        mine = [r for r in runs if r["name"] == c["name"]]
+        ok = [r for r in mine if r.get("ok")]
+        row: dict[str, Any] = {"name": c["name"], "seeds": c["seeds"], "runs": len(mine), "ok": len(ok),
+                               "errors": sorted({r["error"] for r in mine if not r.get("ok")})}
+        if ok:
+            for key in ("sps", "sps_cpu", "sps_per_seed", "rollout_s", "update_s", "cpu_per_wall",
+                        "peak_rss_mib", "warmup_s"):
+                vals = [r[key] for r in ok if key in r]
+                row[key] = statistics.median(vals) if vals else None
+            row["params_per_seed"] = ok[0]["params_per_seed"]
+            row["rollout_share"] = row["rollout_s"] / (row["rollout_s"] + row["update_s"])
+            row["seconds_per_1M_steps_per_seed"] = 1e6 / row["sps_per_seed"]
+            row["notes"] = sorted({r["note"] for r in ok if "note" in r})
+        rows.append(row)
+    return rows
+
+
+def ratios(summary: list[dict[str, Any]], k: int) -> list[dict[str, Any]]:
+    """The headline ratios of aggregate steps/s, each marked met / missed against its target."""
+    sps = {r["name"]: r.get("sps") for r in summary}
+    cpu = {r["name"]: r.get("sps_cpu") for r in summary}
+    out = []
+    for label, num, den, target in RATIOS:
+        num, den = num.format(K=k), den.format(K=k)
+        if num not in sps or den not in sps:
+            continue  # a side that this invocation did not ask for
+        missing = [n for n in (num, den) if not sps.get(n)]
+        value = None if missing else sps[num] / sps[den]
+        value_cpu = None if missing else cpu[num] / cpu[den]
+        if missing:
+            status = "not measured: " + ", ".join(missing)
+        elif target is None:
+            status = "information"
+        else:
+            status = "met" if value >= target else "missed"
+        out.append({"ratio": label.format(K=k), "numerator": num, "denominator": den, "value": value,
+                    "value_cpu_time": value_cpu, "target": target, "status": status})
+    return out
+
+
+def machine_info() -> dict[str, Any]:
+    model = "unknown"
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "cpus_usable": len(os.sched_getaffinity(0)), "cpu_model": model, "loadavg": os.getloadavg()}
+
+
+def versions() -> dict[str, str]:
+    found = {"python": platform.python_version()}
+    for dist in DISTRIBUTIONS:
+        try:
+            found[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            found[dist] = "not installed"
+    return found
+
+
+# ======================================================================================================
+# Report
+# ======================================================================================================
+
+def _num(x: float | None, fmt: str = "{:,.0f}") -> str:
+    return "—" if x is None else fmt.format(x)
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "—"
+    return f"{seconds / 60:.1f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
+def markdown(result: dict[str, Any]) -> str:
+    s, m = result["settings"], result["machine"]
+    lines = [f"# sensorppo throughput on {ENV_ID}", ""]
+    if s["quick"]:
+        lines += ["**Quick run**: settings shrunk for a smoke test; rates and ratios are indicative only.", ""]
+    lines += [
+        f"num_steps {s['num_steps']} per seed per iteration, {s['minibatches']} minibatches, {s['epochs']} "
+        f"epochs, {s['iterations']} timed iteration(s) after {'one warm-up' if s['warmup'] else 'no warm-up'};"
+        f" env-only rows: {s['env_steps']} steps per env. Median of {s['repeats']} interleaved repeat(s), "
+        f"each configuration in a fresh process with 1 torch thread.", "",
+        f"Machine: {m['cpu_model']}, {m['cpu_count']} CPUs ({m['cpus_usable']} usable), {m['platform']}; "
+        f"1-min load average at start {m['loadavg'][0]:.1f}.", "",
+        "Versions: " + ", ".join(f"{k} {v}" for k, v in result["versions"].items()), "",
+        "| configuration | K | steps/s (all seeds) | steps/s per seed | time per 1M steps per seed "
+        "| rollout s | update s | rollout share | CPU/wall | steps per CPU-s | peak RSS MiB | params per seed "
+        "| ok/runs |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in result["summary"]:
+        if not r["ok"]:
+            lines.append(f"| {r['name']} | {r['seeds']} | error | | | | | | | | | | 0/{r['runs']} |")
+            continue
+        lines.append(
+            f"| {r['name']} | {r['seeds']} | {_num(r['sps'])} | {_num(r['sps_per_seed'])} "
+            f"| {_duration(r['seconds_per_1M_steps_per_seed'])} | {_num(r['rollout_s'], '{:.2f}')} "
+            f"| {_num(r['update_s'], '{:.2f}')} | {_num(r['rollout_share'], '{:.0%}')} "
+            f"| {_num(r['cpu_per_wall'], '{:.2f}')} | {_num(r['sps_cpu'])} | {_num(r['peak_rss_mib'])} "
+            f"| {r['params_per_seed']:,} "
+            f"| {r['ok']}/{r['runs']} |")
+    lines += ["", "| ratio (aggregate steps/s) | value | on CPU time | target | status |",
+              "|---|---:|---:|---:|---|"]
+    for q in result["ratios"]:
+        target = "—" if q["target"] is None else f"≥ {q['target']:g}"
+        lines.append(f"| {q['ratio']} | {_num(q['value'], '{:.2f}')} | {_num(q['value_cpu_time'], '{:.2f}')} "
+                     f"| {target} | {q['status']} |")
+    notes = [(r["name"], n) for r in result["summary"] for n in r.get("notes", [])]
+    errors = [(r["name"], e) for r in result["summary"] for e in r["errors"]]
+    if notes:
+        lines += ["", "Notes:", *[f"- {name}: {n}" for name, n in notes]]
+    if errors:
+        lines += ["", "Errors:", *[f"- {name}: {e}" for name, e in errors]]
+    return "\n".join(lines) + "\n"
+
+
+# ======================================================================================================
+# CLI
+# ======================================================================================================
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="smoke run: num_steps 256, 1 epoch")
+    p.add_argument("--encoders", nargs="+", default=list(ENCODERS), metavar="NAME",
+                   help=f"sensorppo encoders to measure (default: all of {' '.join(ENCODERS)})")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 8], metavar="K", help="seed counts per process")
+    p.add_argument("--repeats", type=int, default=2, help="interleaved passes over every configuration")
+    p.add_argument("--iterations", type=int, default=1, help="timed PPO iterations per configuration")
+    p.add_argument("--env-steps", type=int, default=None,
+                   help="steps per env for the env-only rows (default 20480; 2048 with --quick)")
+    p.add_argument("--no-warmup", dest="warmup", action="store_false",
+                   help="skip the untimed warm-up iteration")
+    p.add_argument("--peers", action=argparse.BooleanOptionalAction, default=True,
+                   help="measure SB3 PPO and RecurrentPPO")
+    p.add_argument("--ceiling", action=argparse.BooleanOptionalAction, default=True,
+                   help="measure the env pipeline alone and raw gymnasium")
+    p.add_argument("--timeout", type=float, default=7200.0, help="seconds allowed per configuration run")
+    p.add_argument("--out", type=Path, default=Path("bench-out"), help="output directory")
+    p.add_argument("--profile", metavar="NAME",
+                   help="profile one iteration of encoder NAME (or sb3-ppo, sb3-recurrentppo) per --seeds K")
+    p.add_argument("--one", metavar="CONFIG_JSON", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.one is not None:
+        return args
+    for name in ("repeats", "iterations", "env_steps"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if any(k < 1 for k in args.seeds):
+        p.error(f"--seeds must all be >= 1, got {args.seeds}")
+    from sensorppo.encoders import known_encoders
+
+    allowed = [*known_encoders(), "mlp-cleanrl"]
+    bad = [e for e in args.encoders if e not in allowed]
+    if bad:
+        p.error(f"unknown encoder(s) {bad}; allowed: {', '.join(allowed)}")
+    if args.profile is not None and args.profile not in [*allowed, *PEERS]:
+        p.error(f"--profile {args.profile!r} is not one of: {', '.join([*allowed, *PEERS])}")
+    return args
+
+
+def settings_of(args: argparse.Namespace) -> dict[str, Any]:
+    return {"num_steps": 256 if args.quick else 2048, "epochs": 1 if args.quick else 10,
+            "minibatches": MINIBATCHES, "iterations": args.iterations, "warmup": args.warmup,
+            "env_steps": args.env_steps or (2048 if args.quick else 20480), "quick": args.quick}
+
+
+def profile(args: argparse.Namespace, settings: dict[str, Any]) -> None:
+    """Write a pyinstrument text profile of one iteration of ``args.profile`` for each K in ``--seeds``."""
+    args.out.mkdir(parents=True, exist_ok=True)
+    for k in args.seeds if args.profile not in PEERS else [1]:
+        c = settings | {"iterations": 1, "profile": True, "seeds": k, "name": args.profile}
+        c |= {"kind": args.profile} if args.profile in PEERS else {"kind": "sensorppo", "encoder": args.profile}
+        res = spawn(c, args.timeout)
+        if not res.get("ok"):
+            print(f"{args.profile} K={k}: {res['error']}", file=sys.stderr)
+            continue
+        path = args.out / f"profile-{args.profile}-{k}.txt"
+        path.write_text(res["profile_text"])
+        print(f"{path}: rollout {res['rollout_s']:.2f} s, update {res['update_s']:.2f} s (under the profiler)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.one is not None:
+        run_one(args.one)
+        return
+    settings = settings_of(args)
+    if args.profile is not None:
+        profile(args, settings)
+        return
+    configs = plan(args, settings)
+    started = time.time()
+    result: dict[str, Any] = {"settings": settings | {"repeats": args.repeats, "seeds": args.seeds},
+                              "machine": machine_info(), "versions": versions(), "runs": []}
+    for repeat in range(args.repeats):
+        for c in configs:
+            res = spawn(c, args.timeout)
+            res |= {"name": c["name"], "repeat": repeat}
+            result["runs"].append(res)
+            rate = f"{res['sps']:,.0f} steps/s" if res.get("ok") else res["error"].splitlines()[0][:160]
+            print(f"[{repeat + 1}/{args.repeats}] {c['name']}: {rate}", flush=True)
+    result["summary"] = summarize(configs, result["runs"])
+    result["ratios"] = ratios(result["summary"], max(args.seeds))
+    result["elapsed_s"] = time.time() - started
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "throughput.json").write_text(json.dumps(result, indent=2) + "\n")
+    text = markdown(result)
+    (args.out / "throughput.md").write_text(text)
+    print("\n" + text)
+
+
+if __name__ == "__main__":
+    main()
