@@ -41,9 +41,12 @@ DISTRIBUTIONS = ("torch", "gymnasium", "mujoco", "numpy", "stable-baselines3", "
 RATIOS = (
     ("MLP K={K} / SB3 PPO", "sensorppo/mlp/K{K}", "sb3-ppo", 10.0),
     ("MLP K={K} / env pipeline K={K}", "sensorppo/mlp/K{K}", "env-pipeline/K{K}", 0.5),
+    ("env pipeline K={K} / SB3 PPO (bound on the MLP ratio)", "env-pipeline/K{K}", "sb3-ppo", None),
     ("MLP (cleanrl preset) K={K} / SB3 PPO", "sensorppo/mlp-cleanrl/K{K}", "sb3-ppo", None),
     ("GRU K={K} / RecurrentPPO", "sensorppo/gru/K{K}", "sb3-recurrentppo", 10.0),
     ("LSTM K={K} / RecurrentPPO", "sensorppo/lstm/K{K}", "sb3-recurrentppo", 10.0),
+    ("env pipeline K={K} / RecurrentPPO (bound on the GRU, LSTM ratios)", "env-pipeline/K{K}",
+     "sb3-recurrentppo", None),
     ("Transformer K={K} / SB3 PPO", "sensorppo/transformer/K{K}", "sb3-ppo", 1.0),
     ("GTrXL K={K} / SB3 PPO", "sensorppo/gtrxl/K{K}", "sb3-ppo", 1.0),
     ("UniTS K={K} / SB3 PPO", "sensorppo/units/K{K}", "sb3-ppo", 1.0),
@@ -58,8 +61,9 @@ RATIOS = (
 # ======================================================================================================
 
 @contextlib.contextmanager
-def timed_section(out: dict[str, Any], profile: bool) -> Iterator[None]:
-    """Record wall and CPU seconds of the block in ``out``; with ``profile``, also a pyinstrument profile."""
+def timed_section(out: dict[str, Any], profile: bool, show_all: bool = False) -> Iterator[None]:
+    """Record wall and CPU seconds of the block in ``out``; with ``profile``, also a pyinstrument profile
+    (``show_all`` keeps library frames, without which a profile of SB3 is one collapsed line)."""
     profiler = None
     if profile:
         from pyinstrument import Profiler
@@ -74,7 +78,7 @@ def timed_section(out: dict[str, Any], profile: bool) -> Iterator[None]:
         out["cpu_s"] = time.process_time() - cpu0
         if profiler is not None:
             profiler.stop()
-            out["profile_text"] = profiler.output_text(unicode=False, color=False)
+            out["profile_text"] = profiler.output_text(unicode=False, color=False, show_all=show_all)
 
 
 def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
@@ -174,7 +178,7 @@ def measure_sb3(c: dict[str, Any]) -> dict[str, Any]:
         model.learn(total_timesteps=n)
         out["warmup_s"] = time.perf_counter() - t0
     timer = RolloutTimer()
-    with timed_section(out, c.get("profile", False)):
+    with timed_section(out, c.get("profile", False), show_all=True):
         model.learn(total_timesteps=c["iterations"] * n, callback=timer, reset_num_timesteps=False)
     venv.close()
     return out | {"steps": c["iterations"] * n, "rollout_s": timer.total, "update_s": out["wall_s"] - timer.total}
@@ -370,7 +374,7 @@ def markdown(result: dict[str, Any]) -> str:
         lines += ["**Quick run**: settings shrunk for a smoke test; rates and ratios are indicative only.", ""]
     lines += [
         f"num_steps {s['num_steps']} per seed per iteration, {s['minibatches']} minibatches, {s['epochs']} "
-        f"epochs, {s['iterations']} timed iteration(s) after {'one warm-up' if s['warmup'] else 'no warm-up'};"
+        f"epoch(s), {s['iterations']} timed iteration(s) after {'one warm-up' if s['warmup'] else 'no warm-up'};"
         f" env-only rows: {s['env_steps']} steps per env. Median of {s['repeats']} interleaved repeat(s), "
         f"each configuration in a fresh process with 1 torch thread.", "",
         f"Machine: {m['cpu_model']}, {m['cpu_count']} CPUs ({m['cpus_usable']} usable), {m['platform']}; "
@@ -486,9 +490,15 @@ def main(argv: list[str] | None = None) -> None:
     started = time.time()
     result: dict[str, Any] = {"settings": settings | {"repeats": args.repeats, "seeds": args.seeds},
                               "machine": machine_info(), "versions": versions(), "runs": []}
+    failed: dict[str, int] = {}
     for repeat in range(args.repeats):
         for c in configs:
-            res = spawn(c, args.timeout)
+            if c["name"] in failed:  # construction errors repeat; do not pay for them again
+                res = {"ok": False, "skipped": True, "error": f"skipped: failed in repeat {failed[c['name']] + 1}"}
+            else:
+                res = spawn(c, args.timeout)
+                if not res.get("ok"):
+                    failed[c["name"]] = repeat
             res |= {"name": c["name"], "repeat": repeat}
             result["runs"].append(res)
             rate = f"{res['sps']:,.0f} steps/s" if res.get("ok") else res["error"].splitlines()[0][:160]

@@ -73,6 +73,8 @@ class EncoderConfig:
     lru_max_phase: float = 6.28
     state_size: int | None = None
     """State size of SSMs (LRU N defaults to hidden; Mamba d_state 16; LinOSS P defaults to hidden)."""
+    lstm_forget_bias: float = 1.0
+    """Initial LSTM forget-gate bias (b_if + b_hf), 1.0 as in Jozefowicz et al. 2015."""
     mamba_expand: int = 2
     mamba_d_conv: int = 4
     linoss_discretization: str = "im"

@@ -172,10 +172,13 @@ class LRUBlock(nn.Module):
 
     def forward(self, x: Tensor, h: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
         v, h = self.lru(self.norm(x), h, keep, resets)
-        v = F.dropout(F.gelu(v), self.dropout, self.training)
+        v = self._drop(F.gelu(v))
         w = self.glu(v)
         v = w[..., : self.width] * torch.sigmoid(w[..., self.width :])
-        return x + F.dropout(v, self.dropout, self.training), h
+        return x + self._drop(v), h
+
+    def _drop(self, v: Tensor) -> Tensor:
+        return F.dropout(v, self.dropout, self.training) if self.dropout > 0.0 else v
 
 
 def _as_complex(pairs: Tensor) -> Tensor:
