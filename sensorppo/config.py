@@ -45,6 +45,8 @@ class TrainConfig:
     """Override the preset's group recovery probability."""
     groups: int | None = None
     """Override the number of sensor groups (contiguous split of the observation)."""
+    fast_env: bool = True
+    """Step the MuJoCo v4 locomotion tasks with the bit-identical fast path (docs/fast-envs.md)."""
     failure_start: Literal["stationary", "all_up"] = "stationary"
     """Failure-chain state at each episode start: a stationary draw, or every sensor up."""
     append_mask: bool | None = None
@@ -140,7 +142,7 @@ class TrainConfig:
     def comparable(self) -> dict[str, Any]:
         """The fields that define the experiment (a resumed or rerun run must match these)."""
         d = self.to_dict()
-        for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every"):
+        for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every", "fast_env"):
             d.pop(key)
         return d
 

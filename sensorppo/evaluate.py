@@ -32,7 +32,7 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str, eval_seed: int) -> Env
                               cfg.groups)
     pipe = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                        reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                       failure_start=cfg.failure_start)
+                       failure_start=cfg.failure_start, fast_env=cfg.fast_env)
     pipe.obs_rms.load_state_dict(run.obs_rms)
     pipe.frozen = True
     return pipe

@@ -91,7 +91,7 @@ class Trainer:
         seeds = cfg.seeds
         self.pipeline = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                                    failure_start=cfg.failure_start)
+                                    failure_start=cfg.failure_start, fast_env=cfg.fast_env)
         self.k = len(seeds)
         self.agent = build_agent(cfg, self.pipeline.in_dim, self.pipeline.act_dim)
         self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)

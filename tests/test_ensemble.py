@@ -50,3 +50,21 @@ def test_seed_in_ensemble_trains_like_solo(tmp_path, encoder):
     ep_e = ep_e[ep_e.seed == 2].reset_index(drop=True)
     np.testing.assert_allclose(ep_e[["return", "length"]].to_numpy(), ep_s[["return", "length"]].to_numpy(),
                                rtol=1e-5)
+
+
+def test_fast_env_path_equals_gymnasium_step():
+    fast = EnvPipeline("Hopper-v4", [3, 4], get_preset("paper"), fast_env=True)
+    slow = EnvPipeline("Hopper-v4", [3, 4], get_preset("paper"), fast_env=False)
+    assert all(f is not None for f in fast._fast) and all(f is None for f in slow._fast)
+    np.testing.assert_array_equal(fast.reset(), slow.reset())
+    rng = np.random.default_rng(1)
+    ends = 0
+    for _ in range(400):
+        a = rng.uniform(-1.5, 1.5, size=(2, 3))
+        rf, rs = fast.step(a), slow.step(a)
+        np.testing.assert_array_equal(rf.obs, rs.obs)
+        np.testing.assert_array_equal(rf.reward, rs.reward)
+        np.testing.assert_array_equal(rf.done, rs.done)
+        assert rf.episodes == rs.episodes
+        ends += len(rf.episodes)
+    assert ends > 0

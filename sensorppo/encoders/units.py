@@ -140,19 +140,24 @@ class _DynamicMlp(nn.Module):
 
     def forward(self, u: Tensor, tok_weight: Tensor) -> Tensor:
         """``u [K, N, V, T, D]`` (LN output); ``tok_weight [K, N, 1, T, 1]`` float 0/1 token validity."""
-        k, n, _, t, _ = u.shape
+        k, n, v, t, d = u.shape
         u = u * tok_weight
         padded = F.pad(u, (0, 0, 1, 1))
-        h = self.conv(torch.cat([padded[..., :-2, :], u, padded[..., 2:, :]], -1))
+        taps = torch.cat([padded[..., :-2, :], u, padded[..., 2:, :]], -1).view(k, -1, 3 * d)
+        half = self.hidden // 2
+        w, b = self.conv.weight, self.conv.bias
+        # One GEMM per half of the conv output rather than slicing one wide result: the backward of a
+        # slice zero-fills and copies a full-width gradient, and the mixed half comes out contiguous.
+        h_mix = torch.baddbmm(b[:, None, :half], taps, w[..., :half]).view(k, n, v, t, half)
+        h_pass = torch.baddbmm(b[:, None, half:], taps, w[..., half:])
         mix, bias = self.token_mixer()
         # Zeroing the masked conv columns before the token mixing = zeroing those columns of the mixing
-        # matrix (per window, [K, N, T, T]); the other half is per token and needs no zeroing.
+        # matrix (per window, [K, N, T, T], broadcast over variables); the other half needs no zeroing.
         mix = mix.unsqueeze(1) * tok_weight.view(k, n, 1, t)
-        half = self.hidden // 2
-        mixed = torch.matmul(mix.unsqueeze(2), h[..., :half]) + bias.view(k, 1, 1, t, 1)
+        mixed = torch.matmul(mix.unsqueeze(2), h_mix).add_(bias.view(k, 1, 1, t, 1))
         # GELU and fc2 on the two halves separately (no concatenated copy of the wide activation).
-        g1 = self.drop(F.gelu(mixed)).reshape(k, -1, half)
-        g2 = self.drop(F.gelu(h[..., half:])).reshape(k, -1, self.hidden - half)
+        g1 = self.drop(F.gelu(mixed)).view(k, -1, half)
+        g2 = self.drop(F.gelu(h_pass))
         w2 = self.fc2.weight
         out = torch.baddbmm(self.fc2.bias.unsqueeze(1), g1, w2[:, :half])
         out = torch.baddbmm(out, g2, w2[:, half:])

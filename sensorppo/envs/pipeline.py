@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from sensorppo.envs.fast_mujoco import make_fast_stepper
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.envs.snapshot import restore_env, snapshot_env
 from sensorppo.failure import FailureParams, MaskProcess, failure_rng
@@ -72,11 +73,14 @@ class EnvPipeline:
         append_mask: bool = True,
         failure_start: str = "stationary",
         failure_seeds: list[int] | None = None,
+        fast_env: bool = True,
     ):
         self.env_id = env_id
         self.seeds = list(seeds)
         self.k = len(seeds)
         self.envs = [make_env(env_id) for _ in seeds]
+        # Bit-identical direct MuJoCo stepping where supported (None -> gymnasium's env.step).
+        self._fast = [make_fast_stepper(e) if fast_env else None for e in self.envs]
         self.obs_dim = int(self.envs[0].observation_space.shape[0])
         self.act_dim = int(self.envs[0].action_space.shape[0])
         self.act_low = self.envs[0].action_space.low.astype(np.float64)
@@ -138,7 +142,11 @@ class EnvPipeline:
         term = np.zeros(self.k, dtype=bool)
         trunc = np.zeros(self.k, dtype=bool)
         for k, env in enumerate(self.envs):
-            obs, r, te, tr, _ = env.step(clipped[k])
+            fast = self._fast[k]
+            if fast is not None:
+                obs, r, te, tr = fast.step(clipped[k])
+            else:
+                obs, r, te, tr, _ = env.step(clipped[k])
             raws[k], rewards[k], term[k], trunc[k] = obs, r, te, tr
             self.last_mask[k] = self.masks[k].step()
         self.ep_return += rewards
