@@ -36,7 +36,8 @@ class BoundArgs:
     """Per-sensor stationary availability; default: the failure model's. Given without failure settings,
     no failure model is used and --tau is required."""
     failure: str | None = None
-    """Failure preset that pi_x and tau come from; default paper, or the run's training failure with --run."""
+    """Failure preset that pi_x and tau come from; default paper, or the run's training failure with --run
+    (paper if it trained without failures)."""
     p_fail: float | None = None
     """Override the preset's per-sensor failure probability."""
     p_recover: float | None = None

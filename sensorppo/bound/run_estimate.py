@@ -72,8 +72,13 @@ def _seed_fn(
 
 
 def _failure(args: BoundArgs, cfg: Any) -> FailureParams:
-    """The run's training failure model, with the preset and overrides of ``args`` taking precedence."""
-    preset = args.failure if args.failure is not None else cfg.failure
+    """The run's training failure model, with the preset and overrides of ``args`` taking precedence.
+
+    A run trained with full observations (``none``) is held against the paper's failures by default:
+    under ``none`` nothing is ever masked and the bound is trivially 0.
+    """
+    trained = "paper" if cfg.failure == "none" else cfg.failure
+    preset = args.failure if args.failure is not None else trained
     overrides = {}
     for name in _OVERRIDES:
         value = getattr(args, name)
