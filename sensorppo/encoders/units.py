@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from sensorppo.encoders._window import fold_mask, sinusoid_table, unfold_windows, window_initial_state
 from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
@@ -218,7 +219,9 @@ class UnitsEncoder(Encoder):
     default 8 x hidden as in UniTS), dropout (default 0.1), window, prompt_tokens, units_instance_norm,
     and (read with getattr) ``units_has_mask`` (True: the input is [features; mask]),
     ``units_mask_as_channel`` (True: one variable per sensor with a 2-channel (value, mask) embedding),
-    ``units_pool`` ("flatten": learned projection of the V x D features; "mean": mean over variables).
+    ``units_pool`` ("flatten": learned projection of the V x D features; "mean": mean over variables),
+    ``units_checkpoint_windows`` (0: keep activations for backward; n > 0: recompute them in backward,
+    n windows per seed at a time).
     """
 
     stateless = False
@@ -231,11 +234,12 @@ class UnitsEncoder(Encoder):
         self.has_mask = bool(getattr(cfg, "units_has_mask", True))
         self.mask_as_channel = bool(getattr(cfg, "units_mask_as_channel", True)) and self.has_mask
         self.pool = getattr(cfg, "units_pool", "flatten")
+        self.checkpoint_windows = int(getattr(cfg, "units_checkpoint_windows", 0))
         self.norm_mode = cfg.units_instance_norm
         ff = default(cfg.ff_size, 8 * dim)
         dropout = default(cfg.dropout, 0.1)
         layers = default(cfg.num_layers, 2)
-        _validate(in_dim, cfg, dim, ff, dropout, layers, self.has_mask, self.pool)
+        _validate(in_dim, cfg, dim, ff, dropout, layers, self.has_mask, self.pool, self.checkpoint_windows)
         self.n_values = in_dim // 2 if self.has_mask else in_dim
         self.n_vars = self.n_values if self.mask_as_channel else in_dim
         channels = 2 if self.mask_as_channel else 1
@@ -266,7 +270,20 @@ class UnitsEncoder(Encoder):
         return feats.view(k, b, t_len, -1).permute(2, 0, 1, 3), new_state
 
     def encode_windows(self, tokens: Tensor, valid: Tensor) -> Tensor:
-        """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, H]``."""
+        """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, H]``.
+
+        With ``units_checkpoint_windows = c > 0`` and gradients enabled, the windows go through in chunks
+        of ``c`` per seed whose activations are not kept but recomputed in backward (windows are
+        independent, so chunking changes nothing; the RNG state is restored, so dropout masks match).
+        """
+        n, chunk = tokens.shape[1], self.checkpoint_windows
+        if chunk <= 0 or chunk >= n or not torch.is_grad_enabled():
+            return self._encode(tokens, valid)
+        parts = [checkpoint(self._encode, tokens[:, i : i + chunk], valid[:, i : i + chunk], use_reentrant=False)
+                 for i in range(0, n, chunk)]
+        return torch.cat(parts, 1)
+
+    def _encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
         k, n = tokens.shape[:2]
         z = self.tokenize(tokens, valid)
         tok_valid = torch.cat([valid.new_ones(k, n, self.prompts), valid, valid.new_ones(k, n, 1)], -1)
@@ -316,7 +333,7 @@ def _sinusoid_init(t: Tensor, g: torch.Generator) -> None:
 
 
 def _validate(in_dim: int, cfg: EncoderConfig, dim: int, ff: int, dropout: float, layers: int, has_mask: bool,
-              pool: str) -> None:
+              pool: str, checkpoint_windows: int) -> None:
     if in_dim < 1:
         raise ValueError(f"units in_dim must be >= 1, got {in_dim}")
     if has_mask and in_dim % 2 != 0:
@@ -344,6 +361,8 @@ def _validate(in_dim: int, cfg: EncoderConfig, dim: int, ff: int, dropout: float
         )
     if pool not in POOLS:
         raise ValueError(f"units_pool must be one of {POOLS}, got {pool!r}")
+    if checkpoint_windows < 0:
+        raise ValueError(f"units_checkpoint_windows must be >= 0 (0 = off), got {checkpoint_windows}")
 
 
 register_encoder("units")(UnitsEncoder)

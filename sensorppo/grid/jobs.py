@@ -195,18 +195,22 @@ def _hooked(var: str, name: str) -> bool:
     return name in {n.strip() for n in os.environ.get(var, "").split(",") if n.strip()}
 
 
-def _kill_after_first_checkpoint(run_dir: Path, started: float) -> None:
-    """Watch for this attempt's first checkpoint, then SIGKILL the process (simulates a hard crash)."""
+def _kill_after_first_checkpoint(run_dir: Path, started: float) -> threading.Event:
+    """Watch for this attempt's first checkpoint, then SIGKILL the process (simulates a hard crash).
+
+    Setting the returned event stops the watch (a reused worker process must outlive the job).
+    """
     ckpt = run_dir / "checkpoints" / "last.pt"
+    stop = threading.Event()
 
     def watch() -> None:
-        while True:
+        while not stop.wait(0.005):
             with contextlib.suppress(OSError):
                 if ckpt.stat().st_mtime >= started:
                     os.kill(os.getpid(), signal.SIGKILL)
-            time.sleep(0.005)
 
     threading.Thread(target=watch, daemon=True).start()
+    return stop
 
 
 # ---------------------------------------------------------------- the job function
@@ -290,14 +294,16 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
           f"({record['backend']}): {what} ===", flush=True)
     if _hooked(FAIL_HOOK, job.name):
         raise RuntimeError(f"injected failure ({FAIL_HOOK} names {job.name})")
-    if _hooked(KILL_HOOK, job.name):
-        _kill_after_first_checkpoint(run_dir, started)
-    if not finished:
-        from sensorppo.train import train
+    stop_watch = _kill_after_first_checkpoint(run_dir, started) if _hooked(KILL_HOOK, job.name) else None
+    try:
+        if not finished:
+            from sensorppo.train import train
 
-        # resume=True also when a run started but wrote no checkpoint yet: train then starts it over.
-        cfg = TrainConfig.from_dict({**cfg.to_dict(), "resume": (run_dir / "config.json").exists()})
-        train(cfg)
+            # resume=True also when a run started but wrote no checkpoint yet: train then starts it over.
+            train(TrainConfig.from_dict({**cfg.to_dict(), "resume": (run_dir / "config.json").exists()}))
+    finally:
+        if stop_watch is not None:
+            stop_watch.set()
     if job.eval_episodes > 0:
         from sensorppo.evaluate import evaluate_run
 
