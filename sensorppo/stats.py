@@ -233,6 +233,10 @@ def median_ci_pooled(
     _check_common(confidence, n_resamples)
     arrays = as_seed_arrays(returns_by_seed)
     pooled = np.concatenate(arrays)
+    if pooled.size < 2:  # one episode: nothing to resample, the interval is the point itself
+        value = float(np.median(pooled))
+        return Estimate(estimate=value, low=value, high=value, method=_label("median", "pooled", confidence),
+                        n_seeds=len(arrays), n_episodes=int(pooled.size), confidence=confidence)
     res = sps.bootstrap(
         (pooled,), np.median, n_resamples=n_resamples, confidence_level=confidence, method="percentile",
         vectorized=True, batch=max(1, _BATCH_ELEMENTS // pooled.size), rng=np.random.default_rng(seed),

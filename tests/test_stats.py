@@ -126,3 +126,10 @@ def test_bad_input_is_rejected_with_a_clear_message():
         S.median_ci_pooled([[1.0]], confidence=95)
     with pytest.raises(ValueError, match="allowed: pooled, stratified"):
         S.retention([[1.0]], [[1.0]], method="episodes")
+
+
+def test_single_episode_gives_a_point_interval():
+    from sensorppo.stats import median_ci_pooled
+
+    est = median_ci_pooled([[42.0]])
+    assert (est.estimate, est.low, est.high) == (42.0, 42.0, 42.0)
