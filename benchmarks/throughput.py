@@ -418,6 +418,8 @@ def markdown(result: dict[str, Any]) -> str:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smoke run: num_steps 256, 1 epoch")
+    p.add_argument("--num-steps", type=int, default=None,
+                   help="rollout length per seed (default 2048); minibatches stay 64 steps, epochs stay 10")
     p.add_argument("--encoders", nargs="+", default=list(ENCODERS), metavar="NAME",
                    help=f"sensorppo encoders to measure (default: all of {' '.join(ENCODERS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 8], metavar="K", help="seed counts per process")
@@ -457,8 +459,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def settings_of(args: argparse.Namespace) -> dict[str, Any]:
-    return {"num_steps": 256 if args.quick else 2048, "epochs": 1 if args.quick else 10,
-            "minibatches": MINIBATCHES, "iterations": args.iterations, "warmup": args.warmup,
+    num_steps = args.num_steps or (256 if args.quick else 2048)
+    # A shorter rollout keeps the paper's 64-step minibatches and 10 epochs, so every sample gets the same
+    # update work and steps/s is unchanged up to per-iteration overhead (GAE, lr schedule).
+    minibatches = MINIBATCHES if num_steps == 2048 else max(1, num_steps // 64)
+    return {"num_steps": num_steps, "epochs": 1 if args.quick else 10,
+            "minibatches": minibatches, "iterations": args.iterations, "warmup": args.warmup,
             "env_steps": args.env_steps or (2048 if args.quick else 20480), "quick": args.quick}
 
 
