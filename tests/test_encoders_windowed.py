@@ -12,7 +12,7 @@ from torch import nn
 
 from sensorppo.encoders import EncoderConfig, build_encoder
 from sensorppo.encoders._window import sinusoid_table, unfold_windows
-from sensorppo.encoders.units import _VarAttention
+from sensorppo.encoders.units import _Dropout, _VarAttention
 from sensorppo.nn.ensemble import SeedInit
 
 D_IN = 6  # 3 features + 3 mask bits
@@ -28,6 +28,7 @@ class _Cfg(EncoderConfig):
     units_has_mask: bool = True
     units_mask_as_channel: bool = True
     units_pool: str = "flatten"
+    units_checkpoint_windows: int = 0
 
 
 def _small(**kw) -> _Cfg:
@@ -407,6 +408,7 @@ def test_units_masked_instance_norm_removes_affine_changes():
         ("units", D_IN, _small(units_pool="max"), "units_pool"),
         ("units", D_IN, _small(hidden_size=12, num_heads=2), "divisible by 8"),
         ("units", D_IN, _small(ff_size=8, prompt_tokens=2), "ff_size"),
+        ("units", D_IN, _small(units_checkpoint_windows=-1), "units_checkpoint_windows"),
         ("transformer", D_IN, _small(num_heads=3), "divisible by num_heads"),
         ("transformer", D_IN, _small(transformer_align="center"), "transformer_align"),
         ("transformer", D_IN, _small(window=0), "window"),
@@ -424,3 +426,88 @@ def test_units_without_mask_uses_every_input_as_a_variable():
     assert y.shape == (3, 1, 2, 16) and torch.isfinite(y).all()
     assert _make("units", cfg=_small()).n_vars == D_IN // 2
     assert _make("units", cfg=_small(units_mask_as_channel=False)).n_vars == D_IN
+
+
+def _saved_bytes(fn) -> int:
+    """Bytes of the tensors autograd keeps for backward while ``fn`` runs (outside checkpointed regions)."""
+    seen: dict[int, int] = {}
+
+    def pack(t):
+        seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn()
+    return sum(seen.values())
+
+
+def _units_loss(enc, x, starts):
+    y, _ = enc(x, enc.initial_state(x.shape[2]), starts)
+    return (y * torch.linspace(-1.0, 1.0, y.numel()).view(y.shape)).sum()
+
+
+def test_units_checkpointing_gives_the_same_gradients_and_keeps_less():
+    x = _obs(6, 2, 3, seed=4)
+    starts = torch.zeros(6, 2, 3, dtype=torch.bool)
+    starts[2, 0, 1] = True
+    plain = _make("units", seeds=(3, 4)).train()
+    ckpt = _make("units", seeds=(3, 4), cfg=_small(units_checkpoint_windows=4)).train()  # 18 windows: 5 chunks
+    ckpt.load_state_dict(plain.state_dict())
+    grads = []
+    for enc in (plain, ckpt):
+        _units_loss(enc, x, starts).backward()
+        grads.append({n: p.grad for n, p in enc.named_parameters()})
+    for name, g in grads[0].items():
+        torch.testing.assert_close(grads[1][name], g, atol=1e-5, rtol=1e-5, msg=name)
+    kept_plain = _saved_bytes(lambda: _units_loss(plain, x, starts))
+    kept_ckpt = _saved_bytes(lambda: _units_loss(ckpt, x, starts))
+    assert kept_ckpt < kept_plain / 5
+    with torch.no_grad():  # no gradient: one plain pass, same features
+        torch.testing.assert_close(ckpt(x, ckpt.initial_state(3), starts)[0],
+                                   plain(x, plain.initial_state(3), starts)[0], atol=1e-5, rtol=1e-5)
+
+
+def test_units_checkpoint_recompute_replays_the_dropout_masks():
+    """With dropout on, the recomputed chunks draw the masks of the first pass: the gradients equal those of
+    the same chunks run without checkpointing from the same RNG state."""
+    cfg = _small(dropout=0.3, units_checkpoint_windows=4)
+    enc = _make("units", seeds=(3, 4), cfg=cfg).train()
+    tokens = _obs(1, 2, 10 * L, seed=6).view(2, 10, L, D_IN)
+    valid = torch.ones(2, 10, L, dtype=torch.bool)
+    weight = torch.randn(2, 10, enc.out_dim)
+    grads = []
+    for run in ("checkpointed", "plain chunks"):
+        enc.zero_grad()
+        torch.manual_seed(11)
+        if run == "checkpointed":
+            out = enc.encode_windows(tokens, valid)
+        else:
+            out = torch.cat([enc._encode(tokens[:, i : i + 4], valid[:, i : i + 4]) for i in range(0, 10, 4)], 1)
+        (out * weight).sum().backward()
+        grads.append({n: p.grad.clone() for n, p in enc.named_parameters()})
+    for name, g in grads[1].items():
+        torch.testing.assert_close(grads[0][name], g, atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_units_dropout_draws_like_nn_dropout_with_a_bool_mask():
+    x = torch.randn(64, 32, requires_grad=True)
+    ours, ref = _Dropout(0.25), nn.Dropout(0.25)
+    torch.manual_seed(2)
+    y = ours(x)
+    torch.manual_seed(2)
+    y_ref = ref(x)
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-7)
+    g = torch.randn_like(y)
+    (gx,) = torch.autograd.grad(y, x, g)
+    (gx_ref,) = torch.autograd.grad(y_ref, x, g)
+    torch.testing.assert_close(gx, gx_ref, rtol=0, atol=1e-7)
+    saved = []
+
+    def pack(t):
+        saved.append(t.dtype)
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        ours(x)
+    assert saved == [torch.bool]
+    assert ours.eval()(x) is x and _Dropout(0.0)(x) is x

@@ -65,6 +65,9 @@ class EncoderConfig:
     """UniTS: one variable per sensor with a (value, mask) 2-channel patch; False: every input column is a variable."""
     units_pool: str = "flatten"
     """UniTS output: flatten (learned projection of the V*D per-variable features) | mean."""
+    units_checkpoint_windows: int = 0
+    """UniTS: if > 0, training passes recompute activations in backward, this many windows per seed at a time
+    (memory ~ K*c windows, about +30% time); 0 = keep them."""
     transformer_align: str = "right"
     """Transformer window slot alignment: right ("now" is slot L-1) | left (valid tokens first, the paper's
     rolled buffer)."""

@@ -41,6 +41,39 @@ def _heads(x: Tensor, heads: int) -> Tensor:
     return x.reshape(-1, t, heads, d // heads).transpose(1, 2)
 
 
+class _MaskDropout(torch.autograd.Function):
+    """Inverted dropout that keeps a bool mask for backward (``F.dropout`` on CPU keeps a float one)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, p: float) -> Tensor:
+        # Same Bernoulli(1 - p) draws as F.dropout's noise tensor, so the masks match it exactly.
+        keep = torch.empty(x.shape, dtype=torch.bool, device=x.device).bernoulli_(1.0 - p)
+        ctx.save_for_backward(keep)
+        ctx.scale = 1.0 / (1.0 - p)
+        return torch.where(keep, x, 0.0).mul_(ctx.scale)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        (keep,) = ctx.saved_tensors
+        return torch.where(keep, grad, 0.0).mul_(ctx.scale), None
+
+
+class _Dropout(nn.Module):
+    """``nn.Dropout`` (train mode only) with the same draws, storing 1 byte per element for backward."""
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        return _MaskDropout.apply(x, self.p)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 class _Gate(nn.Module):
     """``G(u) = sigmoid(w^T u + b) * u`` (UniTS ``GateLayer``)."""
 
@@ -60,7 +93,7 @@ class _SeqAttention(nn.Module):
         self.heads = heads
         self.qkv = _linear(seed_init, dim, 3 * dim, bias=False)
         self.proj = _linear(seed_init, dim, dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = _Dropout(dropout)
 
     def forward(self, u: Tensor, mask: Tensor | None) -> Tensor:
         q, k, v = self.qkv(u).chunk(3, dim=-1)
@@ -78,7 +111,7 @@ class _VarAttention(nn.Module):
         self.heads = heads
         self.qkv = _linear(seed_init, dim, 3 * dim, bias=False)
         self.proj = _linear(seed_init, dim, dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = _Dropout(dropout)
 
     def forward(self, u: Tensor, tok_weight: Tensor) -> Tensor:
         """``u [K, N, V, T, D]``; ``tok_weight [K, N, 1, T, 1]`` float 0/1 token validity."""
@@ -114,7 +147,7 @@ class _DynamicMlp(nn.Module):
         self.prompt_w = seed_init.param((prompts, quarter), bound)
         self.prompt_b = seed_init.param((prompts,), bound)
         self.fc2 = _linear(seed_init, hidden, dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = _Dropout(dropout)
 
     def token_mixer(self) -> tuple[Tensor, Tensor]:
         """The ``[K, T, T]`` token-mixing matrix and ``[K, T]`` bias of DynamicLinear, CLS passed through."""
@@ -199,7 +232,7 @@ class _ClsHead(nn.Module):
         self.fc1 = _linear(seed_init, dim, 8 * dim)
         self.fc2 = _linear(seed_init, 8 * dim, dim)
         self.gate = _Gate(seed_init, dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = _Dropout(dropout)
 
     def forward(self, z: Tensor, mask: Tensor | None) -> Tensor:
         z = self.proj_in(z)
@@ -247,7 +280,7 @@ class UnitsEncoder(Encoder):
         self.pos = seed_init.param((cfg.window, dim), _sinusoid_init)
         self.prompt = seed_init.param((self.n_vars, cfg.prompt_tokens, dim), normal(0.0, 0.02))
         self.cls = seed_init.param((self.n_vars, 1, dim), normal(0.0, 0.02))
-        self.embed_drop = nn.Dropout(dropout)
+        self.embed_drop = _Dropout(dropout)
         self.blocks = nn.ModuleList(
             _Block(seed_init, dim, cfg.num_heads, ff, cfg.prompt_tokens, cfg.window, dropout)
             for _ in range(layers)
