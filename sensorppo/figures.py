@@ -136,7 +136,7 @@ def violin_figure(
         raise ValueError(f"no evaluation rows for train_failure={train_failure!r}")
     envs, conds = env_order(df["env"]), condition_order(df["eval_failure"])
     encoders = encoder_order(df["encoder"])
-    fig, axes = _grid(len(envs), len(conds), max(2.6, 0.75 * len(encoders) + 1.0), 2.6)
+    fig, axes = _grid(len(envs), len(conds), max(3.6, 0.75 * len(encoders) + 1.0), 2.6)
     for r, env in enumerate(envs):
         for c, cond in enumerate(conds):
             ax = axes[r, c]
