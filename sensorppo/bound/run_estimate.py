@@ -16,6 +16,7 @@ training failure model unless the arguments replace it:
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -287,8 +288,13 @@ def bound_from_run(run_dir: str | Path, args: BoundArgs | None = None, load: Cal
                 env_seeds=seeds, n_features=n_in,
             )
             result["sweep"] = rows
-            if args.figure:
-                result["figure"] = [str(p) for p in sweep_figure(rows, args.figure)]
+            # With a run, the sweep lands in the run directory unless a path is given.
+            figure = args.figure or str(Path(args.run) / "bound" / "sweep")
+            Path(figure).parent.mkdir(parents=True, exist_ok=True)
+            result["figure"] = [str(p) for p in sweep_figure(rows, figure)]
+            table = Path(figure).with_suffix(".json")
+            table.write_text(json.dumps(rows, indent=2, default=str) + "\n")
+            result["table"] = str(table)
         return result
     finally:
         env.close()
