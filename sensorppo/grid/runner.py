@@ -233,7 +233,7 @@ class Estimate:
                  "(2 iterations per encoder, steady-state iteration timed); other envs, machine load and "
                  "learning dynamics change it (Ant is slower than Hopper)"]
         lines += [row_text(r) for r in self.rows]
-        lines.append(f"[grid]   total ~{self.core_hours:,.2f} core-hours; ~{self.wall_hours:,.2f} h wall "
+        lines.append(f"[grid]   total ~{_hours(self.core_hours)} core-hours; ~{_hours(self.wall_hours)} h wall "
                      f"on {self.workers} workers if perfectly packed")
         return "\n".join(lines)
 
@@ -296,3 +296,12 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
         echo(row_text(rows[-1]))
     core_hours = sum(r["core_hours"] for r in rows)
     return Estimate(env, rows, core_hours, core_hours / (max(workers, 1) * cpus_per_job), workers)
+
+
+def _hours(value: float) -> str:
+    """Hours with enough digits that a small grid does not print as 0."""
+    if value >= 10:
+        return f"{value:,.0f}"
+    if value >= 0.1:
+        return f"{value:.2f}"
+    return f"{value:.5f}"
