@@ -43,7 +43,8 @@ def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
     env = make_env(cfg.env)
     obs_dim = int(env.observation_space.shape[0])
     env.close()
-    params.group_index(obs_dim)
+    if params.pi_x < 1.0:  # a process that never fails may use any group count (the pipeline fits it)
+        params.group_index(obs_dim)
     probe = build_agent(cfg, obs_dim * (2 if cfg.mask_appended else 1), 1)
     if not probe.stateless:
         if cfg.num_steps % cfg.seq_len:

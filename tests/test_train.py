@@ -107,3 +107,14 @@ def test_cli_smoke(tmp_path, capsys):
     assert "results in" in capsys.readouterr().out
     assert len(pd.read_csv(tmp_path / "cli" / "metrics.csv")) == 4
     assert main(["train", "--encoder", "nope", "--run-dir", str(tmp_path / "bad")]) == 2
+
+
+def test_small_observation_without_failures_trains(tmp_path):
+    # The `none` preset's 3 groups are irrelevant when nothing can fail, even with 2 features.
+    from sensorppo.envs import PENDULUM_NO_VEL
+
+    run = train(_cfg(tmp_path, env=PENDULUM_NO_VEL, failure="none", total_steps=256, num_steps=128,
+                     num_minibatches=2, update_epochs=1, num_seeds=1))
+    assert json.loads((run / "status.json").read_text())["state"] == "done"
+    with pytest.raises(ValueError, match="3 groups but the observation has 2 features"):
+        train(_cfg(tmp_path, name="paper", env=PENDULUM_NO_VEL, failure="paper", total_steps=256, num_steps=128))

@@ -14,6 +14,7 @@ are updated with both the final and the reset observation.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass, field
 
@@ -85,6 +86,9 @@ class EnvPipeline:
         self.act_dim = int(self.envs[0].action_space.shape[0])
         self.act_low = self.envs[0].action_space.low.astype(np.float64)
         self.act_high = self.envs[0].action_space.high.astype(np.float64)
+        if failure.pi_x == 1.0 and isinstance(failure.groups, int) and failure.groups > self.obs_dim:
+            # Nothing can fail, so the group layout is irrelevant: fit it to small observations.
+            failure = dataclasses.replace(failure, groups=self.obs_dim)
         self.failure = failure
         self.group_index = failure.group_index(self.obs_dim)  # validates groups against the obs size
         self.gamma = gamma
@@ -92,7 +96,7 @@ class EnvPipeline:
         self.reward_clip = reward_clip
         self.append_mask = append_mask
         fseeds = self.seeds if failure_seeds is None else list(failure_seeds)
-        self.masks = [MaskProcess(failure, self.obs_dim, failure_rng(s), start=failure_start) for s in fseeds]
+        self.masks = [MaskProcess(self.failure, self.obs_dim, failure_rng(s), start=failure_start) for s in fseeds]
         self.obs_rms = BatchedRunningMeanStd(self.k, (self.obs_dim,))
         self.ret_rms = BatchedRunningMeanStd(self.k)
         self.discounted = np.zeros(self.k)
