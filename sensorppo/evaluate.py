@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pandas as pd
@@ -28,8 +29,7 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str, eval_seed: int) -> Env
     seeds = [eval_seed + s for s in cfg.seeds]
     params = get_preset(eval_failure)
     if cfg.groups is not None:  # keep the trained group layout when it was overridden
-        params = type(params)(params.p_fail, params.p_recover, params.p_group_fail, params.p_group_recover,
-                              cfg.groups)
+        params = dataclasses.replace(params, groups=cfg.groups)
     pipe = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                        reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                        failure_start=cfg.failure_start, fast_env=cfg.fast_env)

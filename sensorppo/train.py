@@ -6,7 +6,6 @@ Read top to bottom: validate -> prepare the run directory -> build env pipeline,
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 import traceback
@@ -249,8 +248,3 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
         trainer.checkpoint()
         write_status(run_dir, "stopped", iteration=trainer.iteration, global_step=trainer.global_step)
     return run_dir
-
-
-def read_status(run_dir: Path) -> dict:
-    path = Path(run_dir) / "status.json"
-    return json.loads(path.read_text()) if path.exists() else {"state": "missing"}

@@ -14,12 +14,8 @@ from sensorppo.encoders.base import (
     register_encoder,
 )
 
-# Modules that may not exist yet are skipped so that a partial tree still imports.
+# Importing each module registers its encoder.
 for _name in ("mlp", "gru", "lstm", "lru", "transformer", "gtrxl", "units", "mamba", "linoss"):
-    try:
-        importlib.import_module(f"sensorppo.encoders.{_name}")
-    except ModuleNotFoundError as _err:
-        if _err.name != f"sensorppo.encoders.{_name}":
-            raise
+    importlib.import_module(f"sensorppo.encoders.{_name}")
 
 __all__ = ["Encoder", "EncoderConfig", "State", "build_encoder", "known_encoders", "register_encoder"]

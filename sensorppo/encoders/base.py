@@ -133,12 +133,6 @@ def _import_all() -> None:
     import sensorppo.encoders  # noqa: F401
 
 
-def reset_where(h: Tensor, start: Tensor) -> Tensor:
-    """``h <- (1 - d) * h`` for ``h`` of shape ``[K, B, ...]`` and ``start`` ``[K, B]`` bool."""
-    keep = (~start).to(h.dtype).view(*start.shape, *([1] * (h.dim() - start.dim())))
-    return h * keep
-
-
 def default(value, fallback):
     """``value`` unless it is None."""
     return fallback if value is None else value

@@ -120,10 +120,10 @@ class EnvPipeline:
         var = self.obs_rms.var if rows is None else self.obs_rms.var[rows]
         # float32 like gymnasium's NormalizeObservation output, then clipped like CleanRL's TransformObservation.
         norm = np.clip(((raw - mean) / np.sqrt(var + 1e-8)).astype(np.float32), -self.obs_clip, self.obs_clip)
-        masked = norm * mask
+        masked = norm * mask  # float32: both factors are
         if self.append_mask:
-            return np.concatenate([masked, mask], axis=-1).astype(np.float32)
-        return masked.astype(np.float32)
+            return np.concatenate([masked, mask], axis=-1)
+        return masked
 
     def reset(self) -> np.ndarray:
         """Reset every env (seeded with its run seed on the first call); returns ``[K, D_in]``."""
