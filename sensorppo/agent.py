@@ -18,6 +18,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from sensorppo.devices import encoder_autocast, to_device
 from sensorppo.encoders import EncoderConfig, State, build_encoder
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, constant, orthogonal
 
@@ -36,6 +37,7 @@ class Agent(nn.Module):
         arch: EncoderConfig | None = None,
         preset: str = "paper",
         init_log_std: float = 0.0,
+        precision: str = "fp32",
     ):
         super().__init__()
         arch = arch or EncoderConfig()
@@ -54,6 +56,11 @@ class Agent(nn.Module):
         critic_width = self.actor_encoder.out_dim if self.shared else self.critic_encoder.out_dim
         self.critic_head = EnsembleLinear(si, critic_width, 1, weight_init=orthogonal(1.0))
         self.log_std = si.param((act_dim,), constant(init_log_std))
+        self.precision = precision  # fp32, or bf16 autocast around the encoders only
+
+    @property
+    def device(self) -> torch.device:
+        return self.log_std.device
 
     # ---- state ----
     @property
@@ -65,10 +72,19 @@ class Agent(nn.Module):
         return self.actor_encoder.needs_burn_in
 
     def initial_state(self, batch: int) -> State:
+        """Zero encoder state on the agent's device."""
         state = {f"a/{k}": v for k, v in self.actor_encoder.initial_state(batch).items()}
         if self.critic_encoder is not None:
             state.update({f"c/{k}": v for k, v in self.critic_encoder.initial_state(batch).items()})
-        return state
+        return to_device(state, self.device)
+
+    def _encode(self, encoder: nn.Module, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
+        """One encoder under the agent's precision; features and state come back in fp32."""
+        if self.precision == "fp32":
+            return encoder(x, state, episode_start)
+        with encoder_autocast(self.precision, x.device):
+            feat, new_state = encoder(x, state, episode_start)
+        return feat.float(), {k: v.float() if v.is_floating_point() else v for k, v in new_state.items()}
 
     @staticmethod
     def _split(state: State, prefix: str) -> State:
@@ -78,12 +94,12 @@ class Agent(nn.Module):
     # ---- forward ----
     def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, Tensor, State]:
         """Returns ``(action mean [T,K,B,A], value [T,K,B], new state)``."""
-        feat_a, st_a = self.actor_encoder(x, self._split(state, "a/"), episode_start)
+        feat_a, st_a = self._encode(self.actor_encoder, x, self._split(state, "a/"), episode_start)
         new_state = {f"a/{k}": v for k, v in st_a.items()}
         if self.critic_encoder is None:
             feat_c = feat_a
         else:
-            feat_c, st_c = self.critic_encoder(x, self._split(state, "c/"), episode_start)
+            feat_c, st_c = self._encode(self.critic_encoder, x, self._split(state, "c/"), episode_start)
             new_state.update({f"c/{k}": v for k, v in st_c.items()})
         mean = self._heads(self.actor_head, feat_a)
         value = self._heads(self.critic_head, feat_c).squeeze(-1)
@@ -95,7 +111,7 @@ class Agent(nn.Module):
 
     def policy_mean(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
         """Deterministic action (the policy mean), used for evaluation."""
-        feat, st = self.actor_encoder(x, self._split(state, "a/"), episode_start)
+        feat, st = self._encode(self.actor_encoder, x, self._split(state, "a/"), episode_start)
         new_state = dict(state)
         new_state.update({f"a/{k}": v for k, v in st.items()})
         return self._heads(self.actor_head, feat), new_state

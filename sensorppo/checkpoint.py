@@ -19,6 +19,7 @@ import torch
 
 from sensorppo.agent import Agent
 from sensorppo.config import TrainConfig
+from sensorppo.devices import resolve_device, to_cpu
 
 FORMAT_VERSION = 1
 
@@ -27,7 +28,7 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """``torch.save`` to a temporary file, then rename: a kill never leaves a torn checkpoint."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format_version": FORMAT_VERSION, **payload}, tmp)
+    torch.save({"format_version": FORMAT_VERSION, **to_cpu(payload)}, tmp)
     os.replace(tmp, path)
 
 
@@ -44,7 +45,7 @@ def build_agent(cfg: TrainConfig, in_dim: int, act_dim: int) -> Agent:
     # UniTS splits its input into features and mask bits only when the mask is appended.
     arch = dataclasses.replace(cfg.arch, units_has_mask=cfg.mask_appended)
     return Agent(cfg.seeds, in_dim, act_dim, encoder=cfg.encoder, arch=arch, preset=cfg.preset,
-                 init_log_std=cfg.init_log_std)
+                 init_log_std=cfg.init_log_std, precision=cfg.precision)
 
 
 @dataclass
@@ -61,8 +62,9 @@ class LoadedRun:
     act_dim: int
 
 
-def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
-    """Load ``model.pt`` (``which="final"``) or ``checkpoints/last.pt`` (``"last"``) of a run directory."""
+def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu") -> LoadedRun:
+    """Load ``model.pt`` (``which="final"``) or ``checkpoints/last.pt`` (``"last"``) of a run directory,
+    with the agent on ``device`` (cpu, cuda, cuda:N, auto) whatever device trained it."""
     run_dir = Path(run_dir)
     if which not in ("final", "last"):
         raise ValueError(f"which must be 'final' or 'last', got {which!r}")
@@ -73,6 +75,7 @@ def load_run(run_dir: str | Path, which: str = "final") -> LoadedRun:
     cfg = TrainConfig.from_dict(data["config"])
     agent = build_agent(cfg, data["in_dim"], data["act_dim"])
     agent.load_state_dict(data["agent"])
+    agent.to(resolve_device(device))
     agent.eval()
     return LoadedRun(run_dir, cfg, agent, data["pipeline"]["obs_rms"], data["pipeline"]["ret_rms"],
                      int(data["global_step"]),

@@ -50,6 +50,9 @@ class ReportArgs:
 
     dir: Annotated[str, tyro.conf.Positional]
     """Directory holding run directories (searched recursively)."""
+    n_resamples: int = 2000
+    """Bootstrap resamples of every interval in the report (at 2,000 a bound's Monte Carlo error is about
+    1.5% of the interval's width; docs/statistics.md)."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,7 @@ def _report(args: list[str]) -> int:
     from sensorppo.report import write_report
 
     a = tyro.cli(ReportArgs, args=args, prog="sensorppo report")
-    path = write_report(Path(a.dir))
+    path = write_report(Path(a.dir), n_resamples=a.n_resamples)
     print(f"report: {Path(path).resolve()}")
     return 0
 
@@ -140,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return COMMANDS[command](rest)
-    except (ValueError, FileNotFoundError, TypeError) as err:
+    except (ValueError, FileNotFoundError) as err:
+        # Bad input (rejected before work starts, naming what was wrong) is one line; anything else, a
+        # TypeError deep in training say, is a bug and keeps its traceback.
         print(f"sensorppo {command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -19,6 +20,7 @@ import tyro
 from sensorppo.encoders.base import EncoderConfig
 
 PRESETS = ("paper", "cleanrl")
+DEVICE_PATTERN = re.compile(r"cpu|auto|cuda(:\d+)?")
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,15 @@ class TrainConfig:
     """Print a progress line (steps, steps/s, recent return, time left) each iteration."""
     tensorboard: bool = True
     """Write TensorBoard event files under RUN_DIR/tb."""
+    device: str = "cpu"
+    """Where the PPO update runs: cpu, cuda, cuda:N, or auto (CUDA when present). MuJoCo stays on the CPU;
+    checkpoints carry no device, so a run moves freely between machines."""
+    rollout_device: str = "auto"
+    """Where the rollout policy runs: auto (per encoder: see docs/devices.md), cpu (a CPU copy of the weights,
+    synced after each update), or device (the update's device)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Encoder arithmetic: fp32, or bf16 autocast around the encoders in rollout and update (heads, losses,
+    log-probs, advantages and optimizer state stay fp32)."""
 
     # ---- PPO (paper table = CleanRL ppo_continuous_action defaults) ----
     learning_rate: float = 3e-4
@@ -100,7 +111,8 @@ class TrainConfig:
     adam_eps: float = 1e-5
     """Adam epsilon."""
     target_kl: float | None = None
-    """Stop the epochs of an iteration early when approx KL exceeds this (per seed; None = off)."""
+    """CleanRL's early stop: a seed stops this iteration's epochs once the approx KL of an epoch's last
+    minibatch exceeds this (per seed, with its own Adam step count; None = off, the paper's setting)."""
     bootstrap_truncated: bool = False
     """Bootstrap the value at time-limit truncations (off = CleanRL: truncation treated as termination)."""
     obs_clip: float = 10.0
@@ -113,8 +125,10 @@ class TrainConfig:
     # ---- sequence training ----
     seq_len: int = 16
     """Segment length for truncated BPTT (sequence encoders)."""
-    burn_in: int = 8
-    """Steps re-run without gradient before each segment from the stored state (encoders with state)."""
+    burn_in: int | Literal["exact"] = 8
+    """Steps re-run without gradient before each segment from the stored state (encoders with state);
+    "exact": the encoder's state horizon (GTrXL: num_layers x memory_len), which rebuilds the state exactly
+    (docs/training.md)."""
 
     # ---- encoder ----
     arch: Annotated[EncoderConfig, tyro.conf.arg(name="")] = field(default_factory=EncoderConfig)
@@ -142,7 +156,8 @@ class TrainConfig:
     def comparable(self) -> dict[str, Any]:
         """The fields that define the experiment (a resumed or rerun run must match these)."""
         d = self.to_dict()
-        for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every", "fast_env"):
+        for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every", "fast_env",
+                    "device", "rollout_device"):
             d.pop(key)
         return d
 
@@ -197,9 +212,15 @@ def validate(cfg: TrainConfig) -> None:
         f"num_steps ({cfg.num_steps}) must be divisible by num_minibatches ({cfg.num_minibatches})",
     )
     _check(cfg.seq_len >= 1, f"seq_len must be >= 1, got {cfg.seq_len}")
-    _check(cfg.burn_in >= 0, f"burn_in must be >= 0, got {cfg.burn_in}")
+    _check(cfg.burn_in == "exact" or (type(cfg.burn_in) is int and cfg.burn_in >= 0),
+           f"burn_in must be an integer >= 0 or 'exact', got {cfg.burn_in!r}")
     _check(cfg.clip_coef > 0, f"clip_coef must be > 0, got {cfg.clip_coef}")
+    _check(cfg.target_kl is None or cfg.target_kl > 0, f"target_kl must be > 0 or None, got {cfg.target_kl}")
     _check(cfg.max_grad_norm > 0, f"max_grad_norm must be > 0, got {cfg.max_grad_norm}")
+    _check(DEVICE_PATTERN.fullmatch(cfg.device) is not None,
+           f"device must be cpu, cuda, cuda:N or auto, got {cfg.device!r}")
+    _check(cfg.rollout_device in ("auto", "cpu", "device"),
+           f"rollout_device must be auto, cpu or device, got {cfg.rollout_device!r}")
     _check(cfg.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {cfg.checkpoint_every}")
     a = cfg.arch
     _check(a.hidden_size >= 1, f"hidden_size must be >= 1, got {a.hidden_size}")

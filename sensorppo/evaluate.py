@@ -3,21 +3,27 @@
 - Actions are the policy mean; the training normalization statistics are loaded and frozen.
 - The encoder's memory is reset at each episode start (through the episode-start flags).
 - Evaluation seeds are fixed and distinct from training seeds: training seed ``s`` is evaluated on env
-  and failure seed ``eval_seed + s``, whatever the encoder, so two encoders face the same patterns.
+  seed ``eval_seed + s``, and its k-th evaluation episode draws its failures from a stream of its own,
+  keyed by ``(eval_seed, s, k)``, so the k-th episode of every encoder faces the same masks however long
+  the earlier episodes lasted (common random numbers).
+- Seeds that failed during training (``failed_seeds`` in status.json) are left out.
 - Per-episode returns and lengths go to ``RUN_DIR/eval.csv`` (rows of re-evaluated conditions replaced).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import torch
 
 from sensorppo.checkpoint import LoadedRun, load_run
 from sensorppo.envs.pipeline import EnvPipeline
 from sensorppo.failure import get_preset
+from sensorppo.failure.process import episode_failure_rng
 
 EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length"]
 DEFAULT_EVAL_FAILURES = ("none", "paper")
@@ -28,20 +34,29 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str, eval_seed: int) -> Env
     cfg = run.config
     seeds = [eval_seed + s for s in cfg.seeds]
     params = get_preset(eval_failure)
+
+    def episode_rng(k: int, episode: int) -> np.random.Generator:
+        return episode_failure_rng(eval_seed, cfg.seeds[k], episode)
+
     if cfg.groups is not None:  # keep the trained group layout when it was overridden
         params = dataclasses.replace(params, groups=cfg.groups)
     pipe = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                        reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                       failure_start=cfg.failure_start, fast_env=cfg.fast_env)
+                       failure_start=cfg.failure_start, fast_env=cfg.fast_env,
+                       episode_failure_rng=episode_rng)
     pipe.obs_rms.load_state_dict(run.obs_rms)
     pipe.frozen = True
     return pipe
 
 
 def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: int | None = None,
-                 ) -> list[list[tuple[float, int]]]:
-    """Play ``episodes`` deterministic episodes per seed; returns per-seed lists of (return, length)."""
+                 skip: set[int] | frozenset[int] = frozenset()) -> list[list[tuple[float, int]]]:
+    """Play ``episodes`` deterministic episodes per seed; returns per-seed lists of (return, length).
+
+    Seed indices in ``skip`` (failed in training) act with zeros and their episodes are not counted.
+    """
     agent, k = run.agent, pipe.k
+    idle = torch.tensor([i in skip for i in range(k)])
     agent.eval()
     results: list[list[tuple[float, int]]] = [[] for _ in range(k)]
     obs = torch.as_tensor(pipe.reset())
@@ -49,9 +64,10 @@ def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: in
     state = agent.initial_state(1)
     steps = 0
     with torch.no_grad():
-        while min(len(r) for r in results) < episodes:
+        while min(len(r) for i, r in enumerate(results) if i not in skip) < episodes:
             mean, state = agent.policy_mean(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
-            res = pipe.step(mean.view(k, -1).numpy())
+            action = mean.view(k, -1).masked_fill(idle.view(k, 1), 0.0)
+            res = pipe.step(action.numpy())
             for i, ret, length in res.episodes:
                 if len(results[i]) < episodes:
                     results[i].append((ret, length))
@@ -80,14 +96,20 @@ def evaluate_run(
         get_preset(name)  # rejects unknown presets before any work
     run = load_run(run_dir, which)
     cfg = run.config
+    failed = failed_seeds(run_dir)
+    skip = {i for i, s in enumerate(cfg.seeds) if s in failed}
+    if len(skip) == len(cfg.seeds):
+        raise ValueError(f"{run_dir}: every seed failed in training ({failed}); nothing to evaluate")
     rows = []
     for cond in conditions:
         pipe = make_eval_pipeline(run, cond, eval_seed)
         try:
-            per_seed = run_episodes(run, pipe, episodes)
+            per_seed = run_episodes(run, pipe, episodes, skip=skip)
         finally:
             pipe.close()
-        for seed, eps in zip(cfg.seeds, per_seed, strict=True):
+        for i, (seed, eps) in enumerate(zip(cfg.seeds, per_seed, strict=True)):
+            if i in skip:
+                continue
             for j, (ret, length) in enumerate(eps):
                 rows.append({"env": cfg.env, "encoder": cfg.encoder, "train_failure": cfg.failure,
                              "eval_failure": cond, "seed": seed, "episode": j, "return": ret, "length": length})
@@ -100,6 +122,14 @@ def evaluate_run(
     table.to_csv(tmp, index=False)
     tmp.replace(path)
     return table
+
+
+def failed_seeds(run_dir: str | Path) -> dict[int, str]:
+    """Seeds a run froze during training (from ``status.json``), with the reason."""
+    path = Path(run_dir) / "status.json"
+    if not path.exists():
+        return {}
+    return {int(s): why for s, why in (json.loads(path.read_text()).get("failed_seeds") or {}).items()}
 
 
 def summarize(table: pd.DataFrame) -> pd.DataFrame:

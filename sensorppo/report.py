@@ -1,7 +1,8 @@
 """Report over a tree of run directories: runs, evaluation statistics, retention, figures and claims.
 
 ``write_report(root)`` walks every run directory under ``root`` (a directory holding config.json),
-reads what each holds (a failed, unfinished or empty run is listed with its state, never fatal),
+reads what each holds (a failed, unfinished or empty run is listed with its state, never fatal; so is
+a seed that failed inside a finished run, whose rows are left out of the statistics),
 computes the tables with :mod:`sensorppo.stats`, draws the figures from those tables with
 :mod:`sensorppo.figures`, checks the paper's claims with :mod:`sensorppo.report_claims`, and writes
 report.md, a self-contained report.html, figures/ and tables/ (CSV) under ``root``.
@@ -26,6 +27,7 @@ from sensorppo import figures
 from sensorppo.report_claims import (
     CELL,
     FULL,
+    TIE_RULE,
     check_claims,
     evaluation_summary,
     probability_of_improvement_table,
@@ -39,7 +41,8 @@ FAILURE_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "
 @dataclass
 class RunRecord:
     """What one run directory holds. ``state`` is status.json's state (done, running, failed), or
-    no-status / bad-status / bad-config when that file is missing or unreadable."""
+    no-status / bad-status / bad-config when that file is missing or unreadable. ``failed_seeds`` maps
+    a seed that failed while the others went on to its one-line reason (status.json's "failed_seeds")."""
 
     path: Path
     name: str
@@ -55,6 +58,7 @@ class RunRecord:
     metrics: pd.DataFrame | None = None
     eval: pd.DataFrame | None = None
     notes: list[str] = field(default_factory=list)
+    failed_seeds: dict[int, str] = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------------------------- reading
@@ -95,10 +99,11 @@ def read_run(path: Path, root: Path) -> RunRecord:
     if overrides:
         rec.notes.append(f"failure preset {rec.failure!r} overridden: {overrides}")
     _read_status(rec)
-    rec.metrics = _read_table(rec, "metrics.csv", ("seed", "global_step", "episodic_return"))
+    metrics = _read_table(rec, "metrics.csv", ("seed", "global_step", "episodic_return"))
+    rec.metrics = _drop_failed_seeds(rec, metrics, "metrics.csv")
     if rec.metrics is not None:
         rec.metrics = rec.metrics.assign(env=rec.env, encoder=agent, train_failure=rec.failure, run=name)
-    rec.eval = _read_table(rec, "eval.csv", EVAL_COLUMNS)
+    rec.eval = _drop_failed_seeds(rec, _read_table(rec, "eval.csv", EVAL_COLUMNS), "eval.csv")
     if rec.eval is not None:
         rec.eval = rec.eval.assign(encoder=agent, run=name)
     return rec
@@ -116,6 +121,42 @@ def _read_status(rec: RunRecord) -> None:
         rec.state, rec.error = "bad-status", f"status.json unreadable: {exc}"
         return
     rec.global_step, rec.error = status.get("global_step"), status.get("error")
+    _read_failed_seeds(rec, status.get("failed_seeds"))
+
+
+def _read_failed_seeds(rec: RunRecord, value: Any) -> None:
+    """Parse status.json's "failed_seeds" ({"seed": "reason"}); a malformed entry becomes a note."""
+    if value is None:
+        return
+    if not isinstance(value, dict):
+        rec.notes.append(f"status.json failed_seeds is a {type(value).__name__}, expected an object "
+                         '{"seed": "reason"}; ignored')
+        return
+    for key, reason in value.items():
+        try:
+            seed = int(key)
+        except (TypeError, ValueError):
+            rec.notes.append(f"status.json failed_seeds key {key!r} is not a seed number; ignored")
+            continue
+        lines = str(reason).strip().splitlines()
+        rec.failed_seeds[seed] = lines[-1][:160] if lines else "no reason given"
+        if rec.seeds and seed not in rec.seeds:
+            rec.notes.append(f"failed seed {seed} is not among the run's seeds {rec.seeds}")
+
+
+def _drop_failed_seeds(rec: RunRecord, df: pd.DataFrame | None, filename: str) -> pd.DataFrame | None:
+    """``df`` without the rows of failed seeds: a failed seed's partial results are not evidence."""
+    if df is None or not rec.failed_seeds:
+        return df
+    bad = df["seed"].isin(list(rec.failed_seeds))
+    if bad.any():
+        rec.notes.append(f"{filename}: left out {int(bad.sum())} rows of failed seeds "
+                         f"{sorted(set(df.loc[bad, 'seed'].astype(int)))}")
+    kept = df[~bad].reset_index(drop=True)
+    if kept.empty:
+        rec.notes.append(f"{filename} has no rows of a seed that did not fail")
+        return None
+    return kept
 
 
 def _read_table(rec: RunRecord, filename: str, required: Sequence[str]) -> pd.DataFrame | None:
@@ -146,12 +187,34 @@ def runs_table(records: Sequence[RunRecord]) -> pd.DataFrame:
     rows = []
     for r in records:
         seeds = f"{r.seeds[0]}-{r.seeds[-1]} ({len(r.seeds)})" if r.seeds else ""
+        if r.failed_seeds:
+            seeds += f"; failed: {', '.join(map(str, sorted(r.failed_seeds)))}"
         steps = f"{r.global_step if r.global_step is not None else '?'} / {r.total_steps or '?'}"
         error = (r.error or "").strip().splitlines()
         rows.append({"run": r.name, "env": r.env, "encoder": r.encoder, "train failure": r.failure,
                      "seeds": seeds, "steps": steps, "state": r.state,
                      "error": error[-1][:160] if error else "", "notes": "; ".join(r.notes)})
     return pd.DataFrame(rows)
+
+
+FAILED_COLUMNS = ["run", "env", "encoder", "train failure", "seeds", "what", "reason"]
+
+
+def failed_table(records: Sequence[RunRecord]) -> pd.DataFrame:
+    """What gives no statistics: runs not done, done runs without an evaluation, and failed seeds."""
+    rows = []
+    for r in records:
+        base = {"run": r.name, "env": r.env, "encoder": r.encoder, "train failure": r.failure}
+        error = (r.error or "").strip().splitlines()
+        if r.state != "done":
+            rows.append({**base, "seeds": "all", "what": f"run {r.state}",
+                         "reason": error[-1][:160] if error else "; ".join(r.notes)})
+        elif r.eval is None:
+            rows.append({**base, "seeds": "all", "what": "not evaluated",
+                         "reason": next((n for n in r.notes if "eval.csv" in n), "no eval.csv")})
+        for seed, reason in sorted(r.failed_seeds.items()):
+            rows.append({**base, "seeds": str(seed), "what": "seed failed", "reason": reason})
+    return pd.DataFrame(rows, columns=FAILED_COLUMNS)
 
 
 REPORT_RESAMPLES = 2000  # Monte Carlo error of the CI bounds ~1-2% of the CI width (docs/statistics.md)
@@ -163,39 +226,46 @@ def write_report(root: Path | str, out_dir: Path | str | None = None, n_resample
 
     Returns the path of report.html. ``n_resamples`` and ``seed`` drive every bootstrap.
     """
+    if n_resamples < 1:
+        raise ValueError(f"n_resamples must be >= 1, got {n_resamples}")
     root = Path(root)
     records = collect_runs(root)
     out = Path(out_dir) if out_dir is not None else root
     (out / "tables").mkdir(parents=True, exist_ok=True)
-    runs = runs_table(records)
+    runs, failed = runs_table(records), failed_table(records)
     evals = [r.eval for r in records if r.eval is not None]
     metrics = [r.metrics for r in records if r.metrics is not None]
     eval_df = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame(columns=[*EVAL_COLUMNS, "run"])
     summary = evaluation_summary(eval_df, n_resamples, seed)
     retention = retention_table(eval_df, n_resamples, seed)
     poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
-    claims = check_claims(summary, retention)
-    for name, table in (("runs", runs), ("evaluation", summary), ("retention", retention), ("poi", poi)):
+    claims = check_claims(summary, retention, eval_df, n_resamples, seed)
+    for name, table in (("runs", runs), ("failed", failed), ("evaluation", summary), ("retention", retention),
+                        ("poi", poi)):
         table.to_csv(out / "tables" / f"{name}.csv", index=False)
-    figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics)
-    blocks = _blocks(root, records, runs, summary, retention, poi, claims, figs)
+    figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics, n_resamples, seed)
+    blocks = _blocks(root, records, runs, failed, summary, retention, poi, claims, figs)
     (out / "report.md").write_text(render_markdown(blocks, out))
     html = out / "report.html"
     html.write_text(render_html(blocks, title=f"sensorppo report: {root.resolve().name}"))
     return html
 
 
-def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics) -> dict[str, Path | str]:
-    """Each figure's PNG path, or the reason it was not drawn."""
+def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics, n_resamples: int,
+                  seed: int) -> dict[str, Path | str]:
+    """Each figure's PNG path, or the reason it was not drawn. ``n_resamples`` and ``seed`` reach any
+    interval a figure computes itself (those in ``summary`` are read, not recomputed)."""
     out: dict[str, Path | str] = {}
     jobs = {
         "training_curves": (lambda p: figures.training_curves_figure(pd.concat(metrics, ignore_index=True),
                                                                      p))
         if metrics else "no metrics.csv with episodes",
-        "eval_violins": (lambda p: figures.violin_figure(eval_df, p, summary=summary))
+        "eval_violins": (lambda p: figures.violin_figure(eval_df, p, summary=summary, n_resamples=n_resamples,
+                                                         seed=seed))
         if not eval_df.empty else "no eval.csv",
         "eval_violins_trained_full": (lambda p: figures.violin_figure(eval_df, p, train_failure=FULL,
-                                                                      summary=summary))
+                                                                      summary=summary, n_resamples=n_resamples,
+                                                                      seed=seed))
         if (not eval_df.empty and eval_df[eval_df["train_failure"] == FULL]["eval_failure"].nunique() > 1)
         else "no agents trained under full observability and evaluated under failures",
         "retention": (lambda p: figures.retention_figure(retention[retention["trained"] == "matched"], p))
@@ -235,16 +305,23 @@ def _methods(summary: pd.DataFrame) -> str:
             f"(likewise {r['iqm_method']}; {r['mean_method']}). See docs/statistics.md.")
 
 
-def _blocks(root, records, runs, summary, retention, poi, claims, figs) -> list[Block]:
+def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) -> list[Block]:
     states = runs["state"].value_counts().to_dict() if not runs.empty else {}
+    n_failed_seeds = sum(len(r.failed_seeds) for r in records)
+    seed_note = f"; {n_failed_seeds} failed seeds inside them" if n_failed_seeds else ""
     b: list[Block] = [
         Block("h1", f"sensorppo report: {root}"),
         Block("p", f"Generated {datetime.now(UTC).isoformat(timespec='seconds')}; {len(records)} run "
-                   f"directories ({', '.join(f'{v} {k}' for k, v in states.items()) or 'none'})."
+                   f"directories ({', '.join(f'{v} {k}' for k, v in states.items()) or 'none'}{seed_note})."
                    " Full observability = failure condition 'none'; any other condition is partial."),
         Block("h2", "Runs"), Block("table", runs),
-        Block("h2", "Evaluation: trained and evaluated under the same condition"),
+        Block("h2", "Failed, unfinished and missing"),
+        Block("table", failed) if not failed.empty else Block("p", "Every run is done and evaluated."),
     ]
+    if n_failed_seeds:
+        b.append(Block("p", "A failed seed's rows in eval.csv and metrics.csv are left out of every statistic "
+                            "below."))
+    b.append(Block("h2", "Evaluation: trained and evaluated under the same condition"))
     if summary.empty:
         b.append(Block("p", "No eval.csv in any run: run `sensorppo evaluate RUN_DIR` first."))
     else:
@@ -274,8 +351,13 @@ def _blocks(root, records, runs, summary, retention, poi, claims, figs) -> list[
         b += [Block("p", f"best = highest pooled median. Method: {poi['method'].iloc[0]}."),
               Block("table", view)]
     b.append(Block("h2", "The paper's claims on these data"))
+    b.append(Block("p", f"One tie rule for every claim: {TIE_RULE} Medians are pooled-episode medians; "
+                        "'CI' is the stratified-over-seeds 95% interval."))
     for c in claims:
-        b += [Block("h3", f"{c.title}: {c.verdict}"), Block("p", f"Definition: {c.definition}")]
+        b.append(Block("h3", f"{c.title}: {c.verdict}"))
+        if c.quote:
+            b.append(Block("p", f"Paper: \u201c{c.quote}\u201d"))
+        b.append(Block("p", f"Checked: {c.definition}"))
         if c.detail:
             b.append(Block("p", c.detail))
         if c.evidence is not None and not c.evidence.empty:

@@ -17,7 +17,7 @@ import numpy as np
 METRIC_COLUMNS = [
     "iteration", "seed", "global_step", "episodic_return", "episodic_length", "episodes",
     "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "first_approx_kl", "first_clipfrac",
-    "explained_variance", "learning_rate", "sps", "rollout_time", "update_time", "wall_time",
+    "explained_variance", "learning_rate", "sps", "rollout_time", "update_time", "wall_time", "epochs", "failed",
 ]
 EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
 
@@ -64,6 +64,9 @@ class CsvAppender:
 
     def __init__(self, path: Path, columns: list[str]):
         new = not path.exists() or path.stat().st_size == 0
+        if not new:  # a resumed run keeps the header its file was started with
+            with path.open(newline="") as f:
+                columns = next(csv.reader(f), None) or columns
         self.file = path.open("a", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=columns, extrasaction="ignore")
         if new:

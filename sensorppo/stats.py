@@ -22,9 +22,11 @@ import numpy as np
 from scipy import stats as sps
 
 ReturnsBySeed = Sequence[Sequence[float]] | Mapping[object, Sequence[float]] | np.ndarray
-StatisticName = Literal["median", "iqm", "mean"]
+StatisticName = Literal["median", "iqm", "mean", "tail"]
+# The summary statistics of a cell; "tail" (below) is a shape statistic, computed on request only.
 STATISTICS: tuple[str, ...] = ("median", "iqm", "mean")
-_LABELS = {"median": "median", "iqm": "IQM", "mean": "mean"}
+TAIL_QUANTILE = 0.1
+_LABELS = {"median": "median", "iqm": "IQM", "mean": "mean", "tail": "tail ratio (P10 / median)"}
 DEFAULT_RESAMPLES = 10_000
 # Bootstrap replicates are evaluated in batches so that memory stays bounded for large tables.
 _BATCH_ELEMENTS = 2_000_000
@@ -95,8 +97,10 @@ def _check_common(confidence: float, n_resamples: int) -> None:
 
 def _statistic_fn(statistic: str, nan_aware: bool = False) -> Callable[[np.ndarray], np.ndarray]:
     """The row-wise version of a named statistic; ``nan_aware`` ignores NaN (which marks padding)."""
-    if statistic not in STATISTICS:
-        raise ValueError(f"unknown statistic {statistic!r}; allowed: {', '.join(STATISTICS)}")
+    if statistic not in (*STATISTICS, "tail"):
+        raise ValueError(f"unknown statistic {statistic!r}; allowed: {', '.join(STATISTICS)}, tail")
+    if statistic == "tail":
+        return lambda a: _tail_ratio_rows(a, nan_aware)
     if statistic == "iqm":
         return _nan_iqm if nan_aware else _iqm_rows
     # The NaN-aware reductions are several times slower, so they are used only where padding exists.
@@ -126,6 +130,18 @@ def _nan_iqm(a: np.ndarray) -> np.ndarray:
     hi = np.take_along_axis(csum, (n - cut)[..., None], axis=-1)[..., 0]
     lo = np.take_along_axis(csum, cut[..., None], axis=-1)[..., 0]
     return (hi - lo) / (n - 2 * cut)
+
+
+def _tail_ratio_rows(a: np.ndarray, nan_aware: bool) -> np.ndarray:
+    """Row-wise P10 / median (numpy's linear quantiles); NaN where the median is not positive.
+
+    Lower means a heavier low-return tail relative to the typical return. A ratio to a median that is
+    zero or negative says nothing about the tail, hence NaN there.
+    """
+    quantile = np.nanquantile if nan_aware else np.quantile
+    low, mid = quantile(a, [TAIL_QUANTILE, 0.5], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(mid > 0, low / mid, np.nan)
 
 
 def iqm(x: Sequence[float] | np.ndarray) -> float:
@@ -275,12 +291,14 @@ def stratified_bootstrap_ci(
     seed: int = 0,
     within_seed: bool = False,
 ) -> Estimate:
-    """``statistic`` (median, iqm, mean) of pooled episodes with a CI from resampling seeds.
+    """``statistic`` (median, iqm, mean, tail) of pooled episodes with a CI from resampling seeds.
 
     Each replicate draws as many seeds as there are, with replacement; each drawn seed contributes all
     its episodes (a cluster bootstrap: seeds are the unit of replication). With ``within_seed=True`` the
     episodes of each drawn seed are resampled as well (a two-stage bootstrap, slightly wider). The point
-    estimate is the statistic of all pooled episodes, the same as the pooled one.
+    estimate is the statistic of all pooled episodes, the same as the pooled one. ``tail`` is
+    P10 / median; its estimate and interval are NaN where a median (of the data or of any replicate) is
+    not positive.
     """
     _check_common(confidence, n_resamples)
     arrays = as_seed_arrays(returns_by_seed)
@@ -294,6 +312,25 @@ def stratified_bootstrap_ci(
 
 
 # ------------------------------------------------------------------------------------- two samples
+
+
+def _ratio_replicates(
+    p: list[np.ndarray], f: list[np.ndarray], statistic: str, method: str, n_resamples: int,
+    rng: np.random.Generator,
+) -> tuple[float, np.ndarray]:
+    """statistic(p) / statistic(f) and its replicates (NaN throughout where a denominator is not positive)."""
+    num = _replicates(p, statistic, method, n_resamples, rng, False)
+    den = _replicates(f, statistic, method, n_resamples, rng, False)
+    top, bottom = point_estimate(p, statistic), point_estimate(f, statistic)
+    estimate = top / bottom if bottom > 0 else float("nan")
+    reps = num / den if np.all(den > 0) else np.full(n_resamples, np.nan)
+    return estimate, reps
+
+
+def _retention_method(statistic: str, method: str, confidence: float, what: str = "retention") -> str:
+    scheme = "pooled episodes" if method == "pooled" else "stratified bootstrap over seeds"
+    return (f"{what} of {_LABELS[statistic]} (partial / full), {scheme}, independent samples, "
+            f"percentile {100 * confidence:g}%")
 
 
 def retention(
@@ -314,19 +351,47 @@ def retention(
     """
     _check_common(confidence, n_resamples)
     p, f = as_seed_arrays(partial, "partial"), as_seed_arrays(full, "full")
-    rng = np.random.default_rng(seed)
-    num = _replicates(p, statistic, method, n_resamples, rng, False)
-    den = _replicates(f, statistic, method, n_resamples, rng, False)
-    top, bottom = point_estimate(p, statistic), point_estimate(f, statistic)
-    estimate = top / bottom if bottom > 0 else float("nan")
-    low, high = _percentile_ci(num / den, confidence) if np.all(den > 0) else (float("nan"), float("nan"))
-    scheme = "pooled episodes" if method == "pooled" else "stratified bootstrap over seeds"
+    estimate, reps = _ratio_replicates(p, f, statistic, method, n_resamples, np.random.default_rng(seed))
+    low, high = _percentile_ci(reps, confidence)
     return Estimate(
         estimate=float(estimate), low=low, high=high,
-        method=f"retention of {_LABELS[statistic]} (partial / full), {scheme}, independent samples, "
-        f"percentile {100 * confidence:g}%",
+        method=_retention_method(statistic, method, confidence),
         n_seeds=(len(p), len(f)), n_episodes=(sum(a.size for a in p), sum(a.size for a in f)),
         confidence=confidence,
+    )
+
+
+def mean_retention(
+    pairs: Sequence[tuple[ReturnsBySeed, ReturnsBySeed]],
+    statistic: StatisticName = "median",
+    method: Literal["stratified", "pooled"] = "stratified",
+    confidence: float = 0.95,
+    n_resamples: int = DEFAULT_RESAMPLES,
+    seed: int = 0,
+) -> Estimate:
+    """The mean over envs of retention, one ``(partial, full)`` pair per env, with a percentile CI.
+
+    Each env's two samples are resampled independently of every other (they come from different runs);
+    replicate i of the mean is the mean of the envs' replicates i. NaN as in :func:`retention` when any
+    env's ratio is undefined. ``n_seeds`` and ``n_episodes`` are totals over the envs.
+    """
+    _check_common(confidence, n_resamples)
+    if not pairs:
+        raise ValueError("mean_retention needs at least one (partial, full) pair, got none")
+    rng = np.random.default_rng(seed)
+    estimates, reps, seeds, episodes = [], [], [0, 0], [0, 0]
+    for i, (partial, full) in enumerate(pairs):
+        p, f = as_seed_arrays(partial, f"partial #{i}"), as_seed_arrays(full, f"full #{i}")
+        est, rep = _ratio_replicates(p, f, statistic, method, n_resamples, rng)
+        estimates.append(est)
+        reps.append(rep)
+        seeds = [seeds[0] + len(p), seeds[1] + len(f)]
+        episodes = [episodes[0] + sum(a.size for a in p), episodes[1] + sum(a.size for a in f)]
+    low, high = _percentile_ci(np.mean(reps, axis=0), confidence)
+    return Estimate(
+        estimate=float(np.mean(estimates)), low=low, high=high,
+        method=_retention_method(statistic, method, confidence, f"mean over {len(pairs)} envs of retention"),
+        n_seeds=(seeds[0], seeds[1]), n_episodes=(int(episodes[0]), int(episodes[1])), confidence=confidence,
     )
 
 

@@ -6,6 +6,7 @@ Read top to bottom: validate -> prepare the run directory -> build env pipeline,
 
 from __future__ import annotations
 
+import copy
 import shutil
 import time
 import traceback
@@ -16,11 +17,13 @@ import torch
 
 from sensorppo.checkpoint import build_agent, load_checkpoint, save_checkpoint
 from sensorppo.config import TrainConfig
+from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders
 from sensorppo.envs.pipeline import EnvPipeline, make_env
 from sensorppo.failure import FailureParams, resolve_failure
 from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.ppo.gae import compute_gae
+from sensorppo.ppo.optim import SeedAdam
 from sensorppo.ppo.update import ppo_update
 from sensorppo.runlog import RunLogger, truncate_csv, write_status
 
@@ -93,17 +96,25 @@ class Trainer:
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                                     failure_start=cfg.failure_start, fast_env=cfg.fast_env)
         self.k = len(seeds)
-        self.agent = build_agent(cfg, self.pipeline.in_dim, self.pipeline.act_dim)
-        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)
+        self.device = resolve_device(cfg.device)
+        self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device)
+        self.agent = build_agent(cfg, self.pipeline.in_dim, self.pipeline.act_dim).to(self.device)
+        # The rollout runs on a CPU copy of the weights when that is faster (small per-step ops), synced
+        # after every update; otherwise it is the trained agent itself.
+        self.rollout_agent = (self.agent if self.rollout_device == self.device
+                              else copy.deepcopy(self.agent).to(self.rollout_device))
+        # Per-seed step counts: a seed that stops early (target_kl) or is frozen keeps its own Adam state.
+        self.optimizer = SeedAdam(self.agent.parameters(), self.k, lr=cfg.learning_rate, eps=cfg.adam_eps)
+        self.failed_seeds: dict[int, str] = {}  # seed -> why it was frozen; the other seeds go on
         self.noise_gens = [torch.Generator().manual_seed(s * 7_919 + NOISE_STREAM) for s in seeds]
         self.mb_rngs = [np.random.default_rng([s, MINIBATCH_STREAM]) for s in seeds]
         self.buffer = RolloutBuffer(cfg.num_steps, self.k, self.pipeline.in_dim, self.pipeline.act_dim,
-                                    self.agent.initial_state(1))
+                                    self.agent.initial_state(1), device=self.rollout_device)
         self.iteration = 0
         self.global_step = 0
-        self.next_obs = torch.as_tensor(self.pipeline.reset())
-        self.next_start = torch.ones(self.k, dtype=torch.bool)
-        self.state = self.agent.initial_state(1)
+        self.next_obs = torch.as_tensor(self.pipeline.reset(), device=self.rollout_device)
+        self.next_start = torch.ones(self.k, dtype=torch.bool, device=self.rollout_device)
+        self.state = self.rollout_agent.initial_state(1)
 
     # ---- checkpoint ----
     def payload(self) -> dict:
@@ -115,6 +126,7 @@ class Trainer:
             "noise_gens": [g.get_state() for g in self.noise_gens],
             "mb_rngs": [g.bit_generator.state for g in self.mb_rngs],
             "next_obs": self.next_obs, "next_start": self.next_start, "state": self.state,
+            "failed_seeds": dict(self.failed_seeds),
         }
 
     def restore(self, data: dict) -> None:
@@ -126,17 +138,34 @@ class Trainer:
             g.set_state(s)
         for g, s in zip(self.mb_rngs, data["mb_rngs"], strict=True):
             g.bit_generator.state = s
-        self.next_obs, self.next_start, self.state = data["next_obs"], data["next_start"], data["state"]
+        rdev = self.rollout_device
+        self.next_obs, self.next_start = data["next_obs"].to(rdev), data["next_start"].to(rdev)
+        self.state = to_device(data["state"], rdev)
+        self._sync_rollout_agent()
+        self.failed_seeds = {int(s): why for s, why in data.get("failed_seeds", {}).items()}
+
+    @property
+    def active(self) -> torch.Tensor:
+        """``[K]`` bool: the seeds still training (not frozen after a failure)."""
+        return torch.tensor([s not in self.failed_seeds for s in self.cfg.seeds])
+
+    def _sync_rollout_agent(self) -> None:
+        if self.rollout_agent is not self.agent:
+            self.rollout_agent.load_state_dict(self.agent.state_dict())
 
     def checkpoint(self) -> None:
         save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self.payload())
 
     # ---- one iteration ----
     def rollout(self) -> tuple[list[tuple[int, float, int]], float]:
-        cfg, agent, buf, k = self.cfg, self.agent, self.buffer, self.k
+        cfg, agent, buf, k = self.cfg, self.rollout_agent, self.buffer, self.k
+        rdev = self.rollout_device
         agent.eval()  # no dropout in rollouts
-        noise = torch.stack([torch.randn(cfg.num_steps, agent.act_dim, generator=g) for g in self.noise_gens], 1)
+        # Drawn on the CPU from per-seed generators whatever the device, so the noise never depends on it.
+        noise = torch.stack([torch.randn(cfg.num_steps, agent.act_dim, generator=g) for g in self.noise_gens],
+                            1).to(rdev)
         std = agent.log_std.detach().exp()
+        frozen = (~self.active).to(rdev)
         obs, start, state = self.next_obs, self.next_start, self.state
         episodes: list[tuple[int, float, int]] = []
         t_start = time.perf_counter()
@@ -146,21 +175,23 @@ class Trainer:
                 mean, value, state = agent(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
                 mean = mean.view(k, -1)
                 action = mean + std * noise[t]
+                if frozen.any():  # a frozen seed's weights may be non-finite: its env gets zero actions
+                    action[frozen] = 0.0
                 buf.actions[t] = action
                 buf.logprobs[t] = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
                 buf.values[t] = value.view(k)
-                res = self.pipeline.step(action.numpy())
-                reward = torch.as_tensor(res.reward, dtype=torch.float32)
+                res = self.pipeline.step(action.cpu().numpy())
+                reward = torch.as_tensor(res.reward, dtype=torch.float32, device=rdev)
                 if cfg.bootstrap_truncated and (res.truncated & ~res.terminated).any():
-                    boot = torch.as_tensor(res.truncated & ~res.terminated)
-                    final = torch.as_tensor(res.final_obs).view(1, k, 1, -1)
-                    v_final, _ = agent.value(final, state, torch.zeros(1, k, 1, dtype=torch.bool))
+                    boot = torch.as_tensor(res.truncated & ~res.terminated, device=rdev)
+                    final = torch.as_tensor(res.final_obs, device=rdev).view(1, k, 1, -1)
+                    v_final, _ = agent.value(final, state, torch.zeros(1, k, 1, dtype=torch.bool, device=rdev))
                     reward = reward + cfg.gamma * v_final.view(k) * boot
                 buf.rewards[t] = reward
                 for ep in res.episodes:
                     episodes.append((ep[0], ep[1], ep[2], self.global_step + t + 1))
-                obs = torch.as_tensor(res.obs)
-                start = torch.as_tensor(res.done)
+                obs = torch.as_tensor(res.obs, device=rdev)
+                start = torch.as_tensor(res.done, device=rdev)
             next_value, _ = agent.value(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
         buf.advantages, buf.returns = compute_gae(buf.rewards, buf.values, buf.starts, next_value.view(k),
                                                   start, cfg.gamma, cfg.gae_lambda)
@@ -181,7 +212,14 @@ class Trainer:
             self.iteration += 1
             self.global_step += cfg.num_steps
             t1 = time.perf_counter()
-            stats = ppo_update(self.agent, self.optimizer, self.buffer, cfg, self.mb_rngs, self.iteration)
+            update_buf = self.buffer if self.rollout_device == self.device else self.buffer.to(self.device)
+            with torch.autocast(self.device.type, enabled=False):  # the encoders enable their own autocast
+                stats = ppo_update(self.agent, self.optimizer, update_buf, cfg, self.mb_rngs, self.iteration,
+                                   active=self.active)
+            self._sync_rollout_agent()
+            for i, why in stats.failed.items():
+                self.failed_seeds[cfg.seeds[i]] = why
+                print(f"seed {cfg.seeds[i]} failed and is frozen; the other seeds go on: {why}", flush=True)
             update_time = time.perf_counter() - t1
             wall = time.perf_counter() - t0
             for k, ret, length, step in episodes:
@@ -192,14 +230,17 @@ class Trainer:
             if self.iteration % cfg.checkpoint_every == 0 or self.iteration == num_iterations:
                 self.checkpoint()
             write_status(self.run_dir, "running", iteration=self.iteration, num_iterations=num_iterations,
-                         global_step=self.global_step)
+                         global_step=self.global_step, failed_seeds=self._failed_json())
+
+    def _failed_json(self) -> dict[str, str]:
+        return {str(s): why for s, why in sorted(self.failed_seeds.items())}
 
     def _per_seed_rows(self, episodes, stats, lr, rollout_time, update_time, wall) -> list[dict]:
         buf = self.buffer
         rows = []
         for k in range(self.k):
             mine = [(r, n) for kk, r, n, _ in episodes if kk == k]
-            y, v = buf.returns[:, k].numpy(), buf.values[:, k].numpy()
+            y, v = buf.returns[:, k].cpu().numpy(), buf.values[:, k].cpu().numpy()
             var_y = np.var(y)
             rows.append({
                 "episodic_return": float(np.mean([r for r, _ in mine])) if mine else float("nan"),
@@ -208,7 +249,8 @@ class Trainer:
                 "policy_loss": float(stats.policy_loss[k]), "value_loss": float(stats.value_loss[k]),
                 "entropy": float(stats.entropy[k]), "approx_kl": float(stats.approx_kl[k]),
                 "clipfrac": float(stats.clipfrac[k]), "first_approx_kl": float(stats.first_approx_kl[k]),
-                "first_clipfrac": float(stats.first_clipfrac[k]),
+                "first_clipfrac": float(stats.first_clipfrac[k]), "epochs": int(stats.epochs[k]),
+                "failed": int(self.cfg.seeds[k] in self.failed_seeds),
                 "explained_variance": float("nan") if var_y == 0 else float(1 - np.var(y - v) / var_y),
                 "learning_rate": lr, "sps": self.k * self.cfg.num_steps / wall,
                 "rollout_time": rollout_time, "update_time": update_time, "wall_time": wall,
@@ -227,7 +269,8 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
         truncate_csv(run_dir / "metrics.csv", lambda r: int(r["global_step"]) <= step)
         truncate_csv(run_dir / "episodes.csv", lambda r: int(r["global_step"]) <= step)
     write_status(run_dir, "running", iteration=trainer.iteration, num_iterations=cfg.num_iterations,
-                 global_step=trainer.global_step, error=None, traceback=None)
+                 global_step=trainer.global_step, error=None, traceback=None,
+                 failed_seeds=trainer._failed_json())
     logger = RunLogger(run_dir, cfg.seeds, cfg.total_steps, tensorboard=cfg.tensorboard,
                        progress=cfg.progress, start_step=trainer.global_step)
     try:
@@ -241,10 +284,12 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
         trainer.pipeline.close()
     if trainer.iteration >= cfg.num_iterations:
         save_checkpoint(run_dir / "model.pt", trainer.payload())
-        write_status(run_dir, "done", iteration=trainer.iteration, global_step=trainer.global_step)
+        write_status(run_dir, "done", iteration=trainer.iteration, global_step=trainer.global_step,
+                     failed_seeds=trainer._failed_json())
         if cfg.progress:
             print(f"run finished: {run_dir.resolve()}", flush=True)
     else:
         trainer.checkpoint()
-        write_status(run_dir, "stopped", iteration=trainer.iteration, global_step=trainer.global_step)
+        write_status(run_dir, "stopped", iteration=trainer.iteration, global_step=trainer.global_step,
+                     failed_seeds=trainer._failed_json())
     return run_dir

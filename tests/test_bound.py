@@ -298,8 +298,8 @@ def test_run_bound_errors():
         run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, pi_x=[0.6]))
     with pytest.raises(ValueError, match="not both"):
         run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, pi_x=[0.6], p_fail=0.1, tau=2.0))
-    with pytest.raises(ValueError, match="11 values"):
-        run_bound(BoundArgs(B=[3.0, 2.0], h=[0.8], L_pi=0.5, L_Q=2.0))
+    with pytest.raises(ValueError, match="--B has 2 values, --h has 3 values"):
+        run_bound(BoundArgs(B=[3.0, 2.0], h=[0.8, 0.8, 0.8], L_pi=0.5, L_Q=2.0))
     with pytest.raises(ValueError, match="episodes must be >= 2"):
         run_bound(BoundArgs(run="some-run", episodes=1))
     ok = run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, pi_x=[0.6], tau=2.0, obs_dim=4))
@@ -400,3 +400,156 @@ def test_real_recurrent_agent_is_rejected():
                              obs_rms={"mean": np.zeros((1, 11)), "var": np.ones((1, 11))})
     with pytest.raises(ValueError, match="history"):
         bound_from_run("gru-run", BoundArgs(), load=lambda run_dir, which: loaded)
+
+
+# ----- per-sensor lengths, labels, contraction rates, module structure ------------------------------------
+
+
+def test_run_bound_takes_d_from_the_per_sensor_lists():
+    res = run_bound(BoundArgs(pi_x=[0.6, 0.7, 0.8], B=[1.0, 2.0, 3.0], h=[0.5, 1.0, 1.5], L_pi=1.0, L_Q=1.0,
+                              tau=2.0))
+    # mean bound = 1/(1-0.99) * (0.4*0.5 + 0.3*1 + 0.2*1.5) = 80; C_max = 6.
+    assert res["terms"]["n_sensors"] == 3
+    assert res["terms"]["mean_bound"] == pytest.approx(80.0)
+    assert res["terms"]["c_max"] == pytest.approx(6.0)
+    # With the failure model: d = 4 from --B, single values broadcast to it, tau of a 4-feature chain.
+    res = run_bound(BoundArgs(B=[3.0, 3.0, 2.0, 2.0], h=[0.8], L_pi=0.5, L_Q=2.0))
+    params = get_preset("paper")
+    assert res["inputs"]["pi_x"] == pytest.approx([params.pi_x] * 4)
+    assert res["inputs"]["h"] == [0.8] * 4
+    assert res["tau"]["tau"] == params.exact_mixing_time(4)
+    assert main(["--pi-x", "0.6", "0.7", "0.8", "--B", "1", "2", "3", "--h", "0.5", "1", "1.5", "--L-pi", "1",
+                 "--L-Q", "1", "--tau", "2", "--json"]) == 0
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(B=[1.0, 2.0], h=[0.5, 0.5, 0.5]), r"--B has 2 values.*--h has 3 values"),
+        (dict(B=[1.0, 2.0, 3.0], h=[0.5], obs_dim=5), r"--obs-dim 5.*3 values"),
+        (dict(B=[], h=[0.5]), "--B takes one value"),
+    ],
+)
+def test_run_bound_rejects_disagreeing_lengths(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        run_bound(BoundArgs(L_pi=1.0, L_Q=1.0, **kwargs))
+
+
+def test_labels_in_json_from_given_constants(capsys):
+    assert main(["--B", "3", "--h", "0.8", "--L-pi", "0.5", "--L-Q", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["labels"] == {"pi_x": "certified", "B": "given", "h": "given", "L_pi": "given", "L_Q": "given",
+                             "tau": "lower bound"}
+    assert out["tau"]["label"] == "lower bound"
+    spectral = run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, tau_source="spectral", sweep=True,
+                                   sweep_points=2))
+    assert spectral["labels"]["tau"] == "approximation"
+    assert all(r["labels"]["tau"] == "approximation" and r["labels"]["pi_x"] == "certified"
+               and r["labels"]["B"] == "given" for r in spectral["sweep"])
+    given = run_bound(BoundArgs(B=[3.0], h=[0.8], L_pi=0.5, L_Q=2.0, pi_x=[0.6], tau=2.0))
+    assert given["labels"]["pi_x"] == "given" and given["labels"]["tau"] == "given"
+    text = format_terms(spectral)
+    assert "certified" in text and "approximation" in text and "given" in text
+
+
+def test_labels_in_json_from_a_run(tmp_path):
+    loaded, _ = _fake_run()
+    args = BoundArgs(episodes=2, max_steps=25, q_states=2, measure=False, sweep=True, sweep_points=2,
+                     figure=str(tmp_path / "sweep"))
+    res = json.loads(json.dumps(bound_from_run("fake-run", args, load=lambda run_dir, which: loaded), default=str))
+    assert res["labels"] == {"pi_x": "certified", "B": "lower bound", "h": "approximation", "L_pi": "lower bound",
+                             "L_Q": "approximation", "tau": "lower bound", "value_scale": "approximation"}
+    consts = res["constants"]
+    assert consts["L_pi"]["label"] == "lower bound" and consts["L_pi"]["sampled_label"] == "lower bound"
+    assert "lower bound" in consts["L_pi"]["method"]
+    assert consts["L_Q"]["label"] == "approximation"
+    assert "stochastic training policy" in consts["L_Q"]["method"]
+    # The certified B_i: the observation clip for the features, 1 for the mask bits.
+    assert consts["B_certified"] == [10.0] * 11 + [1.0] * 11
+    table = json.loads((tmp_path / "sweep.json").read_text())
+    assert all(r["labels"]["L_pi"] == "lower bound" and r["labels"]["tau"] == "lower bound" for r in table)
+    text = format_terms(res)
+    assert "lower bound" in text and "approximation" in text and "certified" in text
+    clip = bound_from_run("fake-run", BoundArgs(episodes=2, max_steps=25, q_states=2, measure=False,
+                                                B_source="clip"), load=lambda run_dir, which: loaded)
+    assert clip["labels"]["B"] == "certified" and clip["constants"]["B"] == consts["B_certified"]
+    given = bound_from_run("fake-run", BoundArgs(episodes=2, max_steps=25, q_states=2, measure=False, L_Q=1.0),
+                           load=lambda run_dir, which: loaded)
+    assert given["labels"]["L_Q"] == "given" and given["constants"]["L_Q"]["label"] == "given"
+
+
+def test_tau_for_mask_chain_reports_contraction_rates():
+    # A two-state chain with gap g contracts by |1 - g| per step. For the paper's groups (g = 1.45) that is
+    # 0.45 > e^{-1.45} = 0.235: the group chain mixes more slowly than the sensor chain (|1 - 0.91| = 0.09).
+    params = get_preset("paper")
+    info = tau_for_mask_chain(params, 11)
+    assert info["rate_sensor"] == pytest.approx(0.09)
+    assert info["rate_group"] == pytest.approx(0.45)
+    assert info["rate_group"] > math.exp(-params.gap_group)
+    assert "not an upper bound" in info["note"]
+    # The group chain alone (sensors that never fail): its exact t_mix(1/4) exceeds ln4 / gap_group.
+    groups_only = FailureParams(0.0, 0.9, 0.55, 0.9, groups=1)
+    assert groups_only.exact_mixing_time(1, 0.25) == 2 > math.log(4) / params.gap_group
+
+
+def _bound_imports(module_path):
+    """The sensorppo.bound modules that ``module_path`` imports anywhere (also inside functions)."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(module_path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sensorppo.bound."):
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("sensorppo.bound."))
+    return found
+
+
+def test_bound_modules_have_no_import_cycle():
+    from pathlib import Path
+
+    import sensorppo.bound
+
+    pkg = Path(sensorppo.bound.__file__).parent
+    graph = {f"sensorppo.bound.{p.stem}": _bound_imports(p) for p in pkg.glob("*.py") if p.stem != "__init__"}
+
+    def reaches(start, target, seen=()):
+        return any(m == target or (m not in seen and reaches(m, target, (*seen, m))) for m in graph.get(start, ()))
+
+    cycles = [m for m in graph if reaches(m, m)]
+    assert not cycles, f"import cycles through {cycles}: {graph}"
+
+
+def test_bound_from_run_is_estimate_then_evaluate():
+    from sensorppo.bound.run_estimate import bound_from_constants, estimate_constants
+    from sensorppo.bound.run_session import open_run
+
+    loaded, _ = _fake_run()
+    args = BoundArgs(seed_index=1, episodes=2, max_steps=25, q_states=2, measure=False)
+    whole = bound_from_run("fake-run", args, load=lambda run_dir, which: loaded)
+    with open_run("fake-run", args, load=lambda run_dir, which: loaded) as run:
+        constants = estimate_constants(run, args)
+    parts = bound_from_constants(constants, args)
+    assert parts["terms"] == whole["terms"] and parts["labels"] == whole["labels"]
+    assert parts["constants"] == whole["constants"]
+    # Evaluating again needs no run: a smaller delta widens only the deviation.
+    tighter = bound_from_constants(constants, BoundArgs(delta=0.01))
+    assert tighter["terms"]["mean_bound"] == pytest.approx(whole["terms"]["mean_bound"])
+    assert tighter["terms"]["deviation"] > whole["terms"]["deviation"]
+
+
+def test_run_normalization_is_the_pipelines():
+    from sensorppo.bound.run_session import frozen_normalizer
+    from sensorppo.envs.pipeline import EnvPipeline
+
+    rng = np.random.default_rng(0)
+    mean, var = rng.normal(size=(1, 11)), rng.uniform(0.01, 2.0, size=(1, 11))
+    pipe = EnvPipeline("Hopper-v4", [7], get_preset("none"), append_mask=False, obs_clip=1.5)
+    pipe.obs_rms.load_state_dict({"mean": mean, "var": var, "count": np.ones(1)})
+    pipe.frozen = True
+    processed = pipe.reset()[0]
+    raw, _ = gym.make("Hopper-v4").reset(seed=7)
+    normalize = frozen_normalizer(mean[0], var[0], obs_clip=1.5)
+    np.testing.assert_array_equal(normalize(raw), processed)
+    np.testing.assert_array_equal(normalize(np.stack([raw, raw]))[1], processed)
+    pipe.close()

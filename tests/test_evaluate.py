@@ -53,3 +53,54 @@ def test_deterministic_and_repeatable(run_dir):
 def test_unknown_condition_rejected(run_dir):
     with pytest.raises(ValueError, match="sometimes"):
         evaluate_run(run_dir, ["sometimes"], episodes=1)
+
+
+def _masks_per_episode(run, pipe, episodes: int) -> list[list[list[np.ndarray]]]:
+    """Play deterministic episodes and collect, per seed and episode, the mask of every observation."""
+    import torch
+
+    k, d = pipe.k, pipe.obs_dim
+    out: list[list[list[np.ndarray]]] = [[[]] for _ in range(k)]
+    obs = pipe.reset()
+    for i in range(k):
+        out[i][0].append(obs[i, d:].copy())
+    state, start = run.agent.initial_state(1), torch.ones(k, dtype=torch.bool)
+    with torch.no_grad():
+        while min(len(e) for e in out) <= episodes:
+            mean, state = run.agent.policy_mean(torch.as_tensor(obs).view(1, k, 1, -1), state, start.view(1, k, 1))
+            res = pipe.step(mean.view(k, -1).numpy())
+            obs, start = res.obs, torch.as_tensor(res.done)
+            for i in range(k):
+                if res.done[i]:
+                    out[i].append([])  # the returned observation starts the next episode
+                out[i][-1].append(obs[i, d:].copy())
+    return [e[:episodes] for e in out]
+
+
+def test_kth_episode_faces_the_same_masks_whatever_the_policy(run_dir):
+    import torch
+
+    run = load_run(run_dir)
+    a = _masks_per_episode(run, make_eval_pipeline(run, "paper", 11), episodes=4)
+    with torch.no_grad():  # a different policy: episodes end at other times
+        run.agent.actor_head.weight.mul_(-50.0)
+    b = _masks_per_episode(run, make_eval_pipeline(run, "paper", 11), episodes=4)
+    lengths_differ = False
+    for seed_a, seed_b in zip(a, b, strict=True):
+        for ep_a, ep_b in zip(seed_a, seed_b, strict=True):
+            n = min(len(ep_a), len(ep_b))
+            lengths_differ |= len(ep_a) != len(ep_b)
+            assert n > 1
+            np.testing.assert_array_equal(np.stack(ep_a[:n]), np.stack(ep_b[:n]))
+    assert lengths_differ  # otherwise the test could not tell one shared stream from per-episode streams
+
+
+def test_episode_streams_are_keyed_by_eval_seed_training_seed_and_episode(run_dir):
+    from sensorppo.failure.process import episode_failure_rng
+
+    draws = {key: episode_failure_rng(*key).random(3).tolist() for key in
+             [(1, 2, 3), (1, 2, 4), (1, 3, 3), (2, 2, 3)]}
+    assert len({tuple(v) for v in draws.values()}) == 4
+    assert episode_failure_rng(1, 2, 3).random(3).tolist() == draws[(1, 2, 3)]
+    with pytest.raises(ValueError, match="episode"):
+        episode_failure_rng(1, 2, -1)

@@ -7,9 +7,27 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sensorppo import report
+from sensorppo import cli, report
+from sensorppo import stats as S
 from sensorppo.config import TrainConfig
-from sensorppo.report_claims import FAILS, HOLDS, NO_DATA, VERDICTS, check_claims
+from sensorppo.report_claims import (
+    BELOW_BEST,
+    BEST,
+    FAILS,
+    HOLDS,
+    NO_DATA,
+    TIED_BEST,
+    TITLE_ANT,
+    TITLE_CHEETAH,
+    TITLE_MLP_FULL,
+    TITLE_TAILS,
+    TITLE_TRANSFORMER,
+    VERDICTS,
+    beats,
+    check_claims,
+    compare,
+    place,
+)
 
 ENVS = ("Hopper-v4", "HalfCheetah-v4")
 ENCODERS = ("mlp", "gru", "transformer")
@@ -19,7 +37,7 @@ FIGURES = ("training_curves", "eval_violins", "eval_violins_trained_full", "rete
 
 
 def _write_run(run_dir, env, encoder, failure, rng, state="done", iterations=ITERATIONS, with_eval=True,
-               with_metrics=True, **overrides):
+               with_metrics=True, failed_seeds=None, **overrides):
     run_dir.mkdir(parents=True)
     cfg = TrainConfig(env=env, encoder=encoder, failure=failure, seed=1, num_seeds=2, **overrides,
                       total_steps=NUM_STEPS * ITERATIONS, num_steps=NUM_STEPS, num_minibatches=4,
@@ -29,6 +47,8 @@ def _write_run(run_dir, env, encoder, failure, rng, state="done", iterations=ITE
               "num_iterations": ITERATIONS, "error": None, "traceback": None, "updated": "2024-01-01T00:00"}
     if state == "failed":
         status.update(error="RuntimeError: boom", traceback="Traceback ...\nRuntimeError: boom")
+    if failed_seeds is not None:
+        status["failed_seeds"] = failed_seeds
     (run_dir / "status.json").write_text(json.dumps(status))
     if with_metrics:
         rows = [{"iteration": it, "seed": s, "global_step": NUM_STEPS * (it + 1),
@@ -97,32 +117,38 @@ def test_write_report_writes_everything(tree):
     assert "| failed |" in failed_row and "boom" in failed_row
     # Each claim appears as a heading with one of the three verdicts.
     headings = [line for line in md.splitlines() if line.startswith("### ")]
-    for title in ("Transformer has the highest median", "MLP is best or tied", "Every encoder loses return",
-                  "UniTS underperforms"):
+    for title in ("Transformer scores the highest median", "MLP frequently achieves", "Every encoder loses return",
+                  "UniTS underperforms", "heavier low-return tails", "Ant is the hardest", "strongest on HalfCheetah"):
         hits = [h for h in headings if title in h]
         assert hits, title
         assert all(re.search(f": ({'|'.join(VERDICTS)})$", h) for h in hits), hits
     # Synthetic returns: transformer > gru > mlp in every cell, partial = 0.6 x full.
-    assert any("Transformer has the highest median" in h and h.endswith(HOLDS) for h in headings)
+    assert any("Transformer scores the highest median" in h and h.endswith(HOLDS) for h in headings)
     assert any("UniTS underperforms" in h and h.endswith(NO_DATA) for h in headings)
+    assert md.count("Paper: \u201c") == len(headings)  # every claim quotes the paper
     text = html.read_text()
     assert text.count("data:image/png;base64,") == len(FIGURES)
     assert "<table" in text and 'src="figures/' not in text
     assert "stratified bootstrap over seeds" in text and "pooled episodes, percentile bootstrap" in text
 
 
-def _eval_frame(means, seeds=4, episodes=30, sd=5.0, seed=0):
-    """Tidy eval rows from {(env, encoder, condition): mean}; trained and evaluated under condition."""
+def _eval_frame(means, seeds=4, episodes=30, sd=5.0, seed=0, tails=()):
+    """Tidy eval rows from {(env, encoder, condition): mean}; trained and evaluated under condition.
+
+    In the cells named in ``tails`` every fifth episode collapses to a tenth of the mean: a heavy
+    low-return tail (P10 / median about 0.1 instead of about 0.97).
+    """
     rng = np.random.default_rng(seed)
     rows = [{"env": env, "encoder": enc, "train_failure": cond, "eval_failure": cond, "seed": s,
-             "episode": ep, "return": m + rng.normal(0, sd), "run": f"{env}/{enc}-{cond}"}
+             "episode": ep, "return": (0.1 * m if (env, enc, cond) in tails and ep % 5 == 0 else m)
+             + rng.normal(0, sd), "run": f"{env}/{enc}-{cond}"}
             for (env, enc, cond), m in means.items() for s in range(seeds) for ep in range(episodes)]
     return pd.DataFrame(rows)
 
 
 def _verdicts(eval_df):
     summary = report.evaluation_summary(eval_df, n_resamples=300)
-    claims = check_claims(summary, report.retention_table(eval_df, n_resamples=300))
+    claims = check_claims(summary, report.retention_table(eval_df, n_resamples=300), eval_df, n_resamples=300)
     return {c.title.split(" (partial")[0]: c.verdict for c in claims}
 
 
@@ -136,21 +162,21 @@ def test_claims_known_to_hold_and_to_fail():
         means.update({(env, "mlp", "paper"): 40.0, (env, "gru", "paper"): 120.0,
                       (env, "transformer", "paper"): 200.0, (env, "units", "paper"): 10.0})
     verdicts = _verdicts(_eval_frame(means))
-    assert verdicts["Transformer has the highest median under partial observability on each env"] == HOLDS
-    assert verdicts["MLP is best or tied under full observability"] == FAILS
+    assert verdicts[TITLE_TRANSFORMER] == HOLDS
+    assert verdicts[TITLE_MLP_FULL] == FAILS
     assert verdicts["Every encoder loses return under partial observability"] == HOLDS
-    assert verdicts["UniTS underperforms"] == HOLDS
+    assert verdicts["UniTS underperforms across all settings"] == HOLDS
     # Retention: MLP 0.4, GRU 0.4, Transformer 0.8, UniTS 0.2 -> UniTS loses more than the MLP.
-    assert verdicts["MLP loses the most under partial observability"] == FAILS
+    assert verdicts["MLP has the largest drop under partial observability on average"] == FAILS
 
     # Flip one env: the GRU beats the Transformer under partial and gains from it; the MLP ties the best.
     means[("Hopper-v4", "gru", "paper")] = 400.0
     means[("Hopper-v4", "mlp", "none")] = 299.0
     means[("HalfCheetah-v4", "mlp", "none")] = 301.0
     verdicts = _verdicts(_eval_frame(means))
-    assert verdicts["Transformer has the highest median under partial observability on each env"] == FAILS
+    assert verdicts[TITLE_TRANSFORMER] == FAILS
     assert verdicts["Every encoder loses return under partial observability"] == FAILS
-    assert verdicts["MLP is best or tied under full observability"] == HOLDS
+    assert verdicts[TITLE_MLP_FULL] == HOLDS
 
 
 def test_report_of_an_empty_tree_says_not_enough_data(tmp_path, capsys):
@@ -164,3 +190,105 @@ def test_report_of_an_empty_tree_says_not_enough_data(tmp_path, capsys):
     assert all(h.endswith(NO_DATA) for h in md.splitlines() if h.startswith("### "))
     with pytest.raises(ValueError, match="not a directory"):
         report.collect_runs(tmp_path / "missing")
+
+
+def test_one_tie_rule_for_every_claim():
+    # The rule: A beats B only when A's CI lies entirely above B's; touching or overlapping is a tie.
+    assert beats((2.01, 3.0), (1.0, 2.0)) and not beats((2.0, 3.0), (1.0, 2.0))
+    assert not beats((float("nan"), 3.0), (1.0, 2.0))
+    assert [compare((5, 6), (1, 2)), compare((1, 3), (2, 4)), compare((1, 2), (5, 6))] == ["above", "tied", "below"]
+    assert place({"a": (5, 6), "b": (1, 2), "c": (3, 4)}, "a") == BEST
+    assert place({"a": (5, 6), "b": (5.5, 7), "c": (3, 4)}, "a") == TIED_BEST
+    assert place({"a": (1, 2), "b": (5, 6)}, "a") == BELOW_BEST
+    # The same pair of overlapping cells, applied by two claims: a higher median with overlapping CIs is a
+    # tie everywhere, so it is not "the highest" (Transformer, partial) yet "tied for best" (HalfCheetah).
+    means = {}
+    for cond in ("none", "paper"):
+        means.update({("HalfCheetah-v4", "transformer", cond): 202.0, ("HalfCheetah-v4", "gru", cond): 200.0})
+    verdicts = _verdicts(_eval_frame(means))
+    assert verdicts[TITLE_TRANSFORMER] == FAILS
+    assert verdicts[TITLE_CHEETAH] == HOLDS
+
+
+def test_mlp_frequently_best_means_at_least_half_the_envs():
+    means = {("Hopper-v4", "mlp", "none"): 300.0, ("Hopper-v4", "gru", "none"): 100.0,
+             ("HalfCheetah-v4", "mlp", "none"): 100.0, ("HalfCheetah-v4", "gru", "none"): 300.0}
+    assert _verdicts(_eval_frame(means))[TITLE_MLP_FULL] == HOLDS  # best on 1 of 2 envs
+    means[("Hopper-v4", "mlp", "none")] = 50.0
+    assert _verdicts(_eval_frame(means))[TITLE_MLP_FULL] == FAILS  # beaten on both
+
+
+def test_transformer_strongest_on_halfcheetah():
+    means = {("HalfCheetah-v4", "transformer", "none"): 300.0, ("HalfCheetah-v4", "mlp", "none"): 200.0,
+             ("Hopper-v4", "transformer", "none"): 100.0, ("Hopper-v4", "mlp", "none"): 200.0}
+    assert _verdicts(_eval_frame(means))[TITLE_CHEETAH] == HOLDS  # Hopper does not count
+    means[("HalfCheetah-v4", "mlp", "none")] = 400.0
+    assert _verdicts(_eval_frame(means))[TITLE_CHEETAH] == FAILS
+    assert _verdicts(_eval_frame({("Hopper-v4", "mlp", "none"): 1.0}))[TITLE_CHEETAH] == NO_DATA
+
+
+def test_latent_memory_models_have_heavier_tails():
+    means = {(env, enc, "paper"): 200.0 for env in ENVS for enc in ("gru", "lru", "mlp", "transformer")}
+    heavy = {key for key in means if key[1] in ("gru", "lru")}
+    assert _verdicts(_eval_frame(means, tails=heavy))[TITLE_TAILS] == HOLDS
+    light = {key for key in means if key[1] in ("mlp", "transformer")}
+    assert _verdicts(_eval_frame(means, tails=light))[TITLE_TAILS] == FAILS
+    no_latent = {key: m for key, m in means.items() if key[1] in ("mlp", "transformer")}
+    assert _verdicts(_eval_frame(no_latent))[TITLE_TAILS] == NO_DATA
+
+
+def test_ant_is_the_hardest_env():
+    means = {}
+    for enc in ("mlp", "gru"):
+        means.update({("Ant-v4", enc, "none"): 1000.0, ("Ant-v4", enc, "paper"): 300.0,  # retention 0.3
+                      ("Hopper-v4", enc, "none"): 1000.0, ("Hopper-v4", enc, "paper"): 800.0})  # 0.8
+    assert _verdicts(_eval_frame(means))[TITLE_ANT] == HOLDS
+    for enc in ("mlp", "gru"):
+        means[("Ant-v4", enc, "paper")], means[("Hopper-v4", enc, "paper")] = 800.0, 300.0
+    assert _verdicts(_eval_frame(means))[TITLE_ANT] == FAILS
+    only_ant = {key: m for key, m in means.items() if key[0] == "Ant-v4"}
+    assert _verdicts(_eval_frame(only_ant))[TITLE_ANT] == NO_DATA
+
+
+def test_report_command_honours_n_resamples(tmp_path, monkeypatch):
+    rng = np.random.default_rng(2)
+    for enc in ("mlp", "gru"):
+        for cond in CONDITIONS:
+            _write_run(tmp_path / f"{enc}-{cond}", "Hopper-v4", enc, cond, rng)
+    seen = []
+    check = S._check_common  # every bootstrap in sensorppo.stats passes its resample count through here
+
+    def spy(confidence, n_resamples):
+        seen.append(n_resamples)
+        check(confidence, n_resamples)
+
+    monkeypatch.setattr(S, "_check_common", spy)
+    assert cli._report([str(tmp_path), "--n-resamples", "37"]) == 0
+    assert seen and set(seen) == {37}
+    with pytest.raises(ValueError, match="n_resamples must be >= 1, got 0"):
+        cli._report([str(tmp_path), "--n-resamples", "0"])
+
+
+def test_failed_seeds_are_listed_and_left_out(tmp_path):
+    rng = np.random.default_rng(3)
+    run = tmp_path / "mlp-paper"
+    _write_run(run, "Hopper-v4", "mlp", "paper", rng,
+               failed_seeds={"2": "Traceback ...\nFloatingPointError: NaN in the policy loss"})
+    # The failed seed's rows are absurd: if they leaked into a statistic the medians would show it.
+    for name, column in (("eval.csv", "return"), ("metrics.csv", "episodic_return")):
+        df = pd.read_csv(run / name)
+        df.loc[df["seed"] == 2, column] = 1e9
+        df.to_csv(run / name, index=False)
+    (rec,) = report.collect_runs(tmp_path)
+    assert rec.state == "done" and rec.failed_seeds == {2: "FloatingPointError: NaN in the policy loss"}
+    assert set(rec.eval["seed"]) == {1} and set(rec.metrics["seed"]) == {1}
+    report.write_report(tmp_path, n_resamples=50)
+    failed = pd.read_csv(tmp_path / "tables" / "failed.csv")
+    row = failed[failed["what"] == "seed failed"].iloc[0]
+    assert (row["run"], str(row["seeds"]), row["reason"]) == ("mlp-paper", "2",
+                                                              "FloatingPointError: NaN in the policy loss")
+    summary = pd.read_csv(tmp_path / "tables" / "evaluation.csv")
+    assert set(summary["n_seeds"]) == {1} and summary["median"].max() < 1e3
+    md = (tmp_path / "report.md").read_text()
+    assert "| seed failed | FloatingPointError: NaN in the policy loss |" in md
+    assert "failed: 2" in next(line for line in md.splitlines() if line.startswith("| mlp-paper"))

@@ -133,3 +133,34 @@ def test_single_episode_gives_a_point_interval():
 
     est = median_ci_pooled([[42.0]])
     assert (est.estimate, est.low, est.high) == (42.0, 42.0, 42.0)
+
+
+def test_tail_ratio_is_p10_over_median():
+    # Pooled 1..10 -> numpy's linear P10 = 1.9, median 5.5.
+    by_seed = [[1, 2, 3, 4, 5], [6, 7, 8, 9, 10]]
+    assert S.point_estimate(by_seed, "tail") == pytest.approx(1.9 / 5.5)
+    est = S.stratified_bootstrap_ci(by_seed, "tail", n_resamples=SMALL)
+    assert est.low <= est.estimate <= est.high
+    assert est.method == "tail ratio (P10 / median), stratified bootstrap over seeds 95%"
+    ragged = S.stratified_bootstrap_ci([[1, 2, 3], [4, 5, 6, 7, 8, 9, 10]], "tail", n_resamples=SMALL)
+    assert ragged.estimate == pytest.approx(1.9 / 5.5) and ragged.low <= ragged.estimate <= ragged.high
+    # A ratio to a median that is not positive says nothing about the tail: NaN, not a number.
+    undefined = S.stratified_bootstrap_ci([[-3.0, -1.0], [-2.0, 4.0]], "tail", n_resamples=SMALL)
+    assert np.isnan(undefined.estimate) and np.isnan(undefined.low) and np.isnan(undefined.high)
+
+
+def test_mean_retention_averages_envs_replicate_by_replicate():
+    rng = np.random.default_rng(5)
+    full_a, full_b = rng.normal(100.0, 5.0, size=(4, 40)), rng.normal(1000.0, 50.0, size=(3, 40))
+    m = S.mean_retention([(0.2 * full_a, full_a), (0.6 * full_b, full_b)], n_resamples=SMALL)
+    assert m.estimate == pytest.approx(0.4)
+    assert m.low <= 0.4 <= m.high and m.high < 0.6
+    assert m.n_seeds == (7, 7) and m.n_episodes == (280, 280)
+    assert m.method.startswith("mean over 2 envs of retention of median (partial / full)")
+    # One env: the same resamples as retention() with the same seed.
+    one = S.mean_retention([(0.2 * full_a, full_a)], n_resamples=SMALL, seed=3)
+    ret = S.retention(0.2 * full_a, full_a, n_resamples=SMALL, seed=3)
+    assert (one.estimate, one.low, one.high) == pytest.approx((ret.estimate, ret.low, ret.high))
+    assert np.isnan(S.mean_retention([(full_a, -full_a), (full_b, full_b)], n_resamples=SMALL).low)
+    with pytest.raises(ValueError, match="at least one"):
+        S.mean_retention([])

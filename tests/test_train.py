@@ -118,3 +118,49 @@ def test_small_observation_without_failures_trains(tmp_path):
     assert json.loads((run / "status.json").read_text())["state"] == "done"
     with pytest.raises(ValueError, match="3 groups but the observation has 2 features"):
         train(_cfg(tmp_path, name="paper", env=PENDULUM_NO_VEL, failure="paper", total_steps=256, num_steps=128))
+
+
+def test_bootstrap_truncated_adds_the_discounted_value_of_the_final_observation(tmp_path):
+    """Pendulum truncates at step 200: only that step's reward changes, by gamma * V(final observation)."""
+    from sensorppo.envs.memory_tasks import register_memory_tasks
+    from sensorppo.failure import get_preset
+    from sensorppo.train import Trainer
+
+    register_memory_tasks()
+    finals = []
+    buffers = {}
+    for boot in (False, True):
+        cfg = _cfg(tmp_path, f"boot{boot}", env="Pendulum-v1", failure="none", num_steps=256,
+                   total_steps=256, bootstrap_truncated=boot)
+        trainer = Trainer(cfg, tmp_path, get_preset("none"))
+        step = trainer.pipeline.step
+
+        def recording(actions, step=step):
+            res = step(actions)
+            if res.truncated.any():
+                finals.append(torch.as_tensor(res.final_obs).clone())
+            return res
+
+        trainer.pipeline.step = recording
+        trainer.rollout()
+        buffers[boot] = trainer.buffer.rewards.clone()
+        agent = trainer.agent
+    diff = buffers[True] - buffers[False]
+    changed = torch.nonzero(diff.abs() > 0)
+    assert changed[:, 0].unique().tolist() == [199]  # the truncation step, both seeds
+    with torch.no_grad():
+        v, _ = agent.value(finals[-1].view(1, 2, 1, -1), {}, torch.zeros(1, 2, 1, dtype=torch.bool))
+    torch.testing.assert_close(diff[199], 0.99 * v.view(2))
+
+
+def test_cli_keeps_the_traceback_of_an_unexpected_error(tmp_path, monkeypatch):
+    import sensorppo.train as train_module
+
+    def broken(cfg, max_iterations=None):
+        raise TypeError("deep inside training")
+
+    monkeypatch.setattr(train_module, "train", broken)
+    with pytest.raises(TypeError, match="deep inside training"):
+        main(["train", "--run-dir", str(tmp_path / "x"), "--total-steps", "2048", "--no-progress"])
+    monkeypatch.undo()  # bad input still gets one line and exit code 2
+    assert main(["train", "--run-dir", str(tmp_path / "y"), "--encoder", "nope"]) == 2

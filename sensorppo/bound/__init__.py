@@ -4,8 +4,11 @@
 - :mod:`sensorppo.bound.estimate`: estimators of B_i, h_i, L_pi, L_Q and the mask chain's tau.
 - :mod:`sensorppo.bound.measure`: measured full-vs-masked degradation with bootstrap intervals.
 - :mod:`sensorppo.bound.sweep`: the bound over failure severities and its figure.
-- :mod:`sensorppo.bound.run_estimate`: all constants from a trained run (Markov policies).
-- :mod:`sensorppo.bound.cli`: ``BoundArgs`` and ``run_bound`` behind ``sensorppo bound``.
+- :mod:`sensorppo.bound.labels`: what each value is worth (certified, lower bound, approximation, given).
+- :mod:`sensorppo.bound.run_session`: one seed of a trained Markov-policy run, opened for the estimators.
+- :mod:`sensorppo.bound.run_estimate`: the constants from a run, and the bound from those constants.
+- :mod:`sensorppo.bound.args`: ``BoundArgs`` and its per-sensor list rules.
+- :mod:`sensorppo.bound.cli`: ``run_bound`` and the printout behind ``sensorppo bound``.
 
 See docs/bound.md.
 """
@@ -20,7 +23,8 @@ from sensorppo.bound.estimate import (
     tau_for_mask_chain,
 )
 from sensorppo.bound.measure import PolicyRollout, measured_degradation
-from sensorppo.bound.run_estimate import bound_from_run
+from sensorppo.bound.run_estimate import RunConstants, bound_from_constants, bound_from_run, estimate_constants
+from sensorppo.bound.run_session import RunSession, open_run
 from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import (
     BoundTerms,
@@ -35,16 +39,21 @@ __all__ = [
     "PolicyLipschitz",
     "PolicyRollout",
     "QLipschitz",
+    "RunConstants",
+    "RunSession",
     "bernstein_tail",
     "bernstein_u",
     "bernstein_u_exact",
+    "bound_from_constants",
     "bound_from_run",
     "compute_bound",
     "estimate_B_h",
+    "estimate_constants",
     "lipschitz_policy",
     "lipschitz_q",
     "measured_degradation",
     "mujoco_q_lookahead",
+    "open_run",
     "sweep_figure",
     "sweep_severities",
     "tau_for_mask_chain",

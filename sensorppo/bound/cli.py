@@ -1,10 +1,12 @@
 """``sensorppo bound``: evaluate Theorem 5.1 from given constants, from a trained run, or over severities.
 
 Without ``--run`` every constant (B, h, L_pi, L_Q) is given on the command line; pi_x and tau come from
-the failure model (a preset plus overrides) unless given. With ``--run RUN_DIR`` the constants are
-estimated from the run's agent (:func:`sensorppo.bound.run_estimate.bound_from_run`) and any constant
-given on the command line replaces its estimate. ``--sweep`` evaluates the bound over failure severities
-with pi_x from 1.0 down to ``--sweep-min-pi-x``.
+the failure model (a preset plus overrides) unless given. The number of sensors d is the common length
+of the per-sensor lists given with more than one value, else ``--obs-dim``. With ``--run RUN_DIR`` the
+constants are estimated from the run's agent (:func:`sensorppo.bound.run_estimate.bound_from_run`) and
+any constant given on the command line replaces its estimate. ``--sweep`` evaluates the bound over
+failure severities with pi_x from 1.0 down to ``--sweep-min-pi-x``. Every value is labelled certified,
+lower bound, approximation or given (:mod:`sensorppo.bound.labels`).
 """
 
 from __future__ import annotations
@@ -12,102 +14,26 @@ from __future__ import annotations
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from dataclasses import asdict
+from typing import Any
 
 import numpy as np
 
+from sensorppo.bound.args import FAILURE_OVERRIDES, BoundArgs, flag, n_sensors, per_sensor
 from sensorppo.bound.estimate import TAU_NOTE, tau_for_mask_chain
+from sensorppo.bound.labels import CERTIFIED, GIVEN, LEGEND, tau_label
 from sensorppo.bound.run_estimate import bound_from_run
 from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import compute_bound
 from sensorppo.failure import FailureParams, resolve_failure
 
-
-@dataclass
-class BoundArgs:
-    """Evaluate the robustness bound (Theorem 5.1). Per-sensor lists: one value each, or one for all."""
-
-    gamma: float | None = None
-    """Discount factor; default 0.99, or the run's gamma with --run."""
-    delta: float = 0.05
-    """The bound holds with probability at least 1 - delta."""
-    pi_x: list[float] | None = None
-    """Per-sensor stationary availability; default: the failure model's. Given without failure settings,
-    no failure model is used and --tau is required."""
-    failure: str | None = None
-    """Failure preset that pi_x and tau come from; default paper, or the run's training failure with --run
-    (paper if it trained without failures)."""
-    p_fail: float | None = None
-    """Override the preset's per-sensor failure probability."""
-    p_recover: float | None = None
-    """Override the preset's per-sensor recovery probability."""
-    p_group_fail: float | None = None
-    """Override the preset's group failure probability."""
-    p_group_recover: float | None = None
-    """Override the preset's group recovery probability."""
-    groups: int | None = None
-    """Override the preset's number of sensor groups."""
-    obs_dim: int = 11
-    """Number of observed features d (Hopper: 11); used to broadcast single values and for the exact tau."""
-    B: list[float] | None = None
-    """Bound on |h_i(s)| (normalized features), per sensor or one for all."""
-    h: list[float] | None = None
-    """Stationary mean of |h_i(S)|, per sensor or one for all."""
-    L_pi: float | None = None
-    """Wasserstein-Lipschitz constant of the policy (L1 on observations)."""
-    L_Q: float | None = None
-    """Lipschitz constant of Q in the action."""
-    tau: float | None = None
-    """Mixing time; default: the mask chain's (see --tau-source)."""
-    tau_source: Literal["exact", "spectral"] = "exact"
-    """Which mask-chain tau to use when --tau is not given: exact t_mix(1/8) or ln4/min(gap)."""
-    json: bool = False
-    """Print JSON instead of the readable summary."""
-    run: str | None = None
-    """Estimate the constants from the trained run in this directory (Markov policies only: MLP)."""
-    which: Literal["final", "last"] = "final"
-    """With --run: the final model or the last checkpoint."""
-    seed_index: int = 0
-    """With --run: which of the run's K seeds (0-based)."""
-    episodes: int = 10
-    """With --run: evaluation episodes for the state sample and the measured degradation."""
-    eval_seed: int = 1_000_000
-    """With --run: env seed of the first evaluation episode."""
-    max_steps: int = 1000
-    """With --run: step limit per episode."""
-    q_states: int = 32
-    """With --run: states at which L_Q is estimated by one-step look-ahead."""
-    action_norm: Literal["l2", "l1"] = "l2"
-    """Action-space norm of the Wasserstein metric and of L_Q."""
-    measure: bool = True
-    """With --run: also measure the full-vs-masked degradation of the same agent."""
-    sweep: bool = False
-    """Evaluate the bound over failure severities (pi_x from 1.0 down to --sweep-min-pi-x)."""
-    sweep_points: int = 6
-    """Number of severities in the sweep."""
-    sweep_min_pi_x: float = 0.5
-    """Smallest pi_x of the sweep."""
-    figure: str | None = None
-    """With --sweep: write the sweep figure to this path (PNG and PDF)."""
-
-
-_FAILURE_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "groups")
 __all__ = ["BoundArgs", "bound_from_run", "format_terms", "main", "main_bound", "run_bound", "sweep_figure",
            "sweep_severities"]
 
 
-def _per_sensor(name: str, values: list[float] | None, d: int) -> np.ndarray | None:
-    if values is None:
-        return None
-    if len(values) not in (1, d):
-        raise ValueError(f"--{name} takes one value for all sensors or {d} values, got {len(values)}")
-    return np.broadcast_to(np.asarray(values, dtype=np.float64), (d,)).copy()
-
-
 def failure_params(args: BoundArgs) -> FailureParams | None:
     """The failure model the arguments describe, or None when --pi-x is given without failure settings."""
-    overrides = {k: getattr(args, k) for k in _FAILURE_OVERRIDES if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in FAILURE_OVERRIDES if getattr(args, k) is not None}
     given = sorted(overrides) + (["failure"] if args.failure is not None else [])
     if args.pi_x is not None and not given:
         return None
@@ -129,11 +55,12 @@ def _tau(args: BoundArgs, params: FailureParams | None, obs_dim: int) -> tuple[f
         raise ValueError("--tau is required with --pi-x (there is no failure model to compute tau from)")
     else:
         info.update(tau=float(info[f"tau_{args.tau_source}"]), tau_source=args.tau_source)
+    info["label"] = tau_label(info["tau_source"])
     return info["tau"], info
 
 
 def _check_args(args: BoundArgs) -> None:
-    if args.obs_dim < 1:
+    if args.obs_dim is not None and args.obs_dim < 1:
         raise ValueError(f"obs_dim must be >= 1, got {args.obs_dim}")
     if args.sweep_points < 2:
         raise ValueError(f"sweep_points must be >= 2, got {args.sweep_points}")
@@ -147,27 +74,27 @@ def _check_args(args: BoundArgs) -> None:
                 raise ValueError(f"{name} must be >= {low}, got {value}")
 
 
-def run_bound(args: BoundArgs) -> dict[str, Any]:
-    """Evaluate the bound as the arguments ask and return every term (and the sweep rows with --sweep)."""
-    _check_args(args)
-    if args.run is not None:
-        return bound_from_run(args.run, args)
-    d = args.obs_dim
-    missing = ["--" + n.replace("_", "-") for n in ("B", "h", "L_pi", "L_Q") if getattr(args, n) is None]
+def _bound_from_given(args: BoundArgs) -> dict[str, Any]:
+    """The bound at constants given on the command line (pi_x and tau from the failure model unless given)."""
+    missing = [flag(n) for n in ("B", "h", "L_pi", "L_Q") if getattr(args, n) is None]
     if missing:
         raise ValueError(f"without --run, give the constants {', '.join(missing)}")
+    d = n_sensors(args)
     params = failure_params(args)
-    pi_x = _per_sensor("pi-x", args.pi_x, d)
+    pi_x = per_sensor("pi_x", args.pi_x, d)
     if pi_x is None:
         assert params is not None
         pi_x = np.full(d, params.pi_x)
     tau, tau_info = _tau(args, params, d)
-    B, h = _per_sensor("B", args.B, d), _per_sensor("h", args.h, d)
+    B, h = per_sensor("B", args.B, d), per_sensor("h", args.h, d)
     gamma = 0.99 if args.gamma is None else args.gamma
     terms = compute_bound(gamma, args.delta, pi_x, B, h, args.L_pi, args.L_Q, tau)
+    labels = {"pi_x": GIVEN if params is None else CERTIFIED, "B": GIVEN, "h": GIVEN, "L_pi": GIVEN,
+              "L_Q": GIVEN, "tau": tau_info["label"]}
     result: dict[str, Any] = {
         "terms": terms.to_json(),
         "tau": tau_info,
+        "labels": labels,
         "inputs": {"pi_x": pi_x.tolist(), "B": B.tolist(), "h": h.tolist(), "L_pi": args.L_pi,
                    "L_Q": args.L_Q, "failure": None if params is None else asdict(params)},
     }
@@ -177,11 +104,20 @@ def run_bound(args: BoundArgs) -> dict[str, Any]:
         rows = sweep_severities(
             params, d, B=B, h=h, L_pi=args.L_pi, L_Q=args.L_Q, gamma=gamma, delta=args.delta,
             pi_x_values=np.linspace(1.0, args.sweep_min_pi_x, args.sweep_points), tau_source=args.tau_source,
+            labels={k: labels[k] for k in ("B", "h", "L_pi", "L_Q")},
         )
         result["sweep"] = rows
         if args.figure:
             result["figure"] = [str(p) for p in sweep_figure(rows, args.figure)]
     return result
+
+
+def run_bound(args: BoundArgs) -> dict[str, Any]:
+    """Evaluate the bound as the arguments ask and return every term (and the sweep rows with --sweep)."""
+    _check_args(args)
+    if args.run is not None:
+        return bound_from_run(args.run, args)
+    return _bound_from_given(args)
 
 
 def _num(x: Any) -> str:
@@ -193,6 +129,47 @@ def _num(x: Any) -> str:
     if math.isinf(x):
         return "inf"
     return f"{x:.4g}"
+
+
+_TAU_METHODS = {
+    "exact": "exact t_mix(1/8) of the mask chain; the augmented chain's is at least this",
+    "spectral": "the shortcut ln4/min(gap), not an upper bound on t_mix",
+}
+
+
+def _value(x: Any) -> Any:
+    return x.get("value") if isinstance(x, dict) else x
+
+
+def _constant_lines(result: dict[str, Any]) -> list[str]:
+    """One line per constant: its value, its label and, for estimates, how it was obtained."""
+    labels = result.get("labels")
+    if not labels:
+        return []
+    values = result.get("constants") or result.get("inputs") or {}
+    tau = result.get("tau", {})
+    methods = {"B": values.get("B_method"), "h": values.get("h_method"), "pi_x": "closed form of the failure model",
+               "tau": _TAU_METHODS.get(tau.get("tau_source", ""))}
+    for key in ("L_pi", "L_Q", "value_scale"):
+        if isinstance(values.get(key), dict):
+            methods[key] = values[key].get("method")
+    unit = "policy inputs" if "constants" in result else "sensors"
+    lines = [f"Constants ({LEGEND}):"]
+    for key, label in labels.items():
+        v = values.get(key)
+        if key == "tau":
+            shown = f"{_num(tau.get('tau'))} ({tau.get('tau_source', '-')})"
+        elif isinstance(v, list):
+            how = "mean" if key == "pi_x" else "sum"
+            shown = f"{how} {_num(np.mean(v) if key == 'pi_x' else sum(v))} over {len(v)} {unit}"
+        else:
+            shown = _num(_value(v))
+        method = methods.get(key) if label != GIVEN else None
+        lines.append(f"  {key:<11} {shown:<34} [{label}]" + (f"  {method}" if method else ""))
+    if "B_certified" in values and labels.get("B") != CERTIFIED:
+        lines.append(f"  (certified B_i, the observation clip: sum {_num(sum(values['B_certified']))}; "
+                     "use it with --B-source clip)")
+    return lines
 
 
 def format_terms(result: dict[str, Any]) -> str:
@@ -215,19 +192,11 @@ def format_terms(result: dict[str, Any]) -> str:
     if tau:
         lines.append(
             f"  tau used: {_num(tau.get('tau'))} ({tau.get('tau_source', '-')}); mask chain: "
-            f"spectral-gap bound ln4/min(gap) = {_num(tau.get('tau_spectral'))}, "
+            f"spectral-gap shortcut ln4/min(gap) = {_num(tau.get('tau_spectral'))}, "
             f"exact t_mix(1/8) = {_num(tau.get('tau_exact'))}"
         )
         lines.append("  note: " + tau["note"])
-    consts = result.get("constants")
-    if consts:
-        lines.append("Constants (estimated from the run unless given):")
-        for key in ("L_pi", "L_Q", "value_scale"):
-            c = consts.get(key)
-            if c:
-                lines.append(f"  {key}: {_num(c.get('value'))}  [{c.get('method', '')}]")
-        lines.append(f"  sum B_i = {_num(sum(consts['B']))}, sum h_i = {_num(sum(consts['h']))} over "
-                     f"{len(consts['B'])} policy inputs")
+    lines += _constant_lines(result)
     m = result.get("measured")
     if m:
         dl, rg = m["discounted_loss"], m["return_gap"]

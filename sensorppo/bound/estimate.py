@@ -1,8 +1,8 @@
 """Estimators of the bound's constants: B_i, h_i, L_pi, L_Q and tau.
 
 All of them are empirical: maxima and means over visited states, Jacobians at sampled points, finite
-differences of a one-step look-ahead Q. None is a certified bound on the supremum the theorem asks for;
-docs/bound.md says what each one is.
+differences of a one-step look-ahead Q. The maxima are lower bounds on the suprema the theorem asks for
+(:mod:`sensorppo.bound.labels` names what each value is worth); docs/bound.md says what each one is.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ class PolicyLipschitz:
     """Two estimates of L_pi (observation metric L1, action metric ``action_norm``)."""
 
     jacobian: float
-    """max over evaluated points of the L1 -> action-norm operator norm of the Jacobian of the mean."""
+    """max over evaluated points of the L1 -> action-norm operator norm of the Jacobian of the mean: a lower
+    bound on the true constant (the sup of that norm), since only sampled points are evaluated."""
     sampled: float
     """max over sampled pairs of ||mu(o) - mu(o')|| / ||o - o'||_1: a lower bound on the true constant."""
     action_norm: str
@@ -120,8 +121,8 @@ def lipschitz_policy(
 
     - ``jacobian``: the largest L1 -> action-norm operator norm (max column norm) of the autograd
       Jacobian over ``obs`` and, when ``pairs = (o, o')`` is given (e.g. full vs masked inputs), also at
-      ``pairs`` and ``segment_points`` random points on each segment between them. An empirical supremum
-      over those points, not a certified global constant.
+      ``pairs`` and ``segment_points`` random points on each segment between them. The constant is the
+      supremum of that norm, so this maximum over finitely many points is a lower bound on it.
     - ``sampled``: the largest ratio ||mu(o) - mu(o')|| / ||o - o'||_1 over ``pairs``, ``n_random_pairs``
       random pairs of ``obs`` rows and ``n_masks`` random maskings of ``obs`` rows (each feature zeroed
       with probability ``drop_prob``). Every ratio is a lower bound on the true constant.
@@ -188,7 +189,8 @@ def lipschitz_policy(
             f"max over {len(pts)} points ({n} visited inputs"
             + (f", {len(pa)} pairs, {segment_points} points on each pair's segment" if pa is not None else "")
             + f") of the L1->{norm_name} operator norm (max column norm) of the autograd Jacobian of the "
-            "policy mean; W1 between equal-covariance Gaussians equals the mean distance"
+            "policy mean; W1 between equal-covariance Gaussians equals the mean distance; a lower bound "
+            "(the constant is the supremum of that norm, only sampled points are evaluated)"
         ),
         sampled_method=(
             f"max of ||mu(o)-mu(o')||_{action_norm[1]}/||o-o'||_1 over {n_ratios} pairs "
@@ -203,7 +205,8 @@ def lipschitz_policy(
 
 @dataclass(frozen=True)
 class QLipschitz:
-    """A finite-difference estimate of L_Q (a lower bound on sup |Q(s,a)-Q(s,a')| / ||a-a'||)."""
+    """A finite-difference estimate of L_Q: a lower bound on sup |Q(s,a)-Q(s,a')| / ||a-a'|| of the ``q_fn``
+    it was taken on (for a look-ahead built on a learned critic, an approximation of the theorem's L_Q)."""
 
     value: float
     """max ratio over all states, scales and directions."""
@@ -302,7 +305,7 @@ def lipschitz_q(
         method=(
             f"max finite-difference ratio |Q(s,a)-Q(s,a')|/||a-a'||_{p} over {len(idx)} states, scales "
             f"{sorted(per_scale)}, {n_directions} random + {a_dim} coordinate + gradient directions "
-            f"({n_evals} Q evaluations); a lower bound on the supremum"
+            f"({n_evals} Q evaluations); a lower bound on this Q's supremum"
         ),
     )
 
@@ -371,14 +374,20 @@ TAU_NOTE = (
     "M_t) is used instead. That chain is a component of the Markov augmented chain (S_t, z_t, y_t), and a "
     "marginal is never farther from stationarity in total variation than the joint law, so the augmented "
     "chain mixes no faster than its mask component: this tau can only understate the augmented chain's "
-    "tau, and the deviation term it gives is optimistic. tau_spectral = ln4/min(gap) is the paper's "
-    "shortcut; tau_exact is the exact worst-start t_mix(1/8) of (z, y)."
+    "tau, and the deviation term it gives is optimistic. tau_exact is the exact worst-start t_mix(1/8) of "
+    "(z, y). tau_spectral = ln4/min(gap) is the paper's shortcut and not an upper bound: a two-state chain "
+    "with gap g contracts by |1 - g| per step (rate_sensor, rate_group), which exceeds e^-g when g > 1, and "
+    "the product of d + G chains mixes more slowly than any one of them."
 )
 
 
 def tau_for_mask_chain(params: FailureParams, obs_dim: int, eps: float = 1 / 8) -> dict[str, Any]:
-    """Both mask-chain tau values: the spectral-gap bound ln4/min(gap_sensor, gap_group) and the exact
-    worst-start t_mix(eps) of the chain (z, y) that generates the mask.
+    """Both mask-chain tau values: the spectral-gap shortcut ln4/min(gap_sensor, gap_group) and the exact
+    worst-start t_mix(eps) of the chain (z, y) that generates the mask, with each layer's per-step
+    contraction rate |1 - gap| (a two-state chain's distance from stationarity shrinks by that factor).
+
+    The shortcut is not an upper bound on t_mix: for gap > 1 the rate |1 - gap| exceeds e^-gap (the paper's
+    groups: gap 1.45, rate 0.45 > 0.235), and the product of d + G chains mixes more slowly than one.
 
     The theorem needs the mixing time of the augmented chain (S_t, M_t), which cannot be computed for
     MuJoCo. The augmented chain mixes no faster than its mask component (the mask's law is a marginal of
@@ -392,5 +401,7 @@ def tau_for_mask_chain(params: FailureParams, obs_dim: int, eps: float = 1 / 8) 
         "eps": eps,
         "gap_sensor": params.gap_sensor,
         "gap_group": params.gap_group,
+        "rate_sensor": abs(1.0 - params.gap_sensor),
+        "rate_group": abs(1.0 - params.gap_group),
         "note": TAU_NOTE,
     }

@@ -1,17 +1,22 @@
-"""The bound for a trained run: estimate every constant from one seed's agent and evaluate the theorem.
+"""The bound for a trained run: estimate every constant from one seed's agent, then evaluate the theorem.
 
 The theorem is about a Markov policy pi(. | o_t) on the current observation, so only runs whose policy is
-one (the MLP encoder, or the cleanrl preset's MLP actor) are accepted. For such a run, with the
-training failure model unless the arguments replace it:
+one (the MLP encoder, or the cleanrl preset's MLP actor) are accepted (:func:`open_run`). For such a run,
+with the training failure model unless the arguments replace it, :func:`estimate_constants`
 
-1. roll out the agent (mean action, frozen observation statistics) under failures from the evaluation
+1. rolls out the agent (mean action, frozen observation statistics) under failures from the evaluation
    seeds, recording the unmasked normalized features h(S_t), the masks and the simulator states;
-2. B_i, h_i from those features; with the mask appended to the policy input, each mask bit is one more
-   input with B = h = 1 (masking feature i also flips bit i from 1 to 0) and the feature's pi_x;
-3. L_pi from autograd Jacobians of the mean at the full and masked inputs and on the segments between;
-4. L_Q by finite differences of the one-step look-ahead r + gamma V(s') from restored MuJoCo states,
-   with the critic's value converted to raw-reward units;
-5. tau from the mask chain, and the measured full-vs-masked degradation of the same agent.
+2. takes B_i, h_i from those features; with the mask appended to the policy input, each mask bit is one
+   more input with B = h = 1 (masking feature i also flips bit i from 1 to 0) and the feature's pi_x;
+3. takes L_pi from autograd Jacobians of the mean at the full and masked inputs and on the segments
+   between;
+4. takes L_Q by finite differences of the one-step look-ahead r + gamma V(s') from restored MuJoCo
+   states, with the critic's value converted to raw-reward units;
+5. and tau from the mask chain.
+
+:func:`bound_from_constants` replaces estimates by the values given in the arguments, labels each value
+(:mod:`sensorppo.bound.labels`) and evaluates the theorem; :func:`bound_from_run` composes the two and
+adds the measured full-vs-masked degradation of the same agent and, on request, the severity sweep.
 """
 
 from __future__ import annotations
@@ -19,107 +24,33 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, NamedTuple
 
 import numpy as np
-import torch
 
+from sensorppo.bound.args import BoundArgs, per_sensor
 from sensorppo.bound.estimate import (
+    PolicyLipschitz,
+    QLipschitz,
     estimate_B_h,
     lipschitz_policy,
     lipschitz_q,
     mujoco_q_lookahead,
-    mujoco_snapshot,
     tau_for_mask_chain,
 )
+from sensorppo.bound.labels import APPROXIMATION, CERTIFIED, LOWER_BOUND, labelled, tau_label
 from sensorppo.bound.measure import PolicyRollout, Trajectory, measured_degradation
+from sensorppo.bound.run_session import RunSession, open_run, stored_return_std
 from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import compute_bound
-from sensorppo.failure import FailureParams, resolve_failure
+from sensorppo.failure import FailureParams
 
-if TYPE_CHECKING:
-    from sensorppo.bound.cli import BoundArgs
-
-_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "groups")
-
-
-def _require_markov(cfg: Any, agent: Any, run_dir: str | Path) -> None:
-    stateless = getattr(agent, "stateless", None)
-    if stateless is None:
-        stateless = cfg.encoder == "mlp"
-    if not stateless:
-        raise ValueError(
-            f"the bound applies to a Markov policy pi(.|o_t) on the current observation (the MLP encoder); "
-            f"run {run_dir} uses encoder {cfg.encoder!r}, whose action depends on the observation history, "
-            "so the theorem's Lipschitz assumption does not apply to it. Its measured degradation is still "
-            "available through sensorppo.bound.measure.measured_degradation (see docs/bound.md)."
-        )
-
-
-def _seed_fn(
-    method: Callable[..., Any], agent: Any, k: int, n_seeds: int
-) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Seed k's output of an ensemble method taking ``x [T, K, B, D]``, for inputs ``[N, D]``."""
-
-    def f(x: torch.Tensor) -> torch.Tensor:
-        n = x.shape[0]
-        xx = x.to(torch.float32)[None, None].expand(1, n_seeds, n, x.shape[1]).contiguous()
-        start = torch.ones(1, n_seeds, n, dtype=torch.bool)
-        out, _ = method(xx, agent.initial_state(n), start)
-        return out[0, k]
-
-    return f
-
-
-def _failure(args: BoundArgs, cfg: Any) -> FailureParams:
-    """The run's training failure model, with the preset and overrides of ``args`` taking precedence.
-
-    A run trained with full observations (``none``) is held against the paper's failures by default:
-    under ``none`` nothing is ever masked and the bound is trivially 0.
-    """
-    trained = "paper" if cfg.failure == "none" else cfg.failure
-    preset = args.failure if args.failure is not None else trained
-    overrides = {}
-    for name in _OVERRIDES:
-        value = getattr(args, name)
-        if value is None and args.failure is None:
-            value = getattr(cfg, name, None)  # the run's own overrides belong to the run's own preset
-        if value is not None:
-            overrides[name] = value
-    return resolve_failure(preset, **overrides)
-
-
-def _obs_stats(obs_rms: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and var [K, obs_dim] from a {"mean", "var"} dict, an object with .mean/.var, or a pair."""
-    if isinstance(obs_rms, dict):
-        mean, var = obs_rms["mean"], obs_rms["var"]
-    elif hasattr(obs_rms, "mean") and hasattr(obs_rms, "var") and not isinstance(obs_rms, np.ndarray):
-        mean, var = obs_rms.mean, obs_rms.var
-    else:
-        mean, var = obs_rms
-    mean, var = np.asarray(mean, dtype=np.float64), np.asarray(var, dtype=np.float64)
-    if mean.ndim != 2 or mean.shape != var.shape:
-        raise ValueError(f"obs_rms mean/var must both be [K, obs_dim], got {mean.shape} and {var.shape}")
-    return mean, var
-
-
-def _stored_return_std(loaded: Any, k: int, which: str) -> float | None:
-    """The reward normalizer's std sqrt(var + 1e-8) of seed k: from the loaded run when it carries the
-    statistics, else from the checkpoint file's pipeline state; None when neither has them."""
-    held = (getattr(loaded, n, None) for n in ("ret_rms", "return_rms"))
-    rms = next((r for r in held if r is not None), None)
-    run_dir = getattr(loaded, "run_dir", None)
-    if rms is None and run_dir is not None:
-        path = Path(run_dir) / ("model.pt" if which == "final" else "checkpoints/last.pt")
-        if path.exists():
-            from sensorppo.checkpoint import load_checkpoint
-
-            rms = load_checkpoint(path).get("pipeline", {}).get("ret_rms")
-    if rms is None:
-        return None
-    var = rms["var"] if isinstance(rms, dict) else getattr(rms, "var", rms)
-    return float(np.sqrt(np.asarray(var, dtype=np.float64).reshape(-1)[k] + 1e-8))
+_CRITIC_NOTE = (
+    "; Q is the look-ahead on the learned critic, which estimates the value of the stochastic training "
+    "policy, not Q of the evaluated deterministic (mean-action) policy: an approximation"
+)
 
 
 def fit_value_scale(values: list[np.ndarray], trajs: list[Trajectory], gamma: float) -> float:
@@ -146,156 +77,235 @@ def fit_value_scale(values: list[np.ndarray], trajs: list[Trajectory], gamma: fl
     return float(np.polyfit(v_cat, g_cat, 1)[0])
 
 
+@dataclass(frozen=True)
+class RunConstants:
+    """The bound's constants estimated from one seed of a run, before any given value replaces them.
+
+    The per-input arrays run over the policy inputs: the ``obs_dim`` features, then (with the mask
+    appended) the ``obs_dim`` mask bits, each with B = h = 1 and its feature's pi_x.
+    """
+
+    gamma: float
+    params: FailureParams
+    """The failure model pi_x and tau come from."""
+    obs_dim: int
+    B: np.ndarray
+    """Largest |h_i| over the visited states (a lower bound on the supremum); 1 for the mask bits."""
+    B_certified: np.ndarray
+    """obs_clip for the features (normalized features are clipped to it), 1 for the mask bits."""
+    h: np.ndarray
+    """Mean |h_i| over the visited states (an approximation of the stationary mean); 1 for the mask bits."""
+    pi_x: np.ndarray
+    """The failure model's availability (closed form)."""
+    policy_lipschitz: PolicyLipschitz
+    q_lipschitz: QLipschitz
+    value_scale: float
+    """Factor from the critic's normalized-reward units to raw reward."""
+    value_scale_method: str
+    tau_info: dict[str, Any]
+    """:func:`sensorppo.bound.estimate.tau_for_mask_chain` of the failure model."""
+    visited_states: int
+    masked_rewards: dict[int, np.ndarray] = field(default_factory=dict)
+    """Rewards of the masked evaluation episodes by env seed (the measured degradation reuses them)."""
+
+    @property
+    def n_inputs(self) -> int:
+        """Length of the per-input arrays."""
+        return len(self.B)
+
+
+def _with_mask_bits(features: np.ndarray, bits: np.ndarray, append: bool) -> np.ndarray:
+    return np.concatenate([features, bits]) if append else features
+
+
+def _value_scale(session: RunSession, trajs: list[Trajectory]) -> tuple[float, str]:
+    stored = stored_return_std(session.loaded, session.seed_index, session.which)
+    if stored is not None:
+        return stored, "reward normalizer std sqrt(var + 1e-8) from the checkpoint"
+    scale = fit_value_scale([session.value_np(t.inputs) for t in trajs], trajs, session.gamma)
+    return scale, "least-squares slope of Monte-Carlo discounted returns on the critic's value"
+
+
+def _q_lipschitz(session: RunSession, rollout: PolicyRollout, trajs: list[Trajectory], x_full: np.ndarray,
+                 x_masked: np.ndarray, scale: float, args: BoundArgs, rng: np.random.Generator) -> QLipschitz:
+    """L_Q at ``args.q_states`` visited states, around the full- and the masked-input action at each."""
+    ones = np.ones(session.obs_dim)
+
+    def value_raw(obs: np.ndarray) -> float:
+        # Q^pi of the theorem is the full-observation policy's: V on the full input of s'.
+        return scale * float(session.value_np(rollout.inputs(session.normalize(obs), ones)[None])[0])
+
+    look = mujoco_q_lookahead(session.look_env, value_raw, session.gamma)
+    snaps = [s for t in trajs for s in t.snapshots]
+    picks = rng.choice(len(snaps), size=min(len(snaps), args.q_states), replace=False)
+    base = np.concatenate([session.policy_np(x_full[picks]), session.policy_np(x_masked[picks])])
+    space = session.env.action_space
+    lq = lipschitz_q(lambda i, a: look(snaps[i], a), np.concatenate([picks, picks]), base,
+                     action_low=space.low, action_high=space.high, action_norm=args.action_norm, rng=rng)
+    return replace(lq, method=lq.method + _CRITIC_NOTE)
+
+
+def estimate_constants(session: RunSession, args: BoundArgs | None = None) -> RunConstants:
+    """Estimate B, h, pi_x, L_pi, L_Q (and the value scale) and the mask chain's tau from an open run.
+
+    Runs ``args.episodes`` masked evaluation episodes from env seeds ``args.eval_seed + i``; L_pi is
+    evaluated on at most 2000 of their states (a fixed random subsample), L_Q on ``args.q_states``.
+    """
+    args = args if args is not None else BoundArgs()
+    rng = np.random.default_rng(0)
+    rollout = session.rollout(snapshots=True)
+    seeds = [args.eval_seed + i for i in range(args.episodes)]
+    trajs = [rollout.episode(s, masked=True, record_snapshots=True) for s in seeds]
+    feats = np.concatenate([t.features for t in trajs])
+    x_masked = np.concatenate([t.inputs for t in trajs])
+    x_full = rollout.inputs(feats, np.ones_like(feats))
+
+    d, append = session.obs_dim, session.append_mask
+    B, h = estimate_B_h(feats)
+    ones = np.ones(d)
+    pi_x = np.full(d, session.params.pi_x)
+
+    sub = rng.choice(len(feats), size=min(len(feats), 2000), replace=False)  # keeps the Jacobians fast
+    lp = lipschitz_policy(session.policy_t, x_masked[sub], pairs=(x_full[sub], x_masked[sub]),
+                          action_norm=args.action_norm, rng=rng)
+    scale, scale_method = _value_scale(session, trajs)
+    lq = _q_lipschitz(session, rollout, trajs, x_full, x_masked, scale, args, rng)
+    return RunConstants(
+        gamma=session.gamma, params=session.params, obs_dim=d,
+        B=_with_mask_bits(B, ones, append), B_certified=_with_mask_bits(np.full(d, session.cfg.obs_clip), ones,
+                                                                         append),
+        h=_with_mask_bits(h, ones, append), pi_x=_with_mask_bits(pi_x, pi_x, append),
+        policy_lipschitz=lp, q_lipschitz=lq, value_scale=scale, value_scale_method=scale_method,
+        tau_info=tau_for_mask_chain(session.params, d), visited_states=len(feats),
+        masked_rewards={s: t.rewards for s, t in zip(seeds, trajs, strict=True)},
+    )
+
+
+class _Chosen(NamedTuple):
+    """The values the theorem is evaluated at (estimates, or the given values replacing them)."""
+
+    pi_x: np.ndarray
+    B: np.ndarray
+    h: np.ndarray
+    L_pi: float
+    L_Q: float
+    tau: float
+    tau_source: str
+    labels: dict[str, str]
+
+
+def _choose(constants: RunConstants, args: BoundArgs) -> _Chosen:
+    if args.B_source not in ("visited", "clip"):
+        raise ValueError(f"B_source must be 'visited' or 'clip', got {args.B_source!r}")
+    n, what = constants.n_inputs, "policy inputs"
+    B_est, B_label = ((constants.B_certified, CERTIFIED) if args.B_source == "clip"
+                      else (constants.B, LOWER_BOUND))
+
+    def pick(name: str, estimate: np.ndarray) -> np.ndarray:
+        given = per_sensor(name, getattr(args, name), n, what)
+        return estimate if given is None else given
+
+    tau_source = "given" if args.tau is not None else args.tau_source
+    tau = float(args.tau) if args.tau is not None else float(constants.tau_info[f"tau_{args.tau_source}"])
+    labels = {
+        "pi_x": labelled(CERTIFIED, args.pi_x is not None),
+        "B": labelled(B_label, args.B is not None),
+        "h": labelled(APPROXIMATION, args.h is not None),
+        "L_pi": labelled(LOWER_BOUND, args.L_pi is not None),
+        "L_Q": labelled(APPROXIMATION, args.L_Q is not None),
+        "tau": tau_label(tau_source),
+        "value_scale": APPROXIMATION,
+    }
+    return _Chosen(
+        pi_x=pick("pi_x", constants.pi_x), B=pick("B", B_est), h=pick("h", constants.h),
+        L_pi=args.L_pi if args.L_pi is not None else constants.policy_lipschitz.jacobian,
+        L_Q=args.L_Q if args.L_Q is not None else constants.q_lipschitz.value,
+        tau=tau, tau_source=tau_source, labels=labels,
+    )
+
+
+def bound_from_constants(constants: RunConstants, args: BoundArgs | None = None) -> dict[str, Any]:
+    """Evaluate Theorem 5.1 at ``constants``, with the values given in ``args`` replacing their estimates.
+
+    Given: ``B``, ``h``, ``pi_x`` (one value or one per policy input), ``L_pi``, ``L_Q``, ``tau``; also
+    ``delta``, ``tau_source`` and ``B_source``. Returns the terms, tau, the label of every value
+    (``"labels"``) and the constants with how each was estimated.
+    """
+    args = args if args is not None else BoundArgs()
+    c = _choose(constants, args)
+    terms = compute_bound(constants.gamma, args.delta, c.pi_x, c.B, c.h, c.L_pi, c.L_Q, c.tau)
+    lp, lq, labels = constants.policy_lipschitz, constants.q_lipschitz, c.labels
+    return {
+        "terms": terms.to_json(),
+        "tau": {**constants.tau_info, "tau": c.tau, "tau_source": c.tau_source, "label": labels["tau"]},
+        "labels": labels,
+        "constants": {
+            "B": c.B.tolist(), "h": c.h.tolist(), "pi_x": c.pi_x.tolist(),
+            "B_certified": constants.B_certified.tolist(),
+            "B_method": f"features: largest |h_i| over {constants.visited_states} visited states, a lower bound "
+                        "on the supremum (B_certified: the observation clip); mask bits: 1",
+            "h_method": f"features: mean |h_i| over {constants.visited_states} visited states, an approximation "
+                        "of the stationary mean; mask bits: 1",
+            "L_pi": {"value": c.L_pi, "given": args.L_pi is not None, "label": labels["L_pi"],
+                     "jacobian": lp.jacobian, "sampled_lower": lp.sampled, "sampled_label": LOWER_BOUND,
+                     "method": lp.jacobian_method, "sampled_method": lp.sampled_method},
+            "L_Q": {"value": c.L_Q, "given": args.L_Q is not None, "label": labels["L_Q"], "estimate": lq.value,
+                    "per_scale": {str(s): v for s, v in lq.per_scale.items()},
+                    "gradient_norm": lq.gradient_norm, "method": lq.method},
+            "value_scale": {"value": constants.value_scale, "method": constants.value_scale_method,
+                            "label": labels["value_scale"]},
+            "visited_states": constants.visited_states,
+        },
+    }
+
+
+def _measure(session: RunSession, constants: RunConstants) -> dict[str, Any]:
+    """Full vs masked episodes from the estimation's starts (the masked ones already ran)."""
+    rollout = session.rollout()
+
+    def rollout_fn(s: int, masked: bool) -> np.ndarray:
+        return constants.masked_rewards[s] if masked else rollout(s, False)
+
+    return measured_degradation(rollout_fn, list(constants.masked_rewards), constants.gamma)
+
+
+def _sweep(session: RunSession, constants: RunConstants, args: BoundArgs) -> dict[str, Any]:
+    """The bound over severities at the chosen constants; writes the figure and the table (JSON)."""
+    c = _choose(constants, args)
+    factory: Callable[[FailureParams], Callable[[int, bool], np.ndarray]] | None = None
+    if args.measure:
+        def factory(p: FailureParams) -> Callable[[int, bool], np.ndarray]:
+            return session.rollout(p)
+
+    rows = sweep_severities(
+        constants.params, constants.obs_dim, B=c.B, h=c.h, L_pi=c.L_pi, L_Q=c.L_Q, gamma=constants.gamma,
+        delta=args.delta, pi_x_values=np.linspace(1.0, args.sweep_min_pi_x, args.sweep_points),
+        tau_source=args.tau_source, rollout_factory=factory, env_seeds=list(constants.masked_rewards),
+        n_features=constants.n_inputs, labels={k: c.labels[k] for k in ("B", "h", "L_pi", "L_Q")},
+    )
+    # With a run, the sweep lands in the run directory unless a path is given.
+    figure = args.figure or str(Path(session.run_dir) / "bound" / "sweep")
+    Path(figure).parent.mkdir(parents=True, exist_ok=True)
+    table = Path(figure).with_suffix(".json")
+    table.write_text(json.dumps(rows, indent=2, default=str) + "\n")
+    return {"sweep": rows, "figure": [str(p) for p in sweep_figure(rows, figure)], "table": str(table)}
+
+
 def bound_from_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[..., Any] | None = None
                    ) -> dict[str, Any]:
     """Estimate the constants from ``run_dir`` (seed ``args.seed_index``) and evaluate the bound.
 
-    Constants given in ``args`` (B, h, L_pi, L_Q, tau, pi_x) replace their estimates. ``load`` defaults
-    to ``sensorppo.checkpoint.load_run``.
+    :func:`estimate_constants` then :func:`bound_from_constants` (constants given in ``args`` replace
+    their estimates), plus the run's description, the measured degradation (``args.measure``) and the
+    severity sweep (``args.sweep``). ``load`` defaults to ``sensorppo.checkpoint.load_run``.
     """
-    from sensorppo.bound.cli import BoundArgs, _per_sensor
-
     args = args if args is not None else BoundArgs()
-    torch.set_num_threads(1)  # small batches: more threads only contend (several times slower here)
-    if load is None:
-        try:
-            from sensorppo.checkpoint import load_run as load
-        except ModuleNotFoundError as err:
-            if err.name != "sensorppo.checkpoint":
-                raise
-            raise RuntimeError(
-                "--run needs sensorppo.checkpoint.load_run (the trained-run API), which this installation "
-                "does not have yet; give the constants --B --h --L-pi --L-Q instead"
-            ) from err
-    from sensorppo.envs.pipeline import make_env
-
-    loaded = load(run_dir, which=args.which)
-    cfg, agent = loaded.config, loaded.agent
-    _require_markov(cfg, agent, run_dir)
-    mean, var = _obs_stats(loaded.obs_rms)
-    n_seeds, obs_dim = mean.shape
-    k = args.seed_index
-    if not 0 <= k < n_seeds:
-        raise ValueError(f"seed_index must be in 0..{n_seeds - 1} (the run has {n_seeds} seeds), got {k}")
-    gamma = float(args.gamma if args.gamma is not None else cfg.gamma)
-    params = _failure(args, cfg)
-    append = bool(cfg.mask_appended)
-    rng = np.random.default_rng(0)
-
-    policy_t = _seed_fn(agent.policy_mean, agent, k, n_seeds)
-    value_t = _seed_fn(agent.value, agent, k, n_seeds)
-
-    def normalize(obs: np.ndarray) -> np.ndarray:
-        # As the training pipeline: float32 normalized features, clipped to +-obs_clip.
-        norm = ((obs - mean[k]) / np.sqrt(var[k] + 1e-8)).astype(np.float32)
-        return np.clip(norm, -cfg.obs_clip, cfg.obs_clip).astype(np.float64)
-
-    def policy_np(x: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return policy_t(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
-
-    def value_np(x: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return value_t(torch.as_tensor(x, dtype=torch.float32)).double().numpy().reshape(-1)
-
-    env, look_env = make_env(cfg.env), make_env(cfg.env)
-    try:
-        rollout = PolicyRollout(env, policy_np, normalize, params, append, max_steps=args.max_steps,
-                                failure_start=getattr(cfg, "failure_start", "stationary"),
-                                snapshot=lambda: mujoco_snapshot(env))
-        seeds = [args.eval_seed + i for i in range(args.episodes)]
-        trajs = [rollout.episode(s, masked=True, record_snapshots=True) for s in seeds]
-        feats = np.concatenate([t.features for t in trajs])
-        x_masked = np.concatenate([t.inputs for t in trajs])
-        x_full = rollout.inputs(feats, np.ones_like(feats))
-
-        # 2. B and h over the policy inputs (mask bits: B = h = 1).
-        B, h = estimate_B_h(feats)
-        pi_x = np.full(obs_dim, params.pi_x)
-        if append:
-            B, h, pi_x = (np.concatenate([a, b]) for a, b in ((B, np.ones(obs_dim)), (h, np.ones(obs_dim)),
-                                                               (pi_x, pi_x)))
-        n_in = len(B)
-
-        # 3. L_pi at full and masked inputs and between them (a subsample keeps this fast).
-        sub = rng.choice(len(feats), size=min(len(feats), 2000), replace=False)
-        lp = lipschitz_policy(policy_t, x_masked[sub], pairs=(x_full[sub], x_masked[sub]),
-                              action_norm=args.action_norm, rng=rng)
-
-        # 4. L_Q by one-step look-ahead with V in raw-reward units.
-        stored = _stored_return_std(loaded, k, args.which)
-        if stored is not None:
-            scale, scale_method = stored, "reward normalizer std sqrt(var + 1e-8) from the checkpoint"
-        else:
-            scale = fit_value_scale([value_np(t.inputs) for t in trajs], trajs, gamma)
-            scale_method = "least-squares slope of Monte-Carlo discounted returns on the critic's value"
-        ones = np.ones(obs_dim)
-        look = mujoco_q_lookahead(
-            look_env, lambda o: scale * float(value_np(rollout.inputs(normalize(o), ones)[None])[0]), gamma)
-        snaps = [s for t in trajs for s in t.snapshots]
-        picks = rng.choice(len(snaps), size=min(len(snaps), args.q_states), replace=False)
-        base = np.concatenate([policy_np(x_full[picks]), policy_np(x_masked[picks])])
-        states = np.concatenate([picks, picks])
-        lq = lipschitz_q(lambda i, a: look(snaps[i], a), states, base, action_low=env.action_space.low,
-                         action_high=env.action_space.high, action_norm=args.action_norm, rng=rng)
-
-        # 5. tau, overrides, the theorem.
-        tau_info = tau_for_mask_chain(params, obs_dim)
-        tau = float(args.tau) if args.tau is not None else float(tau_info[f"tau_{args.tau_source}"])
-        tau_info.update(tau=tau, tau_source="given" if args.tau is not None else args.tau_source)
-        B = _per_sensor("B", args.B, n_in) if args.B is not None else B
-        h = _per_sensor("h", args.h, n_in) if args.h is not None else h
-        if args.pi_x is not None:
-            pi_x = _per_sensor("pi-x", args.pi_x, n_in)
-        L_pi = args.L_pi if args.L_pi is not None else lp.jacobian
-        L_Q = args.L_Q if args.L_Q is not None else lq.value
-        terms = compute_bound(gamma, args.delta, pi_x, B, h, L_pi, L_Q, tau)
-
-        result: dict[str, Any] = {
-            "terms": terms.to_json(),
-            "tau": tau_info,
-            "constants": {
-                "B": B.tolist(), "h": h.tolist(), "pi_x": pi_x.tolist(),
-                "L_pi": {"value": L_pi, "given": args.L_pi is not None, "jacobian": lp.jacobian,
-                         "sampled_lower": lp.sampled, "method": lp.jacobian_method,
-                         "sampled_method": lp.sampled_method},
-                "L_Q": {"value": L_Q, "given": args.L_Q is not None, "estimate": lq.value,
-                        "per_scale": {str(s): v for s, v in lq.per_scale.items()},
-                        "gradient_norm": lq.gradient_norm, "method": lq.method},
-                "value_scale": {"value": scale, "method": scale_method},
-                "visited_states": len(feats),
-            },
-            "run": {"run_dir": str(run_dir), "env": cfg.env, "encoder": cfg.encoder, "which": args.which,
-                    "seed": cfg.seed + k, "gamma": gamma, "failure": params.describe(),
-                    "policy_input": "features + mask bits" if append else "features"},
-        }
+    with open_run(run_dir, args, load) as session:
+        constants = estimate_constants(session, args)
+        result = bound_from_constants(constants, args)
+        result["run"] = session.describe()
         if args.measure:
-            cached = {s: t.rewards for s, t in zip(seeds, trajs, strict=True)}  # masked episodes ran above
-
-            def rollout_fn(s: int, masked: bool) -> np.ndarray:
-                return cached[s] if masked else rollout(s, False)
-
-            result["measured"] = measured_degradation(rollout_fn, seeds, gamma)
+            result["measured"] = _measure(session, constants)
         if args.sweep:
-            def factory(p: FailureParams) -> Callable[[int, bool], np.ndarray]:
-                return PolicyRollout(env, policy_np, normalize, p, append, max_steps=args.max_steps,
-                                     failure_start=rollout.failure_start)
-
-            rows = sweep_severities(
-                params, obs_dim, B=B, h=h, L_pi=L_pi, L_Q=L_Q, gamma=gamma, delta=args.delta,
-                pi_x_values=np.linspace(1.0, args.sweep_min_pi_x, args.sweep_points),
-                tau_source=args.tau_source, rollout_factory=factory if args.measure else None,
-                env_seeds=seeds, n_features=n_in,
-            )
-            result["sweep"] = rows
-            # With a run, the sweep lands in the run directory unless a path is given.
-            figure = args.figure or str(Path(args.run) / "bound" / "sweep")
-            Path(figure).parent.mkdir(parents=True, exist_ok=True)
-            result["figure"] = [str(p) for p in sweep_figure(rows, figure)]
-            table = Path(figure).with_suffix(".json")
-            table.write_text(json.dumps(rows, indent=2, default=str) + "\n")
-            result["table"] = str(table)
-        return result
-    finally:
-        env.close()
-        look_env.close()
+            result.update(_sweep(session, constants, args))
+    return result

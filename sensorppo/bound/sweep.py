@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from sensorppo.bound.estimate import tau_for_mask_chain
+from sensorppo.bound.labels import CERTIFIED, tau_label
 from sensorppo.bound.measure import RolloutFn, measured_degradation
 from sensorppo.bound.theorem import ArrayLike, compute_bound
 from sensorppo.failure import FailureParams
@@ -69,6 +70,7 @@ def sweep_severities(
     rollout_factory: Callable[[FailureParams], RolloutFn] | None = None,
     env_seeds: Sequence[int] | None = None,
     n_features: int | None = None,
+    labels: dict[str, str] | None = None,
 ) -> list[dict[str, Any]]:
     """One row per severity: the failure model, both tau values and every bound term, plus the measured
     discounted loss and return gap (with bootstrap CIs) when ``rollout_factory(params)`` is given.
@@ -76,7 +78,8 @@ def sweep_severities(
     The constants B, h, L_pi, L_Q stay fixed across severities (they are estimated once). ``obs_dim`` is
     the number of features the failure chain acts on (for tau); ``n_features`` the length of the bound's
     per-sensor arrays when it differs (policy inputs with the mask appended: 2 * obs_dim, each mask bit
-    sharing its feature's pi_x).
+    sharing its feature's pi_x). Every row carries ``labels``: those given for the constants (see
+    :mod:`sensorppo.bound.labels`), pi_x certified (the scaled model's closed form) and tau's by its source.
     """
     if tau_source not in ("exact", "spectral"):
         raise ValueError(f"tau_source must be 'exact' or 'spectral', got {tau_source!r}")
@@ -86,6 +89,7 @@ def sweep_severities(
     n = obs_dim if n_features is None else n_features
     if n % obs_dim:
         raise ValueError(f"n_features ({n}) must be a multiple of obs_dim ({obs_dim})")
+    row_labels = {**(labels or {}), "pi_x": CERTIFIED, "tau": tau_label(tau_source)}
     rows = []
     for target in values:
         params = severity_for_pi_x(base, float(target))
@@ -96,7 +100,7 @@ def sweep_severities(
             "pi_x": params.pi_x, "p_fail": params.p_fail, "p_group_fail": params.p_group_fail,
             "p_recover": params.p_recover, "p_group_recover": params.p_group_recover,
             "tau_spectral": tau_info["tau_spectral"], "tau_exact": tau_info["tau_exact"],
-            "tau_source": tau_source, **terms.to_json(),
+            "tau_source": tau_source, **terms.to_json(), "labels": dict(row_labels),
         }
         if rollout_factory is not None:
             assert env_seeds is not None

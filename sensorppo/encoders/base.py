@@ -50,7 +50,8 @@ class EncoderConfig:
     activation: str = "tanh"
     """Activation of the MLP encoder."""
     window: int = 16
-    """History length L of the windowed encoders (Transformer, UniTS)."""
+    """History length L of the windowed encoders (Transformer, UniTS). The paper gives none: 16 (one training
+    segment) is this project's choice."""
     memory_len: int = 8
     """GTrXL memory length (detached per-layer hidden states)."""
     gate_bias: float = 2.0

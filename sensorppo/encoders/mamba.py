@@ -157,7 +157,9 @@ def selective_scan(
 
     Shapes and layout as in :class:`_SelectiveScan` (time-major); returns ``(y, h_T)``.
     """
-    return _SelectiveScan.apply(delta, dx, a, b_sel, c_sel, keep, h0)
+    # The hand-written scan is fp32 throughout: under bf16 autocast its inputs arrive in bf16 and are cast up.
+    with torch.autocast(device_type=delta.device.type, enabled=False):
+        return _SelectiveScan.apply(*(v.float() for v in (delta, dx, a, b_sel, c_sel, keep, h0)))
 
 
 class MambaMixer(nn.Module):

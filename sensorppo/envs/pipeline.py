@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -75,7 +76,11 @@ class EnvPipeline:
         failure_start: str = "stationary",
         failure_seeds: list[int] | None = None,
         fast_env: bool = True,
+        episode_failure_rng: Callable[[int, int], np.random.Generator] | None = None,
     ):
+        """``episode_failure_rng(k, episode)``, when given, supplies a fresh failure generator for every
+        episode of env ``k`` (evaluation: common random numbers across policies); without it each env's
+        failure process runs one stream from its (failure) seed, as in training."""
         self.env_id = env_id
         self.seeds = list(seeds)
         self.k = len(seeds)
@@ -97,6 +102,8 @@ class EnvPipeline:
         self.append_mask = append_mask
         fseeds = self.seeds if failure_seeds is None else list(failure_seeds)
         self.masks = [MaskProcess(self.failure, self.obs_dim, failure_rng(s), start=failure_start) for s in fseeds]
+        self.episode_failure_rng = episode_failure_rng
+        self.episode_index = np.zeros(self.k, dtype=np.int64)  # episodes started per env
         self.obs_rms = BatchedRunningMeanStd(self.k, (self.obs_dim,))
         self.ret_rms = BatchedRunningMeanStd(self.k)
         self.discounted = np.zeros(self.k)
@@ -131,7 +138,7 @@ class EnvPipeline:
         for k, env in enumerate(self.envs):
             obs, _ = env.reset(seed=self.seeds[k] if not self._seeded else None)
             raws.append(obs)
-            self.last_mask[k] = self.masks[k].reset()
+            self.last_mask[k] = self._start_failures(k)
         self._seeded = True
         self.ep_return[:] = 0.0
         self.ep_length[:] = 0
@@ -166,9 +173,16 @@ class EnvPipeline:
                 self.ep_return[k] = 0.0
                 self.ep_length[k] = 0
                 reset_raw[i], _ = self.envs[k].reset()
-                self.last_mask[k] = self.masks[k].reset()
+                self.last_mask[k] = self._start_failures(k)
             processed[done] = self._process(reset_raw, self.last_mask[done], done)
         return result
+
+    def _start_failures(self, k: int) -> np.ndarray:
+        """Start env ``k``'s failure chains for a new episode (on its own stream when one is given)."""
+        if self.episode_failure_rng is not None:
+            self.masks[k].rng = self.episode_failure_rng(k, int(self.episode_index[k]))
+        self.episode_index[k] += 1
+        return self.masks[k].reset()
 
     def _normalize_reward(self, rewards: np.ndarray, terminated: np.ndarray) -> np.ndarray:
         # gymnasium NormalizeReward: the discounted return accumulator restarts on termination only.
@@ -190,6 +204,7 @@ class EnvPipeline:
             "last_mask": self.last_mask.copy(),
             "envs": [snapshot_env(e) for e in self.envs],
             "seeded": self._seeded,
+            "episode_index": self.episode_index.copy(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -204,6 +219,7 @@ class EnvPipeline:
         for e, s in zip(self.envs, d["envs"], strict=True):
             restore_env(e, s)
         self._seeded = d["seeded"]
+        self.episode_index = np.array(d.get("episode_index", np.zeros(self.k)), dtype=np.int64)
 
     def close(self) -> None:
         for e in self.envs:

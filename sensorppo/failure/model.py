@@ -211,17 +211,24 @@ class FailureParams:
 
     @property
     def gap_sensor(self) -> float:
-        """Spectral gap of the sensor chain, p_fail + p_recover."""
+        """Spectral gap of the sensor chain, p_fail + p_recover (1 minus its second eigenvalue 1 - gap); the
+        chain's distance from stationarity contracts by |1 - gap| per step."""
         return self.p_fail + self.p_recover
 
     @property
     def gap_group(self) -> float:
-        """Spectral gap of the group chain, p_group_fail + p_group_recover."""
+        """Spectral gap of the group chain, p_group_fail + p_group_recover (1 minus its second eigenvalue
+        1 - gap); the chain's distance from stationarity contracts by |1 - gap| per step."""
         return self.p_group_fail + self.p_group_recover
 
     @property
     def tau_bound(self) -> float:
-        """The paper's conservative mixing-time bound ln 4 / min(gap_sensor, gap_group) (inf for gap 0)."""
+        """The paper's mixing-time shortcut ln 4 / min(gap_sensor, gap_group) (inf for gap 0).
+
+        Not an upper bound on the mixing time: a two-state chain contracts by |1 - gap| per step, which
+        exceeds e^-gap when gap > 1 (the paper's groups: gap 1.45, |1 - gap| = 0.45 > e^-1.45 = 0.235), and
+        the product of the d + G chains mixes more slowly than any one of them. ``exact_mixing_time`` is exact.
+        """
         gap = min(self.gap_sensor, self.gap_group)
         return math.inf if gap == 0.0 else math.log(4.0) / gap
 

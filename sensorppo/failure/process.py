@@ -24,6 +24,22 @@ def failure_rng(seed: int, stream: int = 0) -> np.random.Generator:
                                                                         int(stream)])))
 
 
+# A second domain tag for evaluation streams, so they never coincide with any training stream.
+_EVAL_DOMAIN = 0xE7A1
+
+
+def episode_failure_rng(eval_seed: int, train_seed: int, episode: int) -> np.random.Generator:
+    """The failure generator of one evaluation episode, keyed by (evaluation seed, training seed, episode).
+
+    Giving every evaluation episode its own stream makes the k-th episode of every policy face the same
+    masks (common random numbers): one stream per env would drift apart as soon as episode lengths differ.
+    """
+    if min(eval_seed, train_seed, episode) < 0:
+        raise ValueError(f"eval_seed, train_seed and episode must be >= 0, got {eval_seed}, {train_seed}, {episode}")
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(
+        [int(eval_seed), _EVAL_DOMAIN, int(train_seed), int(episode)])))
+
+
 class MaskProcess:
     """The chain (z, y) of one environment and the mask x_i = z_i * y_{g(i)} it produces.
 

@@ -6,6 +6,9 @@ step: the start of a segment, or ``burn_in`` steps before it.
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -16,18 +19,32 @@ from sensorppo.encoders import State
 class RolloutBuffer:
     """``[T, K, ...]`` tensors for one rollout of ``T`` steps of each of ``K`` seeds."""
 
-    def __init__(self, num_steps: int, k: int, in_dim: int, act_dim: int, state_template: State):
+    FIELDS = ("obs", "actions", "logprobs", "rewards", "values", "starts", "advantages", "returns")
+
+    def __init__(self, num_steps: int, k: int, in_dim: int, act_dim: int, state_template: State,
+                 device: torch.device | str = "cpu"):
         self.num_steps, self.k = num_steps, k
-        self.obs = torch.zeros(num_steps, k, in_dim)
-        self.actions = torch.zeros(num_steps, k, act_dim)
-        self.logprobs = torch.zeros(num_steps, k)
-        self.rewards = torch.zeros(num_steps, k)
-        self.values = torch.zeros(num_steps, k)
-        self.starts = torch.zeros(num_steps, k, dtype=torch.bool)
+        self.device = torch.device(device)
+        z = {"device": self.device}
+        self.obs = torch.zeros(num_steps, k, in_dim, **z)
+        self.actions = torch.zeros(num_steps, k, act_dim, **z)
+        self.logprobs = torch.zeros(num_steps, k, **z)
+        self.rewards = torch.zeros(num_steps, k, **z)
+        self.values = torch.zeros(num_steps, k, **z)
+        self.starts = torch.zeros(num_steps, k, dtype=torch.bool, **z)
         # state_template tensors are [K, 1, ...] (one stream per seed during the rollout)
-        self.states = {key: torch.zeros(num_steps, k, *v.shape[2:]) for key, v in state_template.items()}
-        self.advantages = torch.zeros(num_steps, k)
-        self.returns = torch.zeros(num_steps, k)
+        self.states = {key: torch.zeros(num_steps, k, *v.shape[2:], **z) for key, v in state_template.items()}
+        self.advantages = torch.zeros(num_steps, k, **z)
+        self.returns = torch.zeros(num_steps, k, **z)
+
+    def to(self, device: torch.device | str) -> RolloutBuffer:
+        """A copy of this rollout on ``device`` (the update's, when the rollout ran on another)."""
+        out = copy.copy(self)
+        out.device = torch.device(device)
+        for name in self.FIELDS:
+            setattr(out, name, getattr(self, name).to(out.device, non_blocking=True))
+        out.states = {key: v.to(out.device, non_blocking=True) for key, v in self.states.items()}
+        return out
 
     def store(self, t: int, obs: Tensor, start: Tensor, state: State) -> None:
         self.obs[t] = obs
@@ -37,27 +54,36 @@ class RolloutBuffer:
 
     def gather(self, name: str, tidx: Tensor) -> Tensor:
         """``getattr(self, name)`` at time indices ``tidx [L, K, B]`` of each seed -> ``[L, K, B, ...]``."""
-        kidx = torch.arange(self.k).view(1, self.k, 1)
+        kidx = torch.arange(self.k, device=tidx.device).view(1, self.k, 1)
         return getattr(self, name)[tidx, kidx]
 
     def gather_state(self, t0: Tensor) -> State:
         """Stored states at times ``t0 [K, B]`` -> each ``[K, B, ...]``."""
-        kidx = torch.arange(self.k).view(self.k, 1)
+        kidx = torch.arange(self.k, device=t0.device).view(self.k, 1)
         return {key: v[t0, kidx] for key, v in self.states.items()}
 
 
-def step_minibatches(rng: list[np.random.Generator], num_steps: int, num_minibatches: int) -> Tensor:
+def _permutations(rng: list[np.random.Generator], n: int, draw: Sequence[bool] | None) -> np.ndarray:
+    """One permutation of ``range(n)`` per seed; seeds with ``draw[k]`` False get the identity, drawing nothing
+    (a seed that stopped its epochs must leave its generator where the same seed run alone would)."""
+    draw = [True] * len(rng) if draw is None else list(draw)
+    return np.stack([g.permutation(n) if d else np.arange(n) for g, d in zip(rng, draw, strict=True)], axis=0)
+
+
+def step_minibatches(rng: list[np.random.Generator], num_steps: int, num_minibatches: int,
+                     draw: Sequence[bool] | None = None) -> Tensor:
     """CleanRL's shuffled single steps: ``[M, K, num_steps // M]`` time indices, one permutation per seed."""
-    perms = np.stack([g.permutation(num_steps) for g in rng], axis=0)  # [K, T]
+    perms = _permutations(rng, num_steps, draw)  # [K, T]
     size = num_steps // num_minibatches
     return torch.as_tensor(perms.reshape(len(rng), num_minibatches, size).transpose(1, 0, 2).copy())
 
 
 def segment_minibatches(
-    rng: list[np.random.Generator], num_steps: int, seq_len: int, num_minibatches: int
+    rng: list[np.random.Generator], num_steps: int, seq_len: int, num_minibatches: int,
+    draw: Sequence[bool] | None = None,
 ) -> Tensor:
     """Segment start times ``[M, K, S]``: each seed's segments of ``seq_len`` shuffled into M minibatches."""
     n_seg = num_steps // seq_len
-    perms = np.stack([g.permutation(n_seg) for g in rng], axis=0) * seq_len  # [K, n_seg]
+    perms = _permutations(rng, n_seg, draw) * seq_len  # [K, n_seg]
     per_mb = n_seg // num_minibatches
     return torch.as_tensor(perms.reshape(len(rng), num_minibatches, per_mb).transpose(1, 0, 2).copy())

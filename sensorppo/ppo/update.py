@@ -9,7 +9,7 @@ the rollout use the state stored at their start.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -20,6 +20,7 @@ from sensorppo.encoders import State
 from sensorppo.nn.ensemble import per_seed_grad_clip_
 from sensorppo.ppo.buffer import RolloutBuffer, segment_minibatches, step_minibatches
 from sensorppo.ppo.loss import LossTerms, ppo_loss
+from sensorppo.ppo.optim import SeedAdam
 
 
 class NonFiniteLossError(RuntimeError):
@@ -37,15 +38,34 @@ class UpdateStats:
     clipfrac: np.ndarray
     first_approx_kl: np.ndarray
     first_clipfrac: np.ndarray
+    epochs: np.ndarray
+    """Epochs each seed ran (fewer than ``update_epochs`` after a ``target_kl`` stop)."""
+    failed: dict[int, str] = field(default_factory=dict)
+    """Seed index -> why it was frozen during this update."""
 
 
-def _warm_state(agent: Agent, buf: RolloutBuffer, t0: torch.Tensor, burn_in: int) -> State:
-    """Encoder state at segment starts ``t0 [K, S]``, re-warmed over ``burn_in`` steps when needed."""
+def _warm_state(agent: Agent, buf: RolloutBuffer, t0: torch.Tensor, burn_in: int | str) -> State:
+    """Encoder state at segment starts ``t0 [K, S]``, re-warmed over ``burn_in`` steps when needed.
+
+    ``burn_in="exact"`` re-runs the encoder's ``state_horizon`` steps: the number of past steps its
+    carried state is a function of, so the warmed state is exactly the one the current weights would
+    have carried. Encoders whose state depends on the whole past have no such length and are rejected.
+    """
     stored = buf.gather_state(t0)
-    if burn_in <= 0 or not agent.needs_burn_in:
+    if not agent.needs_burn_in:
+        return stored
+    if burn_in == "exact":
+        encoders = [e for e in (agent.actor_encoder, agent.critic_encoder) if e is not None]
+        horizons = [getattr(e, "state_horizon", None) for e in encoders]
+        if None in horizons:
+            raise ValueError(f"burn_in='exact' needs an encoder whose state depends on a bounded number of "
+                             f"past steps (state_horizon); {type(encoders[0]).__name__} has none: give "
+                             f"burn_in as a number of steps")
+        burn_in = max(horizons)
+    if burn_in <= 0:
         return stored
     b0 = (t0 - burn_in).clamp(min=0)
-    tidx = b0.unsqueeze(0) + torch.arange(burn_in).view(burn_in, 1, 1)
+    tidx = b0.unsqueeze(0) + torch.arange(burn_in, device=t0.device).view(burn_in, 1, 1)
     was_training = agent.training
     agent.eval()  # burn-in only moves the state: no dropout, no gradient
     with torch.no_grad():
@@ -66,7 +86,7 @@ def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torc
         tidx = idx.unsqueeze(0)  # [1, K, n]
         state: State = {}
     else:
-        tidx = idx.unsqueeze(0) + torch.arange(cfg.seq_len).view(-1, 1, 1)  # [L, K, S]
+        tidx = idx.unsqueeze(0) + torch.arange(cfg.seq_len, device=idx.device).view(-1, 1, 1)  # [L, K, S]
         state = _warm_state(agent, buf, idx, cfg.burn_in)
     mean, value, _ = agent(buf.gather("obs", tidx), state, buf.gather("starts", tidx))
     new_logprob = agent.log_prob(mean, buf.gather("actions", tidx))
@@ -83,7 +103,7 @@ def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torc
         seed_first(buf.gather("values", tidx)),
         seed_first(buf.gather("advantages", tidx)),
         seed_first(buf.gather("returns", tidx)),
-        torch.ones(k, tidx.numel() // k),  # segments never need padding: num_steps % seq_len == 0
+        torch.ones(k, tidx.numel() // k, device=buf.device),  # segments never need padding: num_steps % seq_len == 0
         clip_coef=cfg.clip_coef,
         clip_vloss=cfg.clip_vloss,
         vf_coef=cfg.vf_coef,
@@ -94,43 +114,65 @@ def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torc
 
 def ppo_update(
     agent: Agent,
-    optimizer: torch.optim.Optimizer,
+    optimizer: SeedAdam,
     buf: RolloutBuffer,
     cfg: TrainConfig,
     mb_rngs: list[np.random.Generator],
     iteration: int,
+    active: torch.Tensor | None = None,
 ) -> UpdateStats:
-    """All epochs of one PPO update; raises :class:`NonFiniteLossError` on a NaN/inf loss."""
+    """All epochs of one PPO update for the seeds where ``active [K]`` is True.
+
+    A seed whose loss turns non-finite is frozen at once (no optimizer step touches it again) and
+    reported in :attr:`UpdateStats.failed`; the other seeds go on. With ``target_kl`` set, a seed stops its
+    epochs once the approx KL of an epoch's last minibatch exceeds it (CleanRL's early stop, per seed).
+    Raises :class:`NonFiniteLossError` only when no seed is left.
+    """
     agent.train()
+    k = buf.k
     params = [p for p in agent.parameters() if p.requires_grad]
+    active = torch.ones(k, dtype=torch.bool) if active is None else active.clone()
+    failed: dict[int, str] = {}
+    epochs_run = np.zeros(k, dtype=np.int64)
     first: LossTerms | None = None
     last: LossTerms | None = None
     clipfracs = []
     for epoch in range(cfg.update_epochs):
+        if not active.any():
+            break
+        epochs_run += active.numpy()
+        draw = active.tolist()  # stopped or frozen seeds draw no permutation, as a solo run would not
         if agent.stateless:
-            plan = step_minibatches(mb_rngs, cfg.num_steps, cfg.num_minibatches)
+            plan = step_minibatches(mb_rngs, cfg.num_steps, cfg.num_minibatches, draw)
         else:
-            plan = segment_minibatches(mb_rngs, cfg.num_steps, cfg.seq_len, cfg.num_minibatches)
+            plan = segment_minibatches(mb_rngs, cfg.num_steps, cfg.seq_len, cfg.num_minibatches, draw)
+        plan = plan.to(buf.device)
         for mb in range(plan.shape[0]):
             terms = minibatch_loss(agent, buf, cfg, plan[mb])
-            if not torch.isfinite(terms.loss).all():
-                bad = [i for i in range(buf.k) if not torch.isfinite(terms.loss[i])]
-                raise NonFiniteLossError(
-                    f"non-finite loss at iteration {iteration}, epoch {epoch}, minibatch {mb}, seed index(es) "
-                    f"{bad}: policy_loss={terms.policy_loss.tolist()} value_loss={terms.value_loss.tolist()} "
-                    f"entropy={terms.entropy.tolist()} approx_kl={terms.approx_kl.tolist()}"
-                )
+            finite = torch.isfinite(terms.loss).cpu()
+            for i in torch.nonzero(active & ~finite).flatten().tolist():
+                failed[i] = (f"non-finite loss at iteration {iteration}, epoch {epoch}, minibatch {mb}: "
+                             f"policy_loss={terms.policy_loss[i].item():.4g} "
+                             f"value_loss={terms.value_loss[i].item():.4g} "
+                             f"entropy={terms.entropy[i].item():.4g} approx_kl={terms.approx_kl[i].item():.4g}")
+                active[i] = False
+            if not active.any():
+                raise NonFiniteLossError("every seed failed: " + "; ".join(
+                    f"seed index {i}: {why}" for i, why in sorted(failed.items())))
             optimizer.zero_grad(set_to_none=True)
-            terms.loss.sum().backward()  # seeds share no parameters, so each gets only its own gradient
-            per_seed_grad_clip_(params, cfg.max_grad_norm, buf.k)
-            optimizer.step()
+            # Seeds share no parameters, so each gets only its own gradient; inactive seeds' losses are left out.
+            torch.where(active.to(terms.loss.device), terms.loss, torch.zeros_like(terms.loss)).sum().backward()
+            per_seed_grad_clip_(params, cfg.max_grad_norm, k)
+            optimizer.step(active=active)
             first = first or terms
             last = terms
             clipfracs.append(terms.clipfrac)
+        if cfg.target_kl is not None:
+            active &= ~(last.approx_kl > cfg.target_kl).cpu()
     assert first is not None and last is not None
 
     def np_(x: torch.Tensor) -> np.ndarray:
-        return x.detach().numpy().copy()
+        return x.detach().cpu().numpy().copy()
 
     return UpdateStats(
         policy_loss=np_(last.policy_loss),
@@ -140,4 +182,6 @@ def ppo_update(
         clipfrac=np_(torch.stack(clipfracs).mean(0)),
         first_approx_kl=np_(first.approx_kl),
         first_clipfrac=np_(first.clipfrac),
+        epochs=epochs_run,
+        failed=failed,
     )
