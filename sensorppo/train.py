@@ -48,6 +48,9 @@ def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
     if params.pi_x < 1.0:  # a process that never fails may use any group count (the pipeline fits it)
         params.group_index(obs_dim)
     probe = build_agent(cfg, obs_dim * (2 if cfg.mask_appended else 1), 1)
+    if cfg.burn_in == "exact" and probe.needs_burn_in and probe.actor_encoder.state_horizon is None:
+        raise ValueError(f"burn_in='exact' needs an encoder whose state depends on a bounded number of past "
+                         f"steps; {cfg.encoder}'s depends on the whole past: give burn_in as a number of steps")
     if not probe.stateless:
         if cfg.num_steps % cfg.seq_len:
             raise ValueError(f"num_steps ({cfg.num_steps}) must be divisible by seq_len ({cfg.seq_len})")

@@ -15,8 +15,9 @@ Class attributes that the trainer reads:
 
 - ``stateless``: True for encoders with no carried state (MLP); trained on shuffled single steps.
 - ``needs_burn_in``: True when the carried state depends on the weights (hidden states, per-layer
-  memories), so PPO re-warms it for ``burn_in`` steps before each segment. Windowed encoders carry raw
-  observations only, which do not depend on the weights, so they need none.
+  memories), so PPO re-runs the ``burn_in`` preceding steps before each segment (``burn_in="exact"``:
+  ``state_horizon`` steps, which rebuilds a bounded-horizon state such as GTrXL's memories exactly).
+  Windowed encoders carry raw observations only, which do not depend on the weights, so they need none.
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ class Encoder(nn.Module):
 
     stateless: bool = False
     needs_burn_in: bool = True
+    state_horizon: int | None = None
+    """Past steps the carried state is a function of (GTrXL: layers x memory); None when it is the whole
+    past. ``--burn-in exact`` re-runs this many steps."""
     out_dim: int
 
     def initial_state(self, batch: int) -> State:

@@ -149,6 +149,10 @@ class GTrXLEncoder(Encoder):
 
     Carried state: ``mem`` [K, B, layers*M*H] (the last M inputs of each layer, zero where invalid) and
     ``valid`` [K, B, M] (1 iff the slot belongs to the current episode), oldest slot first.
+
+    ``state_horizon`` = layers * M: the state entering step t is a function of the weights and of the
+    steps t - layers*M .. t-1 only (layer l's memory holds outputs of layer l-1, each of which saw M
+    earlier steps), so a burn-in of that many steps rebuilds it exactly after a weight change.
     """
 
     stateless = False
@@ -164,6 +168,7 @@ class GTrXLEncoder(Encoder):
         self.k, self.in_dim, self.hidden = seed_init.k, in_dim, hidden
         self.num_layers, self.memory_len = layers, cfg.memory_len
         self.out_dim = hidden
+        self.state_horizon: int = layers * cfg.memory_len
         self.embed = EnsembleLinear(seed_init, in_dim, hidden, weight_init=orthogonal(math.sqrt(2)))
         self.layers = nn.ModuleList(
             GTrXLLayer(seed_init, hidden, heads, ff, cfg.gate_bias, dropout) for _ in range(layers)
