@@ -14,6 +14,8 @@ from typing import Annotated
 
 import tyro
 
+from sensorppo.failure.settings import FailureSettings
+
 USAGE = """usage: sensorppo COMMAND [OPTIONS]
 
 commands:
@@ -59,15 +61,9 @@ class ReportArgs:
 class FailureArgs:
     """Print the closed forms of a failure preset (with optional overrides)."""
 
-    preset: str = "paper"
-    """Failure preset name."""
+    settings: Annotated[FailureSettings, tyro.conf.arg(name="")] = FailureSettings()
     obs_dim: int = 11
     """Observation size, for the exact mixing time (Hopper-v4: 11)."""
-    p_fail: float | None = None
-    p_recover: float | None = None
-    p_group_fail: float | None = None
-    p_group_recover: float | None = None
-    groups: int | None = None
 
 
 def _train(args: list[str]) -> int:
@@ -114,12 +110,8 @@ def _bound(args: list[str]) -> int:
 def _failure(args: list[str]) -> int:
     import json
 
-    from sensorppo.failure import resolve_failure
-
     a = tyro.cli(FailureArgs, args=args, prog="sensorppo failure")
-    params = resolve_failure(a.preset, p_fail=a.p_fail, p_recover=a.p_recover, p_group_fail=a.p_group_fail,
-                             p_group_recover=a.p_group_recover, groups=a.groups)
-    print(json.dumps(params.describe(a.obs_dim), indent=2, default=str))
+    print(json.dumps(a.settings.resolve().describe(a.obs_dim), indent=2, default=str))
     return 0
 
 

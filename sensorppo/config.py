@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from sensorppo.encoders.base import EncoderConfig
+from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings
 
 PRESETS = ("paper", "cleanrl")
 DEVICE_PATTERN = re.compile(r"cpu|auto|cuda(:\d+)?")
@@ -147,6 +147,12 @@ class TrainConfig:
         return self.total_steps // self.num_steps
 
     @property
+    def failure_settings(self) -> FailureSettings:
+        """The training failure process: the preset, its overrides and the start mode."""
+        return FailureSettings(preset=self.failure, start=self.failure_start,
+                               **{name: getattr(self, name) for name in OVERRIDE_NAMES})
+
+    @property
     def mask_appended(self) -> bool:
         return self.append_mask if self.append_mask is not None else self.preset == "paper"
 
@@ -192,10 +198,7 @@ def _check(ok: bool, message: str) -> None:
 
 def validate(cfg: TrainConfig) -> None:
     """Reject bad settings before any work starts, naming the field, its value and what is allowed."""
-    for name in ("p_fail", "p_recover", "p_group_fail", "p_group_recover"):
-        v = getattr(cfg, name)
-        _check(v is None or (0.0 <= v <= 1.0 and math.isfinite(v)), f"{name} must be in [0, 1], got {v}")
-    _check(cfg.groups is None or cfg.groups >= 1, f"groups must be >= 1, got {cfg.groups}")
+    _ = cfg.failure_settings  # validates the preset name, the overrides and the start mode
     _check(cfg.num_seeds >= 1, f"num_seeds must be >= 1, got {cfg.num_seeds}")
     _check(cfg.num_steps >= 1, f"num_steps must be >= 1, got {cfg.num_steps}")
     _check(

@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -33,16 +32,15 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str, eval_seed: int) -> Env
     """Envs for evaluating ``run`` under ``eval_failure``, with its training statistics frozen."""
     cfg = run.config
     seeds = [eval_seed + s for s in cfg.seeds]
-    params = get_preset(eval_failure)
+    settings = cfg.failure_settings.under(eval_failure)  # the trained group layout carries over
+    params = settings.resolve()
 
     def episode_rng(k: int, episode: int) -> np.random.Generator:
         return episode_failure_rng(eval_seed, cfg.seeds[k], episode)
 
-    if cfg.groups is not None:  # keep the trained group layout when it was overridden
-        params = dataclasses.replace(params, groups=cfg.groups)
     pipe = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                        reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                       failure_start=cfg.failure_start, fast_env=cfg.fast_env,
+                       failure_start=settings.start, fast_env=cfg.fast_env,
                        episode_failure_rng=episode_rng)
     pipe.obs_rms.load_state_dict(run.obs_rms)
     pipe.frozen = True

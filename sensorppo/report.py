@@ -24,6 +24,7 @@ from typing import Any
 import pandas as pd
 
 from sensorppo import figures
+from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.report_claims import (
     CELL,
     FULL,
@@ -35,7 +36,7 @@ from sensorppo.report_claims import (
 )
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
-FAILURE_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "groups")
+FAILURE_OVERRIDES = OVERRIDE_NAMES
 
 
 @dataclass

@@ -20,7 +20,7 @@ from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders
 from sensorppo.envs.pipeline import EnvPipeline, make_env
-from sensorppo.failure import FailureParams, resolve_failure
+from sensorppo.failure import FailureParams
 from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.ppo.gae import compute_gae
 from sensorppo.ppo.optim import SeedAdam
@@ -30,18 +30,11 @@ from sensorppo.runlog import RunLogger, truncate_csv, write_status
 NOISE_STREAM, MINIBATCH_STREAM = 1, 2
 
 
-def failure_params(cfg: TrainConfig) -> FailureParams:
-    """The failure process a config describes: its preset with any explicit overrides."""
-    return resolve_failure(cfg.failure, p_fail=cfg.p_fail, p_recover=cfg.p_recover,
-                           p_group_fail=cfg.p_group_fail, p_group_recover=cfg.p_group_recover,
-                           groups=cfg.groups)
-
-
 def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
     """Everything that can be rejected before work starts; returns the failure params and obs size."""
     if cfg.encoder not in known_encoders():
         raise ValueError(f"unknown encoder {cfg.encoder!r}; known encoders: {', '.join(known_encoders())}")
-    params = failure_params(cfg)
+    params = cfg.failure_settings.resolve()
     env = make_env(cfg.env)
     obs_dim = int(env.observation_space.shape[0])
     env.close()
@@ -97,7 +90,7 @@ class Trainer:
         seeds = cfg.seeds
         self.pipeline = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                                    failure_start=cfg.failure_start, fast_env=cfg.fast_env)
+                                    failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env)
         self.k = len(seeds)
         self.device = resolve_device(cfg.device)
         self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device)

@@ -11,11 +11,13 @@ from typing import Literal
 
 import numpy as np
 
+from sensorppo.failure.settings import OVERRIDE_NAMES
+
 DEFAULT_OBS_DIM = 11
 """d when every per-sensor value is a single one and --obs-dim is not given (Hopper-v4)."""
 
-FAILURE_OVERRIDES = ("p_fail", "p_recover", "p_group_fail", "p_group_recover", "groups")
-"""The BoundArgs fields that override a failure preset."""
+FAILURE_OVERRIDES = OVERRIDE_NAMES
+"""The BoundArgs fields that override a failure preset (the failure settings' own override names)."""
 
 PER_SENSOR = ("pi_x", "B", "h")
 """The BoundArgs fields that take one value per sensor (or one for all)."""

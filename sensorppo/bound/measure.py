@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from sensorppo.failure import FailureParams, MaskProcess, failure_rng
+from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rng
 
 RolloutFn = Callable[[int, bool], np.ndarray]
 """``rollout_fn(env_seed, masked) -> rewards [T]`` of one episode from the start ``env_seed`` gives."""
@@ -134,8 +134,7 @@ class PolicyRollout:
 
     def inputs(self, features: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """The policy input for ``features`` seen through ``mask``."""
-        x = features * mask
-        return np.concatenate([x, mask], axis=-1) if self.append_mask else x
+        return apply_mask(features, mask, self.append_mask)
 
     def episode(self, env_seed: int, masked: bool, record_snapshots: bool = False) -> Trajectory:
         """One episode from ``env.reset(seed=env_seed)``."""

@@ -25,7 +25,7 @@ import numpy as np
 from sensorppo.envs.fast_mujoco import make_fast_stepper
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.envs.snapshot import restore_env, snapshot_env
-from sensorppo.failure import FailureParams, MaskProcess, failure_rng
+from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rng
 
 
 def make_env(env_id: str) -> gym.Env:
@@ -127,10 +127,7 @@ class EnvPipeline:
         var = self.obs_rms.var if rows is None else self.obs_rms.var[rows]
         # float32 like gymnasium's NormalizeObservation output, then clipped like CleanRL's TransformObservation.
         norm = np.clip(((raw - mean) / np.sqrt(var + 1e-8)).astype(np.float32), -self.obs_clip, self.obs_clip)
-        masked = norm * mask  # float32: both factors are
-        if self.append_mask:
-            return np.concatenate([masked, mask], axis=-1)
-        return masked
+        return apply_mask(norm, mask, self.append_mask)  # float32: the mask bypasses normalization
 
     def reset(self) -> np.ndarray:
         """Reset every env (seeded with its run seed on the first call); returns ``[K, D_in]``."""

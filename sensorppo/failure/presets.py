@@ -8,7 +8,6 @@ regimes differ in *how* features go missing rather than how often. See docs/fail
 
 from __future__ import annotations
 
-from dataclasses import replace
 from types import MappingProxyType
 
 from sensorppo.failure.model import FailureParams, GroupsSpec
@@ -40,28 +39,15 @@ def get_preset(name: str) -> FailureParams:
         raise ValueError(f"unknown failure preset {name!r}; known presets: {', '.join(PRESETS)}") from None
 
 
-def resolve_failure(
-    preset: str | FailureParams = "paper",
-    p_fail: float | None = None,
-    p_recover: float | None = None,
-    p_group_fail: float | None = None,
-    p_group_recover: float | None = None,
-    groups: GroupsSpec | None = None,
-) -> FailureParams:
-    """Start from ``preset`` (a name or a FailureParams) and replace every field given as non-None."""
+def resolve_failure(preset: str | FailureParams = "paper", **overrides: float | GroupsSpec | None) -> FailureParams:
+    """Start from ``preset`` (a name or a FailureParams) and replace every override given as non-None.
+
+    The override names are :data:`sensorppo.failure.settings.OVERRIDE_NAMES` (p_fail, p_recover,
+    p_group_fail, p_group_recover, groups); others are rejected with that list.
+    """
+    from sensorppo.failure.settings import resolve_params  # settings imports this module
+
     base = get_preset(preset) if isinstance(preset, str) else preset
     if not isinstance(base, FailureParams):
         raise TypeError(f"preset must be a preset name or FailureParams, got {preset!r}")
-    overrides = {
-        name: value
-        for name, value in (
-            ("p_fail", p_fail),
-            ("p_recover", p_recover),
-            ("p_group_fail", p_group_fail),
-            ("p_group_recover", p_group_recover),
-            ("groups", groups),
-        )
-        if value is not None
-    }
-    # dataclasses.replace re-runs __post_init__, so overrides are validated too.
-    return replace(base, **overrides) if overrides else base
+    return resolve_params(base, overrides)

@@ -13,6 +13,7 @@ from gymnasium import spaces
 from sensorppo.failure.model import FailureParams, GroupsSpec
 from sensorppo.failure.presets import resolve_failure
 from sensorppo.failure.process import MaskProcess, failure_rng
+from sensorppo.failure.settings import apply_mask
 
 
 class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordConstructorArgs):
@@ -81,8 +82,8 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
                                             dtype=np.float32)
 
     def _observe(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        features = np.where(mask > 0, np.asarray(obs, dtype=np.float64), self.fill_value).astype(np.float32)
-        return np.concatenate([features, mask]) if self.append_mask else features
+        seen = apply_mask(np.asarray(obs, dtype=np.float64), mask, self.append_mask, self.fill_value)
+        return seen.astype(np.float32)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
