@@ -18,13 +18,16 @@ import tyro
 
 from sensorppo.encoders.base import EncoderConfig
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings
+from sensorppo.ppo.config import PPOConfig, validate_ppo
 
 PRESETS = ("paper", "cleanrl")
 DEVICE_PATTERN = re.compile(r"cpu|auto|cuda(:\d+)?")
 
 
+# The PPO and sequence-training fields are PPOConfig's, inherited so that the flags and config.json keys
+# stay flat; the PPO code only ever sees a PPOConfig.
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(PPOConfig):
     """One training run: K seeds of one (env, encoder, failure condition)."""
 
     # ---- run ----
@@ -81,54 +84,13 @@ class TrainConfig:
     """Encoder arithmetic: fp32, or bf16 autocast around the encoders in rollout and update (heads, losses,
     log-probs, advantages and optimizer state stay fp32)."""
 
-    # ---- PPO (paper table = CleanRL ppo_continuous_action defaults) ----
-    learning_rate: float = 3e-4
-    """Adam learning rate."""
-    anneal_lr: bool = True
-    """Anneal the learning rate linearly to 0 over training."""
-    num_steps: int = 2048
-    """Rollout length per seed per iteration."""
-    gamma: float = 0.99
-    """Discount factor."""
-    gae_lambda: float = 0.95
-    """GAE lambda."""
-    num_minibatches: int = 32
-    """Minibatches per epoch (sequence encoders: 1/num_minibatches of the segments each)."""
-    update_epochs: int = 10
-    """PPO epochs per iteration."""
-    norm_adv: bool = True
-    """Normalize advantages per minibatch (per seed)."""
-    clip_coef: float = 0.2
-    """PPO surrogate clipping coefficient."""
-    clip_vloss: bool = True
-    """Clip the value loss as CleanRL does."""
-    ent_coef: float = 0.0
-    """Entropy coefficient."""
-    vf_coef: float = 0.5
-    """Value loss coefficient."""
-    max_grad_norm: float = 0.5
-    """Per-seed global gradient norm clip."""
-    adam_eps: float = 1e-5
-    """Adam epsilon."""
-    target_kl: float | None = None
-    """CleanRL's early stop: a seed stops this iteration's epochs once the approx KL of an epoch's last
-    minibatch exceeds this (per seed, with its own Adam step count; None = off, the paper's setting)."""
-    bootstrap_truncated: bool = False
-    """Bootstrap the value at time-limit truncations (off = CleanRL: truncation treated as termination)."""
+    # ---- pipeline and policy ----
     obs_clip: float = 10.0
     """Clip normalized observations to +-obs_clip."""
     reward_clip: float = 10.0
     """Clip normalized rewards to +-reward_clip."""
     init_log_std: float = 0.0
     """Initial state-independent log std of the Gaussian policy."""
-
-    # ---- sequence training ----
-    seq_len: int = 16
-    """Segment length for truncated BPTT (sequence encoders)."""
-    burn_in: int | Literal["exact"] = 8
-    """Steps re-run without gradient before each segment from the stored state (encoders with state);
-    "exact": the encoder's state horizon (GTrXL: num_layers x memory_len), which rebuilds the state exactly
-    (docs/training.md)."""
 
     # ---- encoder ----
     arch: Annotated[EncoderConfig, tyro.conf.arg(name="")] = field(default_factory=EncoderConfig)
@@ -205,21 +167,7 @@ def validate(cfg: TrainConfig) -> None:
         cfg.total_steps >= cfg.num_steps,
         f"total_steps ({cfg.total_steps}) must be at least one rollout (num_steps = {cfg.num_steps})",
     )
-    _check(cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}")
-    _check(0.0 < cfg.gamma <= 1.0, f"gamma must be in (0, 1], got {cfg.gamma}")
-    _check(0.0 <= cfg.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {cfg.gae_lambda}")
-    _check(cfg.update_epochs >= 1, f"update_epochs must be >= 1, got {cfg.update_epochs}")
-    _check(cfg.num_minibatches >= 1, f"num_minibatches must be >= 1, got {cfg.num_minibatches}")
-    _check(
-        cfg.num_steps % cfg.num_minibatches == 0,
-        f"num_steps ({cfg.num_steps}) must be divisible by num_minibatches ({cfg.num_minibatches})",
-    )
-    _check(cfg.seq_len >= 1, f"seq_len must be >= 1, got {cfg.seq_len}")
-    _check(cfg.burn_in == "exact" or (type(cfg.burn_in) is int and cfg.burn_in >= 0),
-           f"burn_in must be an integer >= 0 or 'exact', got {cfg.burn_in!r}")
-    _check(cfg.clip_coef > 0, f"clip_coef must be > 0, got {cfg.clip_coef}")
-    _check(cfg.target_kl is None or cfg.target_kl > 0, f"target_kl must be > 0 or None, got {cfg.target_kl}")
-    _check(cfg.max_grad_norm > 0, f"max_grad_norm must be > 0, got {cfg.max_grad_norm}")
+    validate_ppo(cfg)
     _check(DEVICE_PATTERN.fullmatch(cfg.device) is not None,
            f"device must be cpu, cuda, cuda:N or auto, got {cfg.device!r}")
     _check(cfg.rollout_device in ("auto", "cpu", "device"),

@@ -167,15 +167,13 @@ class Trainer:
         t_start = time.perf_counter()
         with torch.no_grad():
             for t in range(cfg.num_steps):
-                buf.store(t, obs, start, state)
+                state_in = state
                 mean, value, state = agent(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
                 mean = mean.view(k, -1)
                 action = mean + std * noise[t]
                 if frozen.any():  # a frozen seed's weights may be non-finite: its env gets zero actions
                     action[frozen] = 0.0
-                buf.actions[t] = action
-                buf.logprobs[t] = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
-                buf.values[t] = value.view(k)
+                logprob = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
                 res = self.pipeline.step(action.cpu().numpy())
                 reward = torch.as_tensor(res.reward, dtype=torch.float32, device=rdev)
                 if cfg.bootstrap_truncated and (res.truncated & ~res.terminated).any():
@@ -183,14 +181,15 @@ class Trainer:
                     final = torch.as_tensor(res.final_obs, device=rdev).view(1, k, 1, -1)
                     v_final, _ = agent.value(final, state, torch.zeros(1, k, 1, dtype=torch.bool, device=rdev))
                     reward = reward + cfg.gamma * v_final.view(k) * boot
-                buf.rewards[t] = reward
+                buf.add(t, obs=obs, start=start, state=state_in, action=action, logprob=logprob,
+                        value=value.view(k), reward=reward)
                 for ep in res.episodes:
                     episodes.append((ep[0], ep[1], ep[2], self.global_step + t + 1))
                 obs = torch.as_tensor(res.obs, device=rdev)
                 start = torch.as_tensor(res.done, device=rdev)
             next_value, _ = agent.value(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
-        buf.advantages, buf.returns = compute_gae(buf.rewards, buf.values, buf.starts, next_value.view(k),
-                                                  start, cfg.gamma, cfg.gae_lambda)
+        buf.set_targets(*compute_gae(buf.rewards, buf.values, buf.starts, next_value.view(k), start,
+                                     cfg.gamma, cfg.gae_lambda))
         self.next_obs, self.next_start, self.state = obs, start, state
         return episodes, time.perf_counter() - t_start
 

@@ -8,12 +8,28 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from sensorppo.encoders import State
+
+
+@dataclass(frozen=True)
+class Minibatch:
+    """One PPO minibatch, every field ``[L, K, B, ...]`` (L = 1 for single steps, seq_len for segments)."""
+
+    obs: Tensor
+    starts: Tensor
+    actions: Tensor
+    logprobs: Tensor
+    values: Tensor
+    advantages: Tensor
+    returns: Tensor
+    state: State
+    """Encoder state entering the first step of each segment, ``[K, B, ...]`` ({} for stateless encoders)."""
 
 
 class RolloutBuffer:
@@ -46,16 +62,36 @@ class RolloutBuffer:
         out.states = {key: v.to(out.device, non_blocking=True) for key, v in self.states.items()}
         return out
 
-    def store(self, t: int, obs: Tensor, start: Tensor, state: State) -> None:
+    def add(self, t: int, *, obs: Tensor, start: Tensor, state: State, action: Tensor, logprob: Tensor,
+            value: Tensor, reward: Tensor) -> None:
+        """Record rollout step ``t`` of every seed: what the policy saw (``obs [K, D]``, ``start [K]``, the
+        encoder ``state`` entering the step, each ``[K, 1, ...]``), what it did (``action [K, A]``,
+        ``logprob [K]``, ``value [K]``) and the learning reward ``[K]`` it got."""
         self.obs[t] = obs
         self.starts[t] = start
         for key, v in state.items():
             self.states[key][t] = v[:, 0]
+        self.actions[t] = action
+        self.logprobs[t] = logprob
+        self.values[t] = value
+        self.rewards[t] = reward
 
-    def gather(self, name: str, tidx: Tensor) -> Tensor:
-        """``getattr(self, name)`` at time indices ``tidx [L, K, B]`` of each seed -> ``[L, K, B, ...]``."""
+    def set_targets(self, advantages: Tensor, returns: Tensor) -> None:
+        """GAE advantages and returns ``[T, K]`` for the update."""
+        self.advantages, self.returns = advantages, returns
+
+    def minibatch(self, tidx: Tensor, state: State | None = None) -> Minibatch:
+        """The stored steps at time indices ``tidx [L, K, B]`` of each seed, each field ``[L, K, B, ...]``."""
         kidx = torch.arange(self.k, device=tidx.device).view(1, self.k, 1)
-        return getattr(self, name)[tidx, kidx]
+        return Minibatch(obs=self.obs[tidx, kidx], starts=self.starts[tidx, kidx],
+                         actions=self.actions[tidx, kidx], logprobs=self.logprobs[tidx, kidx],
+                         values=self.values[tidx, kidx], advantages=self.advantages[tidx, kidx],
+                         returns=self.returns[tidx, kidx], state={} if state is None else state)
+
+    def inputs(self, tidx: Tensor) -> tuple[Tensor, Tensor]:
+        """Observations and episode starts at ``tidx [L, K, B]`` (what a burn-in replays)."""
+        kidx = torch.arange(self.k, device=tidx.device).view(1, self.k, 1)
+        return self.obs[tidx, kidx], self.starts[tidx, kidx]
 
     def gather_state(self, t0: Tensor) -> State:
         """Stored states at times ``t0 [K, B]`` -> each ``[K, B, ...]``."""

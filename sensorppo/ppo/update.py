@@ -15,10 +15,10 @@ import numpy as np
 import torch
 
 from sensorppo.agent import Agent
-from sensorppo.config import TrainConfig
 from sensorppo.encoders import State
 from sensorppo.nn.ensemble import per_seed_grad_clip_
 from sensorppo.ppo.buffer import RolloutBuffer, segment_minibatches, step_minibatches
+from sensorppo.ppo.config import PPOConfig
 from sensorppo.ppo.loss import LossTerms, ppo_loss
 from sensorppo.ppo.optim import SeedAdam
 
@@ -69,7 +69,8 @@ def _warm_state(agent: Agent, buf: RolloutBuffer, t0: torch.Tensor, burn_in: int
     was_training = agent.training
     agent.eval()  # burn-in only moves the state: no dropout, no gradient
     with torch.no_grad():
-        _, _, warmed = agent(buf.gather("obs", tidx), buf.gather_state(b0), buf.gather("starts", tidx))
+        obs, starts = buf.inputs(tidx)
+        _, _, warmed = agent(obs, buf.gather_state(b0), starts)
     agent.train(was_training)
     full = t0 >= burn_in
     out = {}
@@ -79,7 +80,7 @@ def _warm_state(agent: Agent, buf: RolloutBuffer, t0: torch.Tensor, burn_in: int
     return out
 
 
-def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torch.Tensor) -> LossTerms:
+def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: PPOConfig, idx: torch.Tensor) -> LossTerms:
     """The loss of one minibatch. ``idx``: ``[K, n]`` step indices (stateless) or segment starts."""
     k = buf.k
     if agent.stateless:
@@ -88,8 +89,9 @@ def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torc
     else:
         tidx = idx.unsqueeze(0) + torch.arange(cfg.seq_len, device=idx.device).view(-1, 1, 1)  # [L, K, S]
         state = _warm_state(agent, buf, idx, cfg.burn_in)
-    mean, value, _ = agent(buf.gather("obs", tidx), state, buf.gather("starts", tidx))
-    new_logprob = agent.log_prob(mean, buf.gather("actions", tidx))
+    mb = buf.minibatch(tidx, state)
+    mean, value, _ = agent(mb.obs, mb.state, mb.starts)
+    new_logprob = agent.log_prob(mean, mb.actions)
     entropy = agent.entropy(mean)
 
     def seed_first(x: torch.Tensor) -> torch.Tensor:
@@ -97,12 +99,12 @@ def minibatch_loss(agent: Agent, buf: RolloutBuffer, cfg: TrainConfig, idx: torc
 
     return ppo_loss(
         seed_first(new_logprob),
-        seed_first(buf.gather("logprobs", tidx)),
+        seed_first(mb.logprobs),
         seed_first(entropy),
         seed_first(value),
-        seed_first(buf.gather("values", tidx)),
-        seed_first(buf.gather("advantages", tidx)),
-        seed_first(buf.gather("returns", tidx)),
+        seed_first(mb.values),
+        seed_first(mb.advantages),
+        seed_first(mb.returns),
         torch.ones(k, tidx.numel() // k, device=buf.device),  # segments never need padding: num_steps % seq_len == 0
         clip_coef=cfg.clip_coef,
         clip_vloss=cfg.clip_vloss,
@@ -116,7 +118,7 @@ def ppo_update(
     agent: Agent,
     optimizer: SeedAdam,
     buf: RolloutBuffer,
-    cfg: TrainConfig,
+    cfg: PPOConfig,
     mb_rngs: list[np.random.Generator],
     iteration: int,
     active: torch.Tensor | None = None,
