@@ -44,6 +44,8 @@ class EvaluateArgs:
     """Base of the evaluation seeds (training seed s is evaluated on eval_seed + s)."""
     which: str = "final"
     """final (model.pt) or last (latest checkpoint, for unfinished runs)."""
+    device: str = "cpu"
+    """Where the policy runs: cpu, cuda, cuda:N or auto (CUDA when present); MuJoCo stays on the CPU."""
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,8 @@ def _evaluate(args: list[str]) -> int:
     from sensorppo.evaluate import evaluate_run, summarize
 
     a = tyro.cli(EvaluateArgs, args=args, prog="sensorppo evaluate")
-    table = evaluate_run(a.run_dir, list(a.failure), episodes=a.episodes, eval_seed=a.eval_seed, which=a.which)
+    table = evaluate_run(a.run_dir, list(a.failure), episodes=a.episodes, eval_seed=a.eval_seed, which=a.which,
+                         device=a.device)
     print(summarize(table).to_string(index=False))
     print(f"per-episode returns in {(Path(a.run_dir) / 'eval.csv').resolve()}")
     return 0

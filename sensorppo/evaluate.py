@@ -54,23 +54,24 @@ def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: in
     Seed indices in ``skip`` (failed in training) act with zeros and their episodes are not counted.
     """
     agent, k = run.agent, pipe.k
-    idle = torch.tensor([i in skip for i in range(k)])
+    dev = agent.device
+    idle = torch.tensor([i in skip for i in range(k)], device=dev)
     agent.eval()
     results: list[list[tuple[float, int]]] = [[] for _ in range(k)]
-    obs = torch.as_tensor(pipe.reset())
-    start = torch.ones(k, dtype=torch.bool)
+    obs = torch.as_tensor(pipe.reset(), device=dev)
+    start = torch.ones(k, dtype=torch.bool, device=dev)
     state = agent.initial_state(1)
     steps = 0
     with torch.no_grad():
         while min(len(r) for i, r in enumerate(results) if i not in skip) < episodes:
             mean, state = agent.policy_mean(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
             action = mean.view(k, -1).masked_fill(idle.view(k, 1), 0.0)
-            res = pipe.step(action.numpy())
+            res = pipe.step(action.cpu().numpy())
             for i, ret, length in res.episodes:
                 if len(results[i]) < episodes:
                     results[i].append((ret, length))
-            obs = torch.as_tensor(res.obs)
-            start = torch.as_tensor(res.done)
+            obs = torch.as_tensor(res.obs, device=dev)
+            start = torch.as_tensor(res.done, device=dev)
             steps += 1
             if max_steps is not None and steps >= max_steps:
                 break
@@ -83,8 +84,12 @@ def evaluate_run(
     episodes: int = 100,
     eval_seed: int = 1_000_000,
     which: str = "final",
+    device: str = "cpu",
 ) -> pd.DataFrame:
-    """Evaluate a trained run under each failure condition; writes and returns the tidy eval table."""
+    """Evaluate a trained run under each failure condition; writes and returns the tidy eval table.
+
+    ``device`` (cpu, cuda, cuda:N, auto) is where the policy runs; the results do not depend on where the
+    run was trained."""
     torch.set_num_threads(1)
     run_dir = Path(run_dir)
     if episodes < 1:
@@ -92,7 +97,7 @@ def evaluate_run(
     conditions = list(eval_failures or DEFAULT_EVAL_FAILURES)
     for name in conditions:
         get_preset(name)  # rejects unknown presets before any work
-    run = load_run(run_dir, which)
+    run = load_run(run_dir, which, device=device)
     cfg = run.config
     failed = failed_seeds(run_dir)
     skip = {i for i, s in enumerate(cfg.seeds) if s in failed}

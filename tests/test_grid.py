@@ -1,4 +1,5 @@
-"""Experiment grids: spec validation, the three backends on tiny grids, fault isolation and resume.
+"""Experiment grids: spec validation, the three backends on tiny grids, fault isolation and resume, and
+GPU flags (validation, per-process assignment, Ray/Slurm requests, the dry run's device) on CPU only.
 
 Every training job here is tiny (Pendulum-v1, 64-step rollouts, hidden size 16, one eval episode) and
 runs the real sensorppo.train.train / sensorppo.evaluate.evaluate_run.
@@ -272,3 +273,297 @@ def test_dry_run_lists_jobs_and_extrapolates(tmp_path, capsys):
     assert not out.exists()
     assert plan_jobs(expand_jobs(load_spec(spec), out)).kinds == {
         "Pendulum-v1/mlp/none/seeds-1-1": "pending", "Pendulum-v1/mlp/paper/seeds-1-1": "pending"}
+
+
+# ---------------------------------------------------------------- devices and GPUs
+
+
+def test_train_device_keys_validate_and_reach_every_job(tmp_path):
+    spec = parse_spec({**BASE, "failures": ["none", "paper"], "total_steps": 128,
+                       "train": {"num_steps": 64, "device": "cuda", "rollout_device": "cpu",
+                                 "precision": "bf16"}})
+    jobs = expand_jobs(spec, tmp_path / "out")
+    assert len(jobs) == 2
+    assert {(j.config["device"], j.config["rollout_device"], j.config["precision"]) for j in jobs} == {
+        ("cuda", "cpu", "bf16")}
+    jobs = expand_jobs(with_overrides(spec, sets=["device=cuda:1", "rollout_device=device"]), tmp_path / "o")
+    assert {(j.config["device"], j.config["rollout_device"]) for j in jobs} == {("cuda:1", "device")}
+    for train, message in [({"device": "gpu"}, "device must be cpu, cuda, cuda:N or auto, got 'gpu'"),
+                           ({"rollout_device": "gpu"}, "rollout_device must be auto, cpu or device"),
+                           ({"precision": "fp16"}, "train.precision = 'fp16' is not 'fp32' | 'bf16'"),
+                           ({"device": 0}, "train.device = 0 is not str")]:
+        with pytest.raises(SpecError) as err:
+            expand_jobs(parse_spec({**BASE, "total_steps": 128, "train": {"num_steps": 64, **train}}), "x")
+        assert message in str(err.value)
+
+
+def test_resources_table_and_command_line_overrides(tmp_path):
+    loaded = load_spec(tiny_spec(tmp_path, extra="\n[resources]\ncpus_per_job = 2\ngpus_per_job = 0.5\n"))
+    assert (loaded.cpus_per_job, loaded.gpus_per_job) == (2, 0.5)
+    spec = parse_spec({**BASE, "resources": {"cpus_per_job": 4, "gpus_per_job": 0.25}})
+    assert (spec.cpus_per_job, spec.gpus_per_job) == (4, 0.25)
+    assert (parse_spec(BASE).cpus_per_job, parse_spec(BASE).gpus_per_job) == (1, 0.0)
+    over = with_overrides(spec, cpus_per_job=2, gpus_per_job=1)
+    assert (over.cpus_per_job, over.gpus_per_job) == (2, 1.0)  # the command line wins
+    assert with_overrides(spec).gpus_per_job == 0.25  # no flag: the spec's value stays
+    for res, message in [({"gpus_per_job": -1}, "resources.gpus_per_job must be a number >= 0"),
+                         ({"gpus_per_job": "two"}, "got 'two'"),
+                         ({"gpus_per_job": True}, "got True"),
+                         ({"gpus_per_job": float("nan")}, "got nan"),
+                         ({"cpus_per_job": 0}, "resources.cpus_per_job must be an integer >= 1, got 0"),
+                         ({"gpu_per_job": 1}, "unknown [resources] key(s) ['gpu_per_job']; known: cpus_per_job"),
+                         (3, "[resources] must be a table")]:
+        with pytest.raises(SpecError) as err:
+            parse_spec({**BASE, "resources": res}, source="t.toml")
+        assert message in str(err.value)
+    with pytest.raises(SpecError, match=r"--gpus-per-job must be a number >= 0 .*got -0.5"):
+        with_overrides(spec, gpus_per_job=-0.5)
+
+
+@pytest.mark.parametrize(("kw", "message"), [
+    ({"gpus": ("0,x",)}, "--gpus '0,x': 'x' is not a GPU id; expected a comma-separated list of GPU ids"),
+    ({"gpus": ("0", "1;2")}, "--gpus '0,1;2': '1;2' is not a GPU id"),
+    ({"gpus": ("",)}, "--gpus '' is empty"),
+    ({"gpus": "0,,1"}, "'' is not a GPU id"),
+    ({"gpus": "1,1"}, "--gpus '1,1' lists GPU 1 twice"),
+    ({"gpus": ("0,1",), "backend": "ray"}, "--gpus '0,1' applies to the local backend only"),
+    ({"gpus": ("0",), "backend": "slurm"}, "with --backend slurm use --gpus-per-job N"),
+    ({"gpus_per_job": -1.0, "backend": "ray"}, "--gpus-per-job must be a number >= 0"),
+    ({"gpus_per_job": "abc", "backend": "ray"}, "--gpus-per-job must be a number >= 0 (0: no GPU; 1: one GPU "
+                                                "per job; 0.25: four jobs share a GPU on Ray), got 'abc'"),
+    ({"gpus_per_job": float("inf"), "backend": "ray"}, "got inf"),
+    ({"gpus_per_job": 0.5}, "--gpus-per-job 0.5 applies to the ray and slurm backends"),
+    ({"gpus_per_job": 0.5, "backend": "slurm"}, "Slurm allocates whole GPUs"),
+    ({"gpus_per_job": 1.5, "backend": "ray"}, "Ray takes fractions below 1 (0.5, 0.25: jobs share a GPU)"),
+    ({"backend": "slurm", "set_": ("device=cuda",)}, "no GPU is requested from Slurm"),
+    ({"gpus": "0,1", "set_": ("device=cuda:1",)}, "each job sees only the 1 GPU(s) its backend gave it"),
+    ({"backend": "ray", "gpus_per_job": 2.0, "set_": ("device=cuda:2",)}, "as cuda:0..cuda:1"),
+    ({"slurm_gres": "gpu:1"}, "--slurm-gres 'gpu:1': expected a Slurm GRES"),
+])
+def test_gpu_flags_are_validated_before_anything_runs(tmp_path, capsys, kw, message):
+    out = tmp_path / "grid"
+    assert run_grid(grid_args(tiny_spec(tmp_path), out, **kw)) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_gpu_flags_on_the_command_line(capsys):
+    import tyro
+
+    args = tyro.cli(GridArgs, args=["--gpus", "0,1", "--gpus-per-job", "0.25", "--slurm-gres", "gpu:1"])
+    assert (args.gpus, args.gpus_per_job, args.slurm_gres) == (("0,1",), 0.25, "gpu:1")
+    assert tyro.cli(GridArgs, args=["--gpus", "0", "1"]).gpus == ("0", "1")
+    with pytest.raises(SystemExit) as exc:
+        tyro.cli(GridArgs, args=["--gpus-per-job", "two"])
+    assert exc.value.code == 2
+    assert "--gpus-per-job" in capsys.readouterr().err
+
+
+def test_gpu_slots_go_round_robin_and_refill_freed_gpus():
+    from sensorppo.grid.gpus import GpuSlots, gres_gpu_count, parse_gpu_list
+
+    assert parse_gpu_list("0, 2") == ("0", "2") and parse_gpu_list(("1", "GPU-8a1b-22")) == ("1", "GPU-8a1b-22")
+    slots = GpuSlots(("0", "1"))
+    assert [slots.acquire() for _ in range(3)] == ["0", "1", "0"]
+    slots.release("1")
+    assert slots.acquire() == "1"  # the GPU a finished job freed, not the next in turn
+    slots.release("0")
+    slots.release("0")
+    assert [slots.acquire() for _ in range(2)] == ["0", "0"]
+    assert (gres_gpu_count("gpu:a100:2"), gres_gpu_count("gpu"), gres_gpu_count("shard:1,gpu:3"),
+            gres_gpu_count("shard:1")) == (2, 1, 3, None)
+
+
+def test_local_backend_gives_each_job_process_one_gpu(tmp_path, monkeypatch, capsys):
+    """3 jobs on 3 workers over GPUs 3,5: each process sees exactly one id; GPU 3 takes two jobs."""
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    failures = ("none", "paper", "mixed")
+    names = [f"Pendulum-v1/mlp/{f}/seeds-1-1" for f in failures]
+    monkeypatch.setenv(FAIL_HOOK, ",".join(names))  # the jobs stop right after recording their start
+    out = tmp_path / "grid"
+    assert run_grid(grid_args(tiny_spec(tmp_path, failures=failures), out, workers=3, gpus=("3,5",))) == 1
+    assert "up to 2 job(s) per GPU" in capsys.readouterr().out
+    seen = [read_record(out / n)["cuda_visible_devices"] for n in names]
+    assert seen == ["3", "5", "3"]  # queue order, round-robin
+    assert "CUDA_VISIBLE_DEVICES" not in os.environ  # the grid process itself is left alone
+    log = (out / "grid.log").read_text()
+    assert all(f"{n} attempt 1" in log for n in names) and " gpu 3 (local)" in log and " gpu 5 (local)" in log
+    assert json.loads((out / "grid.json").read_text())["gpus"] == ["3", "5"]
+
+
+class _FakeRay:
+    """Just enough of ``ray`` to see what RayBackend declares."""
+
+    def __init__(self, gpus: float, initialized: bool):
+        self.gpus, self.initialized, self.options, self.shut = gpus, initialized, None, False
+
+    def is_initialized(self):
+        return self.initialized
+
+    def init(self, **kw):
+        self.initialized = True
+
+    def shutdown(self):
+        self.shut = True
+
+    def cluster_resources(self):
+        return {"CPU": 2.0, "GPU": self.gpus} if self.gpus else {"CPU": 2.0}
+
+    def remote(self, fn):
+        fake = self
+
+        class Remote:
+            def options(self, **kw):
+                fake.options = kw
+                return self
+
+        return Remote()
+
+
+def test_ray_backend_declares_gpus_per_job(monkeypatch, capsys):
+    import sys
+
+    from sensorppo.grid.backends import RayBackend
+
+    fake = _FakeRay(gpus=1.0, initialized=True)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    RayBackend(cpus_per_job=2, gpus_per_job=0.25)
+    assert fake.options == {"num_cpus": 2, "num_gpus": 0.25, "max_retries": 0}
+    RayBackend()
+    assert fake.options["num_gpus"] == 0.0  # default: no GPU
+    fake = _FakeRay(gpus=0, initialized=False)  # a local instance on a machine without GPUs
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.setenv("PYTHONPATH", os.environ.get("PYTHONPATH", ""))
+    with pytest.raises(RuntimeError, match=r"--gpus-per-job 0.5: the Ray cluster has 0 GPU\(s\)"):
+        RayBackend(gpus_per_job=0.5)
+    assert fake.shut  # the instance it started is shut down again
+    fake = _FakeRay(gpus=0, initialized=False)  # a joined cluster may add GPU nodes later: a warning only
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    RayBackend("auto", gpus_per_job=0.5)
+    assert not fake.shut and fake.options["num_gpus"] == 0.5
+    assert "the Ray cluster has 0 GPU(s), so no job could start until GPU nodes join" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
+def test_ray_tasks_get_their_fraction_of_a_gpu(tmp_path, monkeypatch):
+    """Ray with one declared GPU: two jobs at num_gpus=0.5 each run on it, CUDA_VISIBLE_DEVICES=0."""
+    import ray
+
+    monkeypatch.setenv("PYTHONPATH", os.environ.get("PYTHONPATH", ""))
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    spec = tiny_spec(tmp_path, failures=("none", "paper"))
+    names = [f"Pendulum-v1/mlp/{f}/seeds-1-1" for f in ("none", "paper")]
+    monkeypatch.setenv(FAIL_HOOK, ",".join(names))
+    ray.init(num_cpus=2, num_gpus=1, include_dashboard=False)  # a declared GPU; the jobs never touch it
+    try:
+        assert run_grid(grid_args(spec, tmp_path / "grid", backend="ray", gpus_per_job=0.5)) == 1
+    finally:
+        ray.shutdown()
+    assert [read_record(tmp_path / "grid" / n)["cuda_visible_devices"] for n in names] == ["0", "0"]
+
+
+def test_slurm_jobs_ask_for_gpus_and_cpus(tmp_path, monkeypatch):
+    from sensorppo.grid.backends import SlurmBackend, slurm_parameters
+
+    bin_dir = tmp_path / "bin"  # submitit's Slurm executor only checks that srun exists
+    bin_dir.mkdir()
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 1\n")
+    (bin_dir / "srun").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("PYTHONPATH", os.environ.get("PYTHONPATH", ""))
+
+    def sbatch(**kw) -> list[str]:
+        backend = SlurmBackend(tmp_path / "sub", cluster="slurm", partition="gpu", **kw)
+        return backend.executor._executor._make_submission_file_text("true", "uid").splitlines()
+
+    lines = sbatch(cpus_per_job=4, gpus_per_job=2)
+    assert "#SBATCH --gpus-per-task=2" in lines and "#SBATCH --cpus-per-task=4" in lines
+    assert "#SBATCH --partition=gpu" in lines and not any("--gres" in x for x in lines)
+    lines = sbatch(gpus_per_job=1, gres="gpu:a100:1")  # the raw GRES replaces the GPU count
+    assert "#SBATCH --gres=gpu:a100:1" in lines and not any("--gpus-per-task" in x for x in lines)
+    lines = sbatch()
+    assert not any(x.startswith(("#SBATCH --gpus", "#SBATCH --gres")) for x in lines)  # CPU jobs: no GPU
+    assert slurm_parameters("local", gpus_per_job=1)["gpus_per_node"] == 1  # submitit's local executor
+    with pytest.raises(ValueError, match="--gpus-per-job 0.5: Slurm allocates whole GPUs"):
+        slurm_parameters(gpus_per_job=0.5)
+
+
+def test_measure_device_follows_the_jobs():
+    from sensorppo.grid.gpus import measure_device
+
+    assert measure_device("cpu", 0.5, False, cuda_available=True).device == "cpu"
+    on_gpu = measure_device("cuda", 0.25, False, cuda_available=True)
+    assert (on_gpu.device, on_gpu.jobs_on_cuda, on_gpu.note) == ("cuda", True, None)
+    stand_in = measure_device("cuda:0", 0, False, cuda_available=False)
+    assert stand_in.device == "cpu" and stand_in.jobs_on_cuda and "NOT for the GPU" in stand_in.note
+    assert measure_device("auto", 1, False, cuda_available=False).note  # auto with a GPU given trains on it
+    assert measure_device("auto", 0, False, cuda_available=True).device == "cpu"  # Ray/Slurm without a GPU
+    assert measure_device("auto", 0, True, cuda_available=True).device == "cuda"  # local: as this machine
+    assert measure_device("auto", 0, True, cuda_available=False).note is None
+
+
+def test_dry_run_says_when_cuda_jobs_were_measured_on_the_cpu(tmp_path, monkeypatch, capsys):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    spec = tiny_spec(tmp_path, total_steps=6400)
+    args = grid_args(spec, tmp_path / "grid", dry_run=True, backend="ray", gpus_per_job=0.25,
+                     set_=("device=cuda",))
+    assert run_grid(args) == 0
+    text = capsys.readouterr().out
+    assert "GPUs: 0.25 per job (Ray num_gpus); device cuda" in text
+    assert "NOTE: the jobs train on CUDA (device = 'cuda') but this machine has no CUDA device" in text
+    assert "the estimate below is for cpu (" in text and "NOT for the GPU" in text
+    assert re.search(r"EXTRAPOLATED .* measured on cpu \(", text)
+    assert "GPU-hours not estimated (0.25 GPU(s) per job, but the probe ran on the CPU)" in text
+    assert float(re.search(r"total ~([\d.,]+) core-hours", text).group(1).replace(",", "")) > 0
+
+
+def test_dry_run_measures_on_cuda_and_prints_gpu_hours(tmp_path, monkeypatch, capsys):
+    import torch
+
+    from sensorppo.grid import runner
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda index=0: "Test GPU")
+    measured = []
+
+    def fake_measure(job, steps, device="cpu"):
+        measured.append((job.config["device"], device))
+        return 1000.0, 2000.0  # steps/s of the process, of the rollout alone
+
+    monkeypatch.setattr(runner, "_measure", fake_measure)
+    spec = tiny_spec(tmp_path, failures=("none", "paper"), total_steps=6400)
+    args = grid_args(spec, tmp_path / "grid", dry_run=True, workers=4, gpus="0,1", set_=("device=cuda",))
+    assert run_grid(args) == 0
+    text = capsys.readouterr().out
+    assert measured == [("cuda", "cuda")] and "NOTE" not in text
+    assert re.search(r"EXTRAPOLATED .* measured on cuda:0 \(Test GPU\)", text)
+    # 2 jobs x 6400 steps at 1000 steps/s + 2 x 200 eval steps at 2000 steps/s = 13 s per core; 4 workers
+    # on 2 GPUs hold half a GPU each.
+    hours = float(re.search(r"~([\d.]+) GPU-hours at 0.5 GPU\(s\) per job", text).group(1))
+    assert hours == pytest.approx(13 * 0.5 / 3600, rel=0.01)
+    core = float(re.search(r"total ~([\d.]+) core-hours", text).group(1))
+    assert core == pytest.approx(13 / 3600, rel=0.01)
+    measured.clear()
+    assert run_grid(grid_args(spec, tmp_path / "grid", dry_run=True)) == 0  # device cpu: measured on cpu
+    assert measured == [("cpu", "cpu")] and "GPU-hours" not in capsys.readouterr().out
+
+
+def test_a_job_stays_done_when_its_weights_are_pruned(tmp_path, capsys):
+    """Results committed without model.pt and checkpoints are skipped on rerun, not trained again."""
+    import shutil
+
+    spec = tiny_spec(tmp_path, encoders=("mlp",), failures=("none",), total_steps=128)
+    out = tmp_path / "grid"
+    assert run_grid(grid_args(spec, out)) == 0
+    job = out / "Pendulum-v1/mlp/none/seeds-1-1"
+    (job / "model.pt").unlink()
+    shutil.rmtree(job / "checkpoints")
+    capsys.readouterr()
+    assert run_grid(grid_args(spec, out)) == 0
+    assert "1 skipped" in capsys.readouterr().out
+    assert not (job / "model.pt").exists()
+    (job / "eval.csv").unlink()  # without its evaluation it is not done: it trains again
+    assert run_grid(grid_args(spec, out)) == 0
+    assert (job / "model.pt").exists() and (job / "eval.csv").exists()

@@ -72,6 +72,8 @@ class BoundArgs:
     """Estimate the constants from the trained run in this directory (Markov policies only: MLP)."""
     which: Literal["final", "last"] = "final"
     """With --run: the final model or the last checkpoint."""
+    device: str = "cpu"
+    """With --run: where the agent runs (cpu, cuda, cuda:N, auto); the estimators themselves run on the CPU."""
     seed_index: int = 0
     """With --run: which of the run's K seeds (0-based)."""
     episodes: int = 10

@@ -40,12 +40,14 @@ def _seed_fn(
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Seed k's output of an ensemble method taking ``x [T, K, B, D]``, for inputs ``[N, D]``."""
 
+    device = getattr(agent, "device", torch.device("cpu"))  # the estimators work on the CPU; the agent may not
+
     def f(x: torch.Tensor) -> torch.Tensor:
         n = x.shape[0]
-        xx = x.to(torch.float32)[None, None].expand(1, n_seeds, n, x.shape[1]).contiguous()
-        start = torch.ones(1, n_seeds, n, dtype=torch.bool)
+        xx = x.to(device=device, dtype=torch.float32)[None, None].expand(1, n_seeds, n, x.shape[1]).contiguous()
+        start = torch.ones(1, n_seeds, n, dtype=torch.bool, device=device)
         out, _ = method(xx, agent.initial_state(n), start)
-        return out[0, k]
+        return out[0, k].to(x.device)  # differentiable, so Jacobians flow back to the CPU input
 
     return f
 
@@ -118,15 +120,8 @@ def stored_return_std(loaded: Any, k: int, which: str) -> float | None:
 
 
 def _default_load() -> Callable[..., Any]:
-    try:
-        from sensorppo.checkpoint import load_run
-    except ModuleNotFoundError as err:
-        if err.name != "sensorppo.checkpoint":
-            raise
-        raise RuntimeError(
-            "--run needs sensorppo.checkpoint.load_run (the trained-run API), which this installation "
-            "does not have yet; give the constants --B --h --L-pi --L-Q instead"
-        ) from err
+    from sensorppo.checkpoint import load_run
+
     return load_run
 
 
@@ -213,7 +208,9 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
 
     args = args if args is not None else BoundArgs()
     torch.set_num_threads(1)  # small batches: more threads only contend (several times slower here)
-    loaded = (load if load is not None else _default_load())(run_dir, which=args.which)
+    loader = load if load is not None else _default_load()
+    loaded = loader(run_dir, which=args.which) if args.device == "cpu" else loader(run_dir, which=args.which,
+                                                                                    device=args.device)
     cfg, agent = loaded.config, loaded.agent
     _require_markov(cfg, agent, run_dir)
     mean, var = _obs_stats(loaded.obs_rms)

@@ -106,10 +106,14 @@ class GRUEncoder(StackedCellEncoder):
         self, cell: GateWeights, gi: Tensor, keep: Tensor, resets: list[bool], carried: tuple[Tensor, ...]
     ) -> tuple[Tensor, tuple[Tensor, ...]]:
         (h0,) = carried
-        if needs_grad(gi, h0, cell.weight_hh, cell.bias_hh):
-            hs = GRUScan.apply(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)
-        else:
-            hs, _ = gru_scan_forward(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)
+        # The recurrence (and its hand-written backward) is fp32 in rollout and update alike: under bf16
+        # autocast only the input projections run in bf16, so both paths stay the same function.
+        with torch.autocast(device_type=gi.device.type, enabled=False):
+            gi, h0 = gi.float(), h0.float()
+            if needs_grad(gi, h0, cell.weight_hh, cell.bias_hh):
+                hs = GRUScan.apply(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)
+            else:
+                hs, _ = gru_scan_forward(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)
         return hs, (hs[:, -1],)
 
 

@@ -3,10 +3,15 @@
 Every backend runs the same :func:`sensorppo.grid.jobs.run_job` and reports each finished job as a
 :class:`Finished`, with ``error`` set when the process running it died (a signal, a non-zero exit, a lost
 Ray worker, a Slurm job that timed out or was cancelled) before the job could record its own end.
+
+GPUs: the local backend pins each job process to one id of ``gpus`` (``CUDA_VISIBLE_DEVICES``); Ray tasks
+declare ``num_gpus=gpus_per_job`` and Ray sets their ``CUDA_VISIBLE_DEVICES``; Slurm jobs ask for
+``gpus_per_job`` GPUs per task (or a raw ``--gres``).
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import multiprocessing.connection
 import os
@@ -19,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sensorppo.grid.gpus import GpuSlots
 from sensorppo.grid.jobs import Job, run_job
 
 BACKENDS = ("local", "ray", "slurm")
@@ -75,20 +81,30 @@ def _signal_name(code: int) -> str:
 # ---------------------------------------------------------------- local
 
 
-def _child_main(job: Job) -> None:
+def _child_main(job: Job, gpu: str | None = None) -> None:
+    if gpu is not None:
+        # Set before anything in this fresh process touches CUDA: the job then sees only this GPU, as
+        # cuda:0. PCI bus order makes the ids those nvidia-smi prints (CUDA's default order differs).
+        os.environ.setdefault("CUDA_DEVICE_ORDER", "PCI_BUS_ID")
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
     run_job(job, "local")
 
 
 class LocalBackend(Backend):
-    """One fresh process per job (spawn), at most ``workers`` at a time: a crash costs only that job."""
+    """One fresh process per job (spawn), at most ``workers`` at a time: a crash costs only that job.
+
+    With ``gpus`` each job process sees exactly one of them (``CUDA_VISIBLE_DEVICES``), the one running the
+    fewest jobs at its start; with more workers than GPUs, several jobs share a GPU.
+    """
 
     name = "local"
 
-    def __init__(self, workers: int | None = None):
+    def __init__(self, workers: int | None = None, gpus: tuple[str, ...] | None = None):
         self.workers = max(1, workers or os.cpu_count() or 1)
         self.ctx = mp.get_context("spawn")
         self.queue: deque[Job] = deque()
-        self.running: dict[int, tuple[Job, mp.process.BaseProcess]] = {}
+        self.running: dict[int, tuple[Job, mp.process.BaseProcess, str | None]] = {}
+        self.slots = GpuSlots(gpus) if gpus else None
 
     def submit(self, jobs: list[Job]) -> None:
         self.queue.extend(jobs)
@@ -96,9 +112,10 @@ class LocalBackend(Backend):
     def _fill(self) -> None:
         while self.queue and len(self.running) < self.workers:
             job = self.queue.popleft()
-            proc = self.ctx.Process(target=_child_main, args=(job,), name=f"grid:{job.name}")
+            gpu = self.slots.acquire() if self.slots else None
+            proc = self.ctx.Process(target=_child_main, args=(job, gpu), name=f"grid:{job.name}")
             proc.start()
-            self.running[proc.sentinel] = (job, proc)
+            self.running[proc.sentinel] = (job, proc, gpu)
 
     def wait(self, timeout: float) -> list[Finished]:
         self._fill()
@@ -107,7 +124,9 @@ class LocalBackend(Backend):
         ready = mp.connection.wait(list(self.running), timeout=timeout)
         done = []
         for sentinel in ready:
-            job, proc = self.running.pop(sentinel)
+            job, proc, gpu = self.running.pop(sentinel)
+            if self.slots and gpu is not None:
+                self.slots.release(gpu)
             proc.join()
             code = proc.exitcode or 0
             if code < 0:
@@ -124,10 +143,10 @@ class LocalBackend(Backend):
         return len(self.queue) + len(self.running)
 
     def close(self) -> None:
-        for _, proc in self.running.values():
+        for _, proc, _ in self.running.values():
             if proc.is_alive():
                 proc.terminate()
-        for _, proc in self.running.values():
+        for _, proc, _ in self.running.values():
             proc.join(timeout=10)
         self.running.clear()
         self.queue.clear()
@@ -137,17 +156,23 @@ class LocalBackend(Backend):
 
 
 class RayBackend(Backend):
-    """Ray tasks over :func:`run_job`, each declaring ``cpus_per_job`` CPUs so Ray packs them."""
+    """Ray tasks over :func:`run_job`, each declaring ``cpus_per_job`` CPUs and ``gpus_per_job`` GPUs.
+
+    Ray packs tasks by those declarations and sets each task's ``CUDA_VISIBLE_DEVICES`` to the GPU(s) it
+    was given; ``gpus_per_job=0.25`` runs four jobs on each GPU.
+    """
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, cpus_per_job: float = 1, workers: int | None = None):
+    def __init__(self, address: str | None = None, cpus_per_job: float = 1, workers: int | None = None,
+                 gpus_per_job: float = 0.0):
         try:
             import ray
         except ImportError:
             raise RuntimeError("the ray backend needs ray: pip install 'ray[default]'") from None
         self.ray = ray
         self.owns_ray = False
+        self.local_instance = False  # a Ray instance started here, whose GPUs are this machine's
         if not ray.is_initialized():
             _package_on_pythonpath()
             os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -155,9 +180,26 @@ class RayBackend(Backend):
                 ray.init(address=address)
             else:  # a local instance sized like the local backend
                 ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False)
+                self.local_instance = True
             self.owns_ray = True
-        self.remote = ray.remote(run_job).options(num_cpus=cpus_per_job, max_retries=0)
+        if gpus_per_job > 0:
+            self._check_gpus(gpus_per_job)
+        self.remote = ray.remote(run_job).options(num_cpus=cpus_per_job, num_gpus=gpus_per_job, max_retries=0)
         self.refs: dict[Any, Job] = {}
+
+    def _check_gpus(self, gpus_per_job: float) -> None:
+        """Refuse GPU tasks a Ray instance of ours could never place (they would wait forever)."""
+        have = float(self.ray.cluster_resources().get("GPU", 0))
+        if have >= gpus_per_job:
+            return
+        message = (f"--gpus-per-job {gpus_per_job:g}: the Ray cluster has {have:g} GPU(s), so no job could "
+                   "start")
+        if self.local_instance:
+            self.ray.shutdown()
+            raise RuntimeError(f"{message}; the local Ray instance found no (or too few) GPUs on this "
+                               "machine: join a GPU cluster with --ray-address, or use --gpus-per-job 0")
+        # A joined cluster may add GPU nodes later (autoscaling); say so and go on.
+        print(f"[grid] warning: {message} until GPU nodes join", file=sys.stderr)
 
     def submit(self, jobs: list[Job]) -> None:
         for job in jobs:
@@ -190,6 +232,36 @@ class RayBackend(Backend):
 # ---------------------------------------------------------------- slurm (submitit)
 
 
+def slurm_parameters(cluster: str = "slurm", partition: str | None = None, time_min: int = 1440,
+                     cpus_per_job: int = 1, workers: int | None = None, mem_gb: float | None = None,
+                     gpus_per_job: float = 0.0, gres: str | None = None) -> dict[str, Any]:
+    """The ``AutoExecutor.update_parameters`` of a grid's Slurm jobs (one task per job).
+
+    GPUs: ``slurm_gpus_per_task`` (sbatch ``--gpus-per-task``) on Slurm, or a raw ``slurm_gres`` (sbatch
+    ``--gres``) that then replaces it, for clusters that want ``gpu:<type>:N`` or GPU shards; submitit's
+    local executor takes ``gpus_per_node`` and sets ``CUDA_VISIBLE_DEVICES`` of each job from it.
+    """
+    if gpus_per_job and not gres and gpus_per_job != int(gpus_per_job):
+        raise ValueError(f"--gpus-per-job {gpus_per_job:g}: Slurm allocates whole GPUs; use a whole number, "
+                         "or ask for GPU shards with --slurm-gres (e.g. shard:1) where the cluster has them")
+    params: dict[str, Any] = {"timeout_min": int(time_min), "cpus_per_task": int(cpus_per_job),
+                              "name": "sensorppo-grid", "nodes": 1, "tasks_per_node": 1}
+    if cluster == "slurm":
+        if partition:
+            params["slurm_partition"] = partition
+        if workers:
+            params["slurm_array_parallelism"] = int(workers)
+        if mem_gb:
+            params["mem_gb"] = mem_gb
+        if gres:
+            params["slurm_gres"] = gres
+        elif gpus_per_job:
+            params["slurm_gpus_per_task"] = int(gpus_per_job)
+    elif gpus_per_job:
+        params["gpus_per_node"] = math.ceil(gpus_per_job)
+    return params
+
+
 class SlurmBackend(Backend):
     """submitit job arrays (``map_array``); ``cluster="local"`` or ``"debug"`` run here without Slurm.
 
@@ -201,23 +273,15 @@ class SlurmBackend(Backend):
 
     def __init__(self, folder: str | Path, cluster: str = "slurm", partition: str | None = None,
                  time_min: int = 1440, cpus_per_job: int = 1, workers: int | None = None,
-                 mem_gb: float | None = None):
+                 mem_gb: float | None = None, gpus_per_job: float = 0.0, gres: str | None = None):
         import submitit
 
         if cluster not in SLURM_CLUSTERS:
             raise ValueError(f"slurm cluster {cluster!r} is not one of {', '.join(SLURM_CLUSTERS)}")
+        params = slurm_parameters(cluster, partition, time_min, cpus_per_job, workers, mem_gb, gpus_per_job, gres)
         _package_on_pythonpath()
         self.cluster = cluster
         self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster)
-        params: dict[str, Any] = {"timeout_min": int(time_min), "cpus_per_task": int(cpus_per_job),
-                                  "name": "sensorppo-grid", "nodes": 1, "tasks_per_node": 1}
-        if cluster == "slurm":
-            if partition:
-                params["slurm_partition"] = partition
-            if workers:
-                params["slurm_array_parallelism"] = int(workers)
-            if mem_gb:
-                params["mem_gb"] = mem_gb
         self.executor.update_parameters(**params)
         self.window = None if cluster == "slurm" else max(1, workers or os.cpu_count() or 1)
         self.queue: deque[Job] = deque()

@@ -5,8 +5,8 @@ A job trains the seeds of one (env, encoder, failure) cell in one process with
 Its directory is an ordinary run directory plus:
 
 - ``job.json``: state (pending | running | done | failed), attempts, start/end times, error and
-  traceback (or the signal that killed the process), backend, host, pid, the step a resume started from,
-  and a short history of earlier attempts.
+  traceback (or the signal that killed the process), backend, host, pid, the ``CUDA_VISIBLE_DEVICES``
+  the process was given, the step a resume started from, and a short history of earlier attempts.
 - ``job.log``: the job's stdout/stderr (training progress lines), one header per attempt.
 - ``.job.lock``: held (``flock``) while a process works on the job, so a rerun can tell a live job from
   one whose process died; the kernel drops the lock when the process dies, however it dies.
@@ -162,10 +162,21 @@ def training_finished(job: Job) -> bool:
 
 
 def is_complete(job: Job) -> bool:
-    """Training and evaluation of the job are both on disk for this job's config."""
+    """Training and evaluation of the job are both on disk for this job's config.
+
+    A job that was trained and evaluated stays complete when its weights are removed afterwards (results
+    committed to a repository keep status.json, config.json, metrics and eval.csv, not model.pt).
+    """
     record = read_record(job.run_dir) or {}
-    evaluated = job.eval_episodes == 0 or (Path(job.run_dir) / "eval.csv").exists()
-    return record.get("state") == "done" and evaluated and training_finished(job)
+    run_dir = Path(job.run_dir)
+    evaluated = job.eval_episodes == 0 or (run_dir / "eval.csv").exists()
+    if record.get("state") != "done" or not evaluated:
+        return False
+    if training_finished(job):
+        return True
+    status = read_json(run_dir / "status.json") or {}
+    pruned = job.eval_episodes > 0 and not (run_dir / "model.pt").exists()
+    return pruned and status.get("state") == "done" and _config_matches(run_dir, job.config)
 
 
 def classify(job: Job) -> str:
@@ -229,7 +240,7 @@ def _checkpoint_step(run_dir: Path) -> int | None:
 
 
 def _history_entry(record: dict[str, Any]) -> dict[str, Any]:
-    keys = ("attempts", "state", "started", "ended", "error", "signal", "backend", "host")
+    keys = ("attempts", "state", "started", "ended", "error", "signal", "backend", "host", "cuda_visible_devices")
     return {k: record.get(k) for k in keys}
 
 
@@ -261,6 +272,8 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
             "started": now_iso(), "ended": None, "duration_s": None, "error": None, "traceback": None,
             "signal": None, "exit_code": None, "backend": backend, "host": socket.gethostname(),
             "pid": os.getpid(), "resumed_from_step": None, "history": history[-10:],
+            # The GPU(s) the backend gave this process (None: not set, the process sees every GPU).
+            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
         }
         write_record(run_dir, record)
         with open(run_dir / LOG_FILE, "a", buffering=1) as log, \

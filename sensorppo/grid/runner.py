@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from sensorppo.grid.backends import Backend, Finished
+from sensorppo.grid.gpus import MeasureDevice, measure_device
 from sensorppo.grid.jobs import Job, classify, now_iso, read_json, read_record, update_record
 
 # ---------------------------------------------------------------- planning
@@ -202,8 +203,9 @@ def run_plan(plan: Plan, backend: Backend, out: Path, total_jobs: int, *,
                     running += 1
                     if job.name not in started:
                         started.add(job.name)
+                        gpu = record.get("cuda_visible_devices")
                         log(f"start   {job.name} attempt {record.get('attempts')} on {record.get('host')} "
-                            f"pid {record.get('pid')} ({record.get('backend')})")
+                            f"pid {record.get('pid')}{f' gpu {gpu}' if gpu else ''} ({record.get('backend')})")
             if finished or time.monotonic() - last_progress >= progress_every_s:
                 echo(progress.line(done_count, len(summary.failed), running))
                 last_progress = time.monotonic()
@@ -227,24 +229,40 @@ class Estimate:
     core_hours: float
     wall_hours: float
     workers: int
+    device: MeasureDevice | None = None
+    """Where the probe trained (and whether that is the jobs' device); None: the CPU."""
+    gpus_per_job: float = 0.0
+    gpu_hours: float | None = None
+    """GPU-hours when the jobs hold GPUs and the probe ran on one; None otherwise."""
 
     def text(self) -> str:
-        lines = [f"[grid] cost estimate: EXTRAPOLATED from a short measured training on {self.env} "
-                 "(2 iterations per encoder, steady-state iteration timed); other envs, machine load and "
-                 "learning dynamics change it (Ant is slower than Hopper)"]
+        where = self.device.label if self.device else "cpu"
+        lines = [f"[grid] cost estimate: EXTRAPOLATED from a short measured training on {self.env}, measured "
+                 f"on {where} (2 iterations per encoder, steady-state iteration timed); other envs, machine "
+                 "load and learning dynamics change it (Ant is slower than Hopper)"]
+        if self.device and self.device.note:
+            lines.append(f"[grid]   NOTE: {self.device.note}")
         lines += [row_text(r) for r in self.rows]
-        lines.append(f"[grid]   total ~{_hours(self.core_hours)} core-hours; ~{_hours(self.wall_hours)} h wall "
-                     f"on {self.workers} workers if perfectly packed")
+        total = (f"[grid]   total ~{_hours(self.core_hours)} core-hours; ~{_hours(self.wall_hours)} h wall "
+                 f"on {self.workers} workers if perfectly packed")
+        if self.gpu_hours is not None:
+            total += (f"; ~{_hours(self.gpu_hours)} GPU-hours at {self.gpus_per_job:g} GPU(s) per job "
+                      "(each job measured alone on the GPU: jobs sharing a GPU each run slower)")
+        elif self.gpus_per_job > 0:
+            total += (f"; GPU-hours not estimated ({self.gpus_per_job:g} GPU(s) per job, but the probe ran on "
+                      "the CPU)")
+        lines.append(total)
         return "\n".join(lines)
 
 
 def row_text(r: dict[str, Any]) -> str:
+    gpu = f", {r['gpu_hours']:.2f} GPU-h" if r.get("gpu_hours") is not None else ""
     return (f"[grid]   {r['encoder']:<12} {r['sps']:>9,.0f} steps/s per process ({r['num_seeds']} seeds)  "
-            f"{r['jobs']:>3} jobs  {r['core_hours']:8.2f} core-h (eval <= {r['eval_core_hours']:.2f})")
+            f"{r['jobs']:>3} jobs  {r['core_hours']:8.2f} core-h{gpu} (eval <= {r['eval_core_hours']:.2f})")
 
 
-def _measure(job: Job, steps: int) -> tuple[float, float]:
-    """Train ``job``'s config for 2 short iterations; (process steps/s, rollout steps/s) of the 2nd."""
+def _measure(job: Job, steps: int, device: str = "cpu") -> tuple[float, float]:
+    """Train ``job``'s config on ``device`` for 2 short iterations; (process steps/s, rollout steps/s) of the 2nd."""
     import torch
 
     from sensorppo.config import TrainConfig
@@ -257,7 +275,7 @@ def _measure(job: Job, steps: int) -> tuple[float, float]:
         mb -= 1
     with tempfile.TemporaryDirectory(prefix="sensorppo-estimate-") as tmp:
         probe = replace(cfg, num_steps=steps, total_steps=2 * steps, num_minibatches=mb, run_dir=tmp,
-                        progress=False, tensorboard=False, resume=False, force=True)
+                        progress=False, tensorboard=False, resume=False, force=True, device=device)
         t0 = time.perf_counter()
         train(probe)
         wall = time.perf_counter() - t0
@@ -272,19 +290,28 @@ def _measure(job: Job, steps: int) -> tuple[float, float]:
 
 
 def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: int = 256,
-                  echo: Callable[[str], None] = print) -> Estimate:
-    """Measure one short training per distinct encoder (on the first job's env) and extrapolate."""
+                  echo: Callable[[str], None] = print, gpus_per_job: float = 0.0,
+                  local_unpinned: bool = False) -> Estimate:
+    """Measure one short training per distinct encoder (on the first job's env) and extrapolate.
+
+    The probe trains on the device the jobs will use when this machine has it (CUDA for jobs asking for
+    ``cuda``, or ``auto`` with a GPU); otherwise on the CPU, and the estimate says so. ``gpus_per_job``
+    (the GPU share each job holds) turns job hours into GPU-hours; ``local_unpinned``: local jobs without
+    ``--gpus``, which see this machine's devices as the dry run does.
+    """
     import gymnasium
 
     env = jobs[0].config["env"]
+    where = measure_device(str(jobs[0].config.get("device", "cpu")), gpus_per_job, local_unpinned)
+    gpu_on = where.device == "cuda" and gpus_per_job > 0
     rows = []
     for encoder in dict.fromkeys(j.config["encoder"] for j in jobs):
         mine = [j for j in jobs if j.config["encoder"] == encoder]
         probe = next((j for j in mine if j.config["env"] == env), mine[0])
         probe = replace(probe, config={**probe.config, "env": env})
         echo(f"[grid] measuring {encoder} on {env} ({min(steps, probe.config['num_steps'])} steps x 2 "
-             f"iterations, {probe.num_seeds} seeds) ...")
-        sps, rollout_sps = _measure(probe, min(steps, int(probe.config["num_steps"])))
+             f"iterations, {probe.num_seeds} seeds) on {where.label} ...")
+        sps, rollout_sps = _measure(probe, min(steps, int(probe.config["num_steps"])), where.device)
         train_s = sum(j.total_steps for j in mine) / sps
         max_len = gymnasium.spec(env).max_episode_steps or 1000
         # Upper bound: every episode runs to the time limit, at the rollout rate.
@@ -292,10 +319,13 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
         eval_s = eval_steps / rollout_sps
         rows.append({"encoder": encoder, "sps": sps, "num_seeds": probe.num_seeds, "jobs": len(mine),
                      "core_hours": (train_s + eval_s) * cpus_per_job / 3600,
-                     "eval_core_hours": eval_s * cpus_per_job / 3600})
+                     "eval_core_hours": eval_s * cpus_per_job / 3600,
+                     "gpu_hours": (train_s + eval_s) * gpus_per_job / 3600 if gpu_on else None})
         echo(row_text(rows[-1]))
     core_hours = sum(r["core_hours"] for r in rows)
-    return Estimate(env, rows, core_hours, core_hours / (max(workers, 1) * cpus_per_job), workers)
+    gpu_hours = sum(r["gpu_hours"] for r in rows) if gpu_on else None
+    return Estimate(env, rows, core_hours, core_hours / (max(workers, 1) * cpus_per_job), workers,
+                    device=where, gpus_per_job=gpus_per_job, gpu_hours=gpu_hours)
 
 
 def _hours(value: float) -> str:

@@ -2,9 +2,10 @@
 
 A spec names the axes (``envs``, ``encoders``, ``failures``, ``seeds``), how many seeds share a
 process (``seeds_per_job``), the training length (``total_steps``), any TrainConfig overrides
-(``[train]``, with ``[train.arch]`` for the encoder) and the evaluation (``[eval]``). Everything is
-checked before any job runs: unknown keys, unknown envs/encoders/failure presets, empty axes, wrongly
-typed values, and every job's TrainConfig is constructed once. See docs/grid.md.
+(``[train]``, with ``[train.arch]`` for the encoder), the evaluation (``[eval]``) and what each job
+declares to its backend (``[resources]``: CPUs and GPUs per job). Everything is checked before any job
+runs: unknown keys, unknown envs/encoders/failure presets, empty axes, wrongly typed values, and every
+job's TrainConfig is constructed once. See docs/grid.md.
 """
 
 from __future__ import annotations
@@ -20,11 +21,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from sensorppo.grid.gpus import GpuError, check_gpu_count
 from sensorppo.grid.jobs import Job
 
 SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "seed_start", "seeds_per_job",
-             "total_steps", "train", "eval")
+             "total_steps", "train", "eval", "resources")
 EVAL_KEYS = ("episodes", "failures", "seed")
+RESOURCE_KEYS = ("cpus_per_job", "gpus_per_job")
 # TrainConfig fields the grid itself sets for every job.
 GRID_OWNED = {
     "env": "the grid sets it from the envs axis",
@@ -59,6 +62,10 @@ class GridSpec:
     eval_failures: tuple[str, ...] = ("none", "paper")
     eval_seed: int = 1_000_000
     description: str = ""
+    cpus_per_job: int = 1
+    """CPUs each job declares (Ray num_cpus, Slurm cpus_per_task)."""
+    gpus_per_job: float = 0.0
+    """GPUs each job declares (Ray num_gpus, fractions share a GPU; Slurm GPUs per task, whole numbers)."""
 
 
 # ---------------------------------------------------------------- loading
@@ -108,6 +115,13 @@ def _int(value: Any, key: str, source: str, minimum: int) -> int:
     return value
 
 
+def _gpus(value: Any, key: str, source: str) -> float:
+    try:
+        return check_gpu_count(value, key)
+    except GpuError as err:
+        raise SpecError(f"{source}: {err}") from None
+
+
 def parse_seeds(value: Any, start: int = 1, source: str = "spec") -> tuple[int, ...]:
     """Seeds from a count (``8`` -> start..start+7), a list, or a CLI string ``"8"``, ``"1-8"``, ``"1,3"``."""
     if isinstance(value, str):
@@ -155,6 +169,12 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
     bad_eval = sorted(set(ev) - set(EVAL_KEYS))
     if bad_eval:
         raise SpecError(f"{source}: unknown [eval] key(s) {bad_eval}; known: {', '.join(EVAL_KEYS)}")
+    res = data.get("resources", {})
+    if not isinstance(res, dict):
+        raise SpecError(f"{source}: [resources] must be a table ({', '.join(RESOURCE_KEYS)}), got {res!r}")
+    bad_res = sorted(set(res) - set(RESOURCE_KEYS))
+    if bad_res:
+        raise SpecError(f"{source}: unknown [resources] key(s) {bad_res}; known: {', '.join(RESOURCE_KEYS)}")
     return GridSpec(
         name=str(data.get("name", default_name)),
         description=str(data.get("description", "")),
@@ -168,6 +188,8 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
         eval_episodes=_int(ev.get("episodes", 100), "eval.episodes", source, 0),
         eval_failures=_str_list(ev.get("failures", ["none", "paper"]), "eval.failures", source),
         eval_seed=_int(ev.get("seed", 1_000_000), "eval.seed", source, 0),
+        cpus_per_job=_int(res.get("cpus_per_job", 1), "resources.cpus_per_job", source, 1),
+        gpus_per_job=_gpus(res.get("gpus_per_job", 0), "resources.gpus_per_job", source),
     )
 
 
@@ -282,8 +304,10 @@ def with_overrides(
     seeds_per_job: int | None = None,
     total_steps: int | None = None,
     sets: Sequence[str] = (),
+    cpus_per_job: int | None = None,
+    gpus_per_job: float | None = None,
 ) -> GridSpec:
-    """Apply command-line overrides (axes replace the spec's; ``sets`` edit ``[train]``/``[eval]``)."""
+    """Apply command-line overrides (axes and resources replace the spec's; ``sets`` edit [train]/[eval])."""
     src = "command line"
 
     def split(values: Sequence[str]) -> list[str]:  # accept both "--envs a b" and "--envs a,b"
@@ -303,6 +327,10 @@ def with_overrides(
         changes["seeds_per_job"] = _int(seeds_per_job, "--seeds-per-job", src, 1)
     if total_steps is not None:
         changes["total_steps"] = _int(total_steps, "--total-steps", src, 1)
+    if cpus_per_job is not None:
+        changes["cpus_per_job"] = _int(cpus_per_job, "--cpus-per-job", src, 1)
+    if gpus_per_job is not None:
+        changes["gpus_per_job"] = _gpus(gpus_per_job, "--gpus-per-job", src)
     train = {k: (dict(v) if isinstance(v, dict) else v) for k, v in spec.train.items()}
     for item in sets:
         path, value = parse_set(item)
