@@ -1,0 +1,80 @@
+"""Does bf16 change learning? The memory task with GRU and Transformer in fp32 and bf16, same seeds.
+
+``python benchmarks/precision_learning.py --out runs/precision`` trains each (encoder, precision) on
+``sensorppo/PendulumNoVel-v1`` with the settings of tests/test_memory_learning.py (2 seeds x 150k steps,
+hidden 64, 1 layer, window 8, gamma 0.95, 1024-step rollouts, no failures) and prints a markdown table:
+the mean return of each seed's last 50 training episodes, and the training speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def cpu_model() -> str:
+    """The CPU model name (lscpu), or the platform's processor string."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        return platform.processor() or "unknown CPU"
+
+
+def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int) -> dict:
+    """Train one (encoder, precision) cell (resuming if it was interrupted) and summarize it."""
+    from sensorppo.config import TrainConfig
+    from sensorppo.encoders import EncoderConfig
+    from sensorppo.envs import PENDULUM_NO_VEL
+    from sensorppo.train import train
+
+    run_dir = out / f"{encoder}-{precision}"
+    cfg = TrainConfig(env=PENDULUM_NO_VEL, encoder=encoder, failure="none", append_mask=False, seed=1,
+                      num_seeds=seeds, total_steps=steps, num_steps=1024, num_minibatches=16, gamma=0.95,
+                      arch=EncoderConfig(hidden_size=64, num_layers=1, window=8, dropout=0.0),
+                      precision=precision, run_dir=str(run_dir), progress=False, tensorboard=False,
+                      resume=(run_dir / "config.json").exists())
+    status = run_dir / "status.json"
+    if not (status.exists() and json.loads(status.read_text()).get("state") == "done"):
+        train(cfg)
+    episodes = pd.read_csv(run_dir / "episodes.csv")
+    last = episodes.groupby("seed").tail(50).groupby("seed")["return"].mean()
+    metrics = pd.read_csv(run_dir / "metrics.csv")
+    return {"encoder": encoder, "precision": precision,
+            "per_seed": [round(float(v), 1) for v in last], "mean": float(np.mean(last)),
+            "steps_per_s": float(np.median(metrics.groupby("iteration").sps.first())),
+            "update_s": float(np.median(metrics.groupby("iteration").update_time.first()))}
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("runs/precision"))
+    p.add_argument("--encoders", nargs="+", default=["gru", "transformer"])
+    p.add_argument("--steps", type=int, default=150_000)
+    p.add_argument("--seeds", type=int, default=2)
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    rows = [run_one(args.out, enc, prec, args.steps, args.seeds)
+            for enc in args.encoders for prec in ("fp32", "bf16")]
+    print(f"CPU: {cpu_model()}; torch {torch.__version__}, 1 thread; {time.time() - t0:.0f} s in all")
+    print("| encoder | precision | last-50-episode return per seed | mean | steps/s | update s/iter |")
+    print("|---|---|---|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['encoder']} | {r['precision']} | {', '.join(map(str, r['per_seed']))} | {r['mean']:.1f} | "
+              f"{r['steps_per_s']:.0f} | {r['update_s']:.2f} |")
+    (args.out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
