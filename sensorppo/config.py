@@ -80,6 +80,9 @@ class TrainConfig(PPOConfig):
     rollout_device: str = "auto"
     """Where the rollout policy runs: auto (per encoder: see docs/devices.md), cpu (a CPU copy of the weights,
     synced after each update), or device (the update's device)."""
+    check_finite: bool = False
+    """Also check the policy's mean, value and action for NaN/inf at every rollout step (env observations
+    and rewards are always checked); a seed that fails is frozen, the others go on."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Encoder arithmetic: fp32, or bf16 autocast around the encoders in rollout and update (heads, losses,
     log-probs, advantages and optimizer state stay fp32)."""
@@ -125,7 +128,7 @@ class TrainConfig(PPOConfig):
         """The fields that define the experiment (a resumed or rerun run must match these)."""
         d = self.to_dict()
         for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every", "fast_env",
-                    "device", "rollout_device"):
+                    "device", "rollout_device", "check_finite"):
             d.pop(key)
         return d
 

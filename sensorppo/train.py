@@ -19,7 +19,7 @@ from sensorppo.checkpoint import build_agent, load_checkpoint, save_checkpoint
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders
-from sensorppo.envs.pipeline import EnvPipeline, make_env
+from sensorppo.envs.pipeline import EnvPipeline, NonFiniteError, make_env
 from sensorppo.failure import FailureParams
 from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.ppo.gae import compute_gae
@@ -174,7 +174,12 @@ class Trainer:
                 if frozen.any():  # a frozen seed's weights may be non-finite: its env gets zero actions
                     action[frozen] = 0.0
                 logprob = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
+                if cfg.check_finite:
+                    self._check_outputs(mean, value, action, t)
                 res = self.pipeline.step(action.cpu().numpy())
+                if res.nonfinite:
+                    self._freeze({k: f"rollout step {t}: {why}" for k, why in res.nonfinite.items()})
+                    frozen = (~self.active).to(rdev)
                 reward = torch.as_tensor(res.reward, dtype=torch.float32, device=rdev)
                 if cfg.bootstrap_truncated and (res.truncated & ~res.terminated).any():
                     boot = torch.as_tensor(res.truncated & ~res.terminated, device=rdev)
@@ -226,6 +231,25 @@ class Trainer:
                 self.checkpoint()
             write_status(self.run_dir, "running", iteration=self.iteration, num_iterations=num_iterations,
                          global_step=self.global_step, failed_seeds=self._failed_json())
+
+    def _freeze(self, reasons: dict[int, str]) -> None:
+        """Freeze the seeds at indices ``reasons`` (first reason wins); raises once no seed is left."""
+        for k, why in reasons.items():
+            seed = self.cfg.seeds[k]
+            if seed not in self.failed_seeds:
+                self.failed_seeds[seed] = f"iteration {self.iteration + 1}, {why}"
+                print(f"seed {seed} failed and is frozen; the other seeds go on: {why}", flush=True)
+        if len(self.failed_seeds) == self.k:
+            raise NonFiniteError("every seed failed: " + "; ".join(
+                f"seed {s}: {why}" for s, why in sorted(self.failed_seeds.items())))
+
+    def _check_outputs(self, mean: torch.Tensor, value: torch.Tensor, action: torch.Tensor, t: int) -> None:
+        """``--check-finite``: name the seeds whose policy mean, value or action is NaN/inf at this step."""
+        bad = ~(torch.isfinite(mean).all(-1) & torch.isfinite(value.view(self.k)) & torch.isfinite(action).all(-1))
+        bad &= self.active.to(bad.device)
+        if bad.any():
+            self._freeze({int(k): f"rollout step {t}: the policy's mean, value or action is not finite"
+                          for k in torch.nonzero(bad.cpu()).flatten()})
 
     def _failed_json(self) -> dict[str, str]:
         return {str(s): why for s, why in sorted(self.failed_seeds.items())}

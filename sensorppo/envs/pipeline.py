@@ -28,6 +28,10 @@ from sensorppo.envs.snapshot import restore_env, snapshot_env
 from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rng
 
 
+class NonFiniteError(RuntimeError):
+    """An env (or, with ``check_finite``, the policy) produced NaN/inf; the message names where."""
+
+
 def make_env(env_id: str) -> gym.Env:
     """``gym.make(env_id)`` with the MuJoCo-v4 deprecation chatter silenced; checks the spaces."""
     if env_id not in gym.envs.registry:
@@ -54,6 +58,7 @@ class StepResult:
     truncated: np.ndarray  # [K] bool
     final_obs: np.ndarray | None  # [K, D_in] processed final observations (rows valid where done)
     episodes: list[tuple[int, float, int]] = field(default_factory=list)  # (k, raw return, length)
+    nonfinite: dict[int, str] = field(default_factory=dict)  # k -> what the env returned that was not finite
 
     @property
     def done(self) -> np.ndarray:
@@ -157,10 +162,11 @@ class EnvPipeline:
                 obs, r, te, tr, _ = env.step(clipped[k])
             raws[k], rewards[k], term[k], trunc[k] = obs, r, te, tr
             self.last_mask[k] = self.masks[k].step()
+        nonfinite = self._check_finite(raws, rewards)
         self.ep_return += rewards
         self.ep_length += 1
         processed = self._process(raws, self.last_mask)
-        result = StepResult(processed, self._normalize_reward(rewards, term), term, trunc, None)
+        result = StepResult(processed, self._normalize_reward(rewards, term), term, trunc, None, nonfinite=nonfinite)
         done = np.flatnonzero(term | trunc)
         if done.size:
             result.final_obs = processed.copy()
@@ -173,6 +179,23 @@ class EnvPipeline:
                 self.last_mask[k] = self._start_failures(k)
             processed[done] = self._process(reset_raw, self.last_mask[done], done)
         return result
+
+    def _check_finite(self, raws: np.ndarray, rewards: np.ndarray) -> dict[int, str]:
+        """Name every env whose observation or reward is NaN/inf this step (and zero them, so the bad
+        numbers stay out of that env's normalization statistics and the other seeds never see them)."""
+        ok_obs, ok_rew = np.isfinite(raws), np.isfinite(rewards)
+        if ok_obs.all() and ok_rew.all():
+            return {}
+        bad: dict[int, str] = {}
+        for k in np.flatnonzero(~ok_obs.all(1) | ~ok_rew):
+            what = [f"observation feature {i} = {raws[k, i]}" for i in np.flatnonzero(~ok_obs[k])]
+            if not ok_rew[k]:
+                what.append(f"reward = {rewards[k]}")
+            bad[int(k)] = (f"env {self.env_id} (env seed {self.seeds[k]}) returned a non-finite number at step "
+                           f"{int(self.ep_length[k]) + 1} of its episode: {', '.join(what)}")
+        raws[~ok_obs] = 0.0
+        rewards[~ok_rew] = 0.0
+        return bad
 
     def _start_failures(self, k: int) -> np.ndarray:
         """Start env ``k``'s failure chains for a new episode (on its own stream when one is given)."""
