@@ -6,7 +6,6 @@ Each subcommand is one dataclass parsed by tyro, so every setting is a documente
 
 from __future__ import annotations
 
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +14,7 @@ from typing import Annotated
 import tyro
 
 from sensorppo.failure.settings import FailureSettings
+from sensorppo.util import configure_threads
 
 USAGE = """usage: sensorppo COMMAND [OPTIONS]
 
@@ -79,7 +79,7 @@ def _train(args: list[str]) -> int:
 
 
 def _evaluate(args: list[str]) -> int:
-    from sensorppo.evaluate import evaluate_run, summarize
+    from sensorppo.analysis.evaluate import evaluate_run, summarize
 
     a = tyro.cli(EvaluateArgs, args=args, prog="sensorppo evaluate")
     table = evaluate_run(a.run_dir, list(a.failure), episodes=a.episodes, eval_seed=a.eval_seed, which=a.which,
@@ -90,7 +90,7 @@ def _evaluate(args: list[str]) -> int:
 
 
 def _report(args: list[str]) -> int:
-    from sensorppo.report import write_report
+    from sensorppo.analysis.report import write_report
 
     a = tyro.cli(ReportArgs, args=args, prog="sensorppo report")
     path = write_report(Path(a.dir), n_resamples=a.n_resamples)
@@ -124,10 +124,6 @@ COMMANDS = {"train": _train, "evaluate": _evaluate, "report": _report, "grid": _
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``sensorppo`` console script."""
-    import torch
-
-    torch.set_num_threads(1)  # one thread per process: two made an update several times slower here
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
@@ -136,8 +132,14 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"sensorppo: unknown command {command!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
+    from sensorppo.signals import RunStopped
+
     try:
+        configure_threads()  # SENSORPPO_THREADS, default 1 (docs/training.md)
         return COMMANDS[command](rest)
+    except RunStopped as err:  # SIGTERM/SIGINT: checkpointed; exit 128 + signal number
+        print(f"sensorppo {command}: {err}", file=sys.stderr)
+        return err.exit_code
     except (ValueError, FileNotFoundError) as err:
         # Bad input (rejected before work starts, naming what was wrong) is one line; anything else, a
         # TypeError deep in training say, is a bug and keeps its traceback.

@@ -26,8 +26,8 @@ from sensorppo.ppo.gae import compute_gae
 from sensorppo.ppo.optim import SeedAdam
 from sensorppo.ppo.update import ppo_update
 from sensorppo.runlog import RunLogger, truncate_csv, write_status
-
-NOISE_STREAM, MINIBATCH_STREAM = 1, 2
+from sensorppo.seeds import env_seed, minibatch_rng, noise_generator
+from sensorppo.signals import RunStopped, StopSignals
 
 
 def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
@@ -85,10 +85,10 @@ class Trainer:
     """Holds the live objects of one run; ``run()`` trains until ``total_steps`` or ``max_iterations``."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, params: FailureParams):
-        torch.set_num_threads(1)
         self.cfg, self.run_dir = cfg, run_dir
         seeds = cfg.seeds
-        self.pipeline = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
+        env_seeds = [env_seed(s) for s in seeds]
+        self.pipeline = EnvPipeline(cfg.env, env_seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                                     failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env)
         self.k = len(seeds)
@@ -102,8 +102,9 @@ class Trainer:
         # Per-seed step counts: a seed that stops early (target_kl) or is frozen keeps its own Adam state.
         self.optimizer = SeedAdam(self.agent.parameters(), self.k, lr=cfg.learning_rate, eps=cfg.adam_eps)
         self.failed_seeds: dict[int, str] = {}  # seed -> why it was frozen; the other seeds go on
-        self.noise_gens = [torch.Generator().manual_seed(s * 7_919 + NOISE_STREAM) for s in seeds]
-        self.mb_rngs = [np.random.default_rng([s, MINIBATCH_STREAM]) for s in seeds]
+        # Every random stream of a seed is derived in sensorppo.seeds.
+        self.noise_gens = [noise_generator(s) for s in seeds]
+        self.mb_rngs = [minibatch_rng(s) for s in seeds]
         self.buffer = RolloutBuffer(cfg.num_steps, self.k, self.pipeline.in_dim, self.pipeline.act_dim,
                                     self.agent.initial_state(1), device=self.rollout_device)
         self.iteration = 0
@@ -198,11 +199,13 @@ class Trainer:
         self.next_obs, self.next_start, self.state = obs, start, state
         return episodes, time.perf_counter() - t_start
 
-    def run(self, logger: RunLogger, max_iterations: int | None = None) -> None:
+    def run(self, logger: RunLogger, max_iterations: int | None = None, stop: StopSignals | None = None) -> None:
         cfg = self.cfg
         num_iterations = cfg.num_iterations
         done_here = 0
         while self.iteration < num_iterations and (max_iterations is None or done_here < max_iterations):
+            if stop is not None and stop.received is not None:
+                break  # a stop signal came during the last iteration: train() checkpoints and stops
             t0 = time.perf_counter()
             frac = 1.0 - self.iteration / num_iterations
             lr = frac * cfg.learning_rate if cfg.anneal_lr else cfg.learning_rate
@@ -288,12 +291,17 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
         truncate_csv(run_dir / "metrics.csv", lambda r: int(r["global_step"]) <= step)
         truncate_csv(run_dir / "episodes.csv", lambda r: int(r["global_step"]) <= step)
     write_status(run_dir, "running", iteration=trainer.iteration, num_iterations=cfg.num_iterations,
-                 global_step=trainer.global_step, error=None, traceback=None,
+                 global_step=trainer.global_step, error=None, traceback=None, signal=None,
                  failed_seeds=trainer._failed_json())
     logger = RunLogger(run_dir, cfg.seeds, cfg.total_steps, tensorboard=cfg.tensorboard,
                        progress=cfg.progress, start_step=trainer.global_step)
     try:
-        trainer.run(logger, max_iterations)
+        with StopSignals() as stop:
+            trainer.run(logger, max_iterations, stop)
+    except RunStopped as err:  # a second signal: the last checkpoint on disk is whole
+        write_status(run_dir, "stopped", signal=err.signal_name, error=str(err), iteration=trainer.iteration,
+                     global_step=trainer.global_step)
+        raise
     except BaseException as err:
         write_status(run_dir, "failed", error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc(),
                      iteration=trainer.iteration, global_step=trainer.global_step)
@@ -301,6 +309,12 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
     finally:
         logger.close()
         trainer.pipeline.close()
+    if stop.received is not None and trainer.iteration < cfg.num_iterations:
+        trainer.checkpoint()
+        err = RunStopped(stop.received)
+        write_status(run_dir, "stopped", signal=err.signal_name, error=str(err), iteration=trainer.iteration,
+                     global_step=trainer.global_step, failed_seeds=trainer._failed_json())
+        raise err
     if trainer.iteration >= cfg.num_iterations:
         save_checkpoint(run_dir / "model.pt", trainer.payload())
         write_status(run_dir, "done", iteration=trainer.iteration, global_step=trainer.global_step,
