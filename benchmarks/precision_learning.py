@@ -62,12 +62,15 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     import torch
 
-    torch.set_num_threads(1)
+    from sensorppo.util import configure_threads
+
+    threads = configure_threads()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     rows = [run_one(args.out, enc, prec, args.steps, args.seeds)
             for enc in args.encoders for prec in ("fp32", "bf16")]
-    print(f"CPU: {cpu_model()}; torch {torch.__version__}, 1 thread; {time.time() - t0:.0f} s in all")
+    plural = "s" if threads > 1 else ""
+    print(f"CPU: {cpu_model()}; torch {torch.__version__}, {threads} thread{plural}; {time.time() - t0:.0f} s in all")
     print("| encoder | precision | last-50-episode return per seed | mean | steps/s | update s/iter |")
     print("|---|---|---|---:|---:|---:|")
     for r in rows:

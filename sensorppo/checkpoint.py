@@ -9,7 +9,6 @@ format, so evaluation can load either.
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ import torch
 from sensorppo.agent import Agent
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, to_cpu
+from sensorppo.util import atomic_write
 
 FORMAT_VERSION = 1
 
@@ -27,9 +27,8 @@ FORMAT_VERSION = 1
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """``torch.save`` to a temporary file, then rename: a kill never leaves a torn checkpoint."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format_version": FORMAT_VERSION, **to_cpu(payload)}, tmp)
-    os.replace(tmp, path)
+    data = {"format_version": FORMAT_VERSION, **to_cpu(payload)}
+    atomic_write(path, lambda tmp: torch.save(data, tmp))
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

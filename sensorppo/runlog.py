@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import csv
-import datetime as _dt
 import json
-import os
 import sys
 import time
 from collections import deque
@@ -13,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from sensorppo.util import atomic_write, atomic_write_text, fmt_duration, utc_timestamp
 
 METRIC_COLUMNS = [
     "iteration", "seed", "global_step", "episodic_return", "episodic_length", "episodes",
@@ -22,20 +22,13 @@ METRIC_COLUMNS = [
 EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write via a temporary file and rename, so a kill never leaves a half-written file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_status(run_dir: Path, state: str, **fields: Any) -> None:
     """``RUN_DIR/status.json``: running | stopped | done | failed, with progress and any error."""
     path = run_dir / "status.json"
     prev = json.loads(path.read_text()) if path.exists() else {}
     prev.update(fields)
     prev["state"] = state
-    prev["updated"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    prev["updated"] = utc_timestamp()
     prev.setdefault("error", None)
     prev.setdefault("traceback", None)
     atomic_write_text(path, json.dumps(prev, indent=2) + "\n")
@@ -51,12 +44,14 @@ def truncate_csv(path: Path, keep) -> None:
     if fields is None:
         return
     kept = [r for r in rows if keep(r)]
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(fields))
-        w.writeheader()
-        w.writerows(kept)
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(fields))
+            w.writeheader()
+            w.writerows(kept)
+
+    atomic_write(path, write)
 
 
 class CsvAppender:
@@ -137,7 +132,7 @@ class RunLogger:
         print(
             f"[{iteration:>4}/{num_iterations}] step {global_step:>9,}/{self.total_steps:,} per seed | "
             f"{sps:7.0f} steps/s (all {len(self.seeds)} seeds) | recent return {ret} | "
-            f"left {_fmt_time(left)}",
+            f"left {fmt_duration(left)}",
             file=sys.stderr,
             flush=True,
         )
@@ -147,10 +142,3 @@ class RunLogger:
         self.episodes.close()
         if self.tb is not None:
             self.tb.close()
-
-
-def _fmt_time(seconds: float) -> str:
-    seconds = int(max(seconds, 0))
-    h, rem = divmod(seconds, 3600)
-    m, s = divmod(rem, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"

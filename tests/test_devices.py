@@ -14,11 +14,11 @@ import pandas as pd
 import pytest
 import torch
 
+from sensorppo.analysis.evaluate import evaluate_run
 from sensorppo.checkpoint import load_checkpoint, load_run
 from sensorppo.config import TrainConfig
 from sensorppo.devices import ROLLOUT_ON_DEVICE, resolve_device, resolve_rollout_device, to_cpu
 from sensorppo.encoders import EncoderConfig, build_encoder, known_encoders
-from sensorppo.evaluate import evaluate_run
 from sensorppo.nn.ensemble import SeedInit
 from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.train import train

@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from sensorppo.analysis.evaluate import EVAL_COLUMNS, evaluate_run, make_eval_pipeline, run_episodes
 from sensorppo.checkpoint import load_run
 from sensorppo.config import TrainConfig
-from sensorppo.evaluate import EVAL_COLUMNS, evaluate_run, make_eval_pipeline, run_episodes
 from sensorppo.train import train
 
 

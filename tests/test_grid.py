@@ -2,7 +2,7 @@
 GPU flags (validation, per-process assignment, Ray/Slurm requests, the dry run's device) on CPU only.
 
 Every training job here is tiny (Pendulum-v1, 64-step rollouts, hidden size 16, one eval episode) and
-runs the real sensorppo.train.train / sensorppo.evaluate.evaluate_run.
+runs the real sensorppo.train.train / sensorppo.analysis.evaluate.evaluate_run.
 """
 
 from __future__ import annotations

@@ -7,10 +7,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sensorppo import cli, report
-from sensorppo import stats as S
-from sensorppo.config import TrainConfig
-from sensorppo.report_claims import (
+from sensorppo import cli
+from sensorppo.analysis import report
+from sensorppo.analysis import stats as S
+from sensorppo.analysis.claims import (
     BELOW_BEST,
     BEST,
     FAILS,
@@ -28,6 +28,7 @@ from sensorppo.report_claims import (
     compare,
     place,
 )
+from sensorppo.config import TrainConfig
 
 ENVS = ("Hopper-v4", "HalfCheetah-v4")
 ENCODERS = ("mlp", "gru", "transformer")
@@ -256,7 +257,7 @@ def test_report_command_honours_n_resamples(tmp_path, monkeypatch):
         for cond in CONDITIONS:
             _write_run(tmp_path / f"{enc}-{cond}", "Hopper-v4", enc, cond, rng)
     seen = []
-    check = S._check_common  # every bootstrap in sensorppo.stats passes its resample count through here
+    check = S._check_common  # every bootstrap in sensorppo.analysis.stats passes its resample count through here
 
     def spy(confidence, n_resamples):
         seen.append(n_resamples)

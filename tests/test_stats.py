@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import trim_mean
 
-from sensorppo import stats as S
+from sensorppo.analysis import stats as S
 
 SMALL = 400  # resamples: enough for stable intervals on these tiny samples, fast
 
@@ -129,7 +129,7 @@ def test_bad_input_is_rejected_with_a_clear_message():
 
 
 def test_single_episode_gives_a_point_interval():
-    from sensorppo.stats import median_ci_pooled
+    from sensorppo.analysis.stats import median_ci_pooled
 
     est = median_ci_pooled([[42.0]])
     assert (est.estimate, est.low, est.high) == (42.0, 42.0, 42.0)

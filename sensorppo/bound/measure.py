@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rng
+from sensorppo.failure import FailureParams, MaskProcess, apply_mask
+from sensorppo.seeds import failure_rng
 
 RolloutFn = Callable[[int, bool], np.ndarray]
 """``rollout_fn(env_seed, masked) -> rewards [T]`` of one episode from the start ``env_seed`` gives."""

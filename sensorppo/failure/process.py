@@ -1,4 +1,8 @@
-"""Simulation of one environment's mask process with its own random generator."""
+"""Simulation of one environment's mask process with its own random generator.
+
+The generators themselves (``failure_rng``, ``episode_failure_rng``) are derived in
+:mod:`sensorppo.seeds` and importable from here too.
+"""
 
 from __future__ import annotations
 
@@ -8,36 +12,11 @@ from typing import Any
 import numpy as np
 
 from sensorppo.failure.model import FailureParams
+from sensorppo.seeds import episode_failure_rng, failure_rng
+
+__all__ = ["START_MODES", "MaskProcess", "episode_failure_rng", "failure_rng"]
 
 START_MODES = ("stationary", "all_up")
-
-# Domain tag mixed into the seed so failure streams never coincide with ``default_rng(seed)`` streams
-# (which gymnasium uses to seed environments).
-_FAILURE_DOMAIN = 0x5E45
-
-
-def failure_rng(seed: int, stream: int = 0) -> np.random.Generator:
-    """The failure generator of run seed ``seed``; ``stream`` tells apart processes sharing a seed."""
-    if seed < 0 or stream < 0:
-        raise ValueError(f"seed and stream must be >= 0, got seed={seed}, stream={stream}")
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), _FAILURE_DOMAIN,
-                                                                        int(stream)])))
-
-
-# A second domain tag for evaluation streams, so they never coincide with any training stream.
-_EVAL_DOMAIN = 0xE7A1
-
-
-def episode_failure_rng(eval_seed: int, train_seed: int, episode: int) -> np.random.Generator:
-    """The failure generator of one evaluation episode, keyed by (evaluation seed, training seed, episode).
-
-    Giving every evaluation episode its own stream makes the k-th episode of every policy face the same
-    masks (common random numbers): one stream per env would drift apart as soon as episode lengths differ.
-    """
-    if min(eval_seed, train_seed, episode) < 0:
-        raise ValueError(f"eval_seed, train_seed and episode must be >= 0, got {eval_seed}, {train_seed}, {episode}")
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(
-        [int(eval_seed), _EVAL_DOMAIN, int(train_seed), int(episode)])))
 
 
 class MaskProcess:

@@ -26,6 +26,7 @@ from typing import Any
 
 from sensorppo.grid.gpus import GpuSlots
 from sensorppo.grid.jobs import Job, run_job
+from sensorppo.util import thread_count
 
 BACKENDS = ("local", "ray", "slurm")
 SLURM_CLUSTERS = ("slurm", "local", "debug")
@@ -175,7 +176,8 @@ class RayBackend(Backend):
         self.local_instance = False  # a Ray instance started here, whose GPUs are this machine's
         if not ray.is_initialized():
             _package_on_pythonpath()
-            os.environ.setdefault("OMP_NUM_THREADS", "1")
+            # Ray sizes its workers' OpenMP pools from this unless it is set.
+            os.environ.setdefault("OMP_NUM_THREADS", str(thread_count()))
             if address:
                 ray.init(address=address)
             else:  # a local instance sized like the local backend

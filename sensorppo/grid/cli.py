@@ -84,7 +84,7 @@ class GridArgs:
     slurm_gres: str | None = None
     """Raw Slurm --gres of each job (gpu:a100:1, shard:1); it replaces the --gpus-per-job request."""
     report: bool = True
-    """Write the report over the grid directory at the end (sensorppo.report.write_report)."""
+    """Write the report over the grid directory at the end (sensorppo.analysis.report.write_report)."""
     poll: float = 1.0
     """Seconds between polls of the running jobs."""
     progress_every: float = 30.0
@@ -189,7 +189,7 @@ def check_gpu_args(args: GridArgs, spec: GridSpec, jobs: list[Job]) -> list[str]
 
 def _write_report(out: Path) -> None:
     try:
-        from sensorppo.report import write_report
+        from sensorppo.analysis.report import write_report
 
         write_report(out)
         print(f"[grid] report written over {out}")

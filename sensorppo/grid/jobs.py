@@ -1,7 +1,7 @@
 """The one job function every backend runs, and the ``job.json`` record it keeps.
 
 A job trains the seeds of one (env, encoder, failure) cell in one process with
-:func:`sensorppo.train.train` and then evaluates them with :func:`sensorppo.evaluate.evaluate_run`.
+:func:`sensorppo.train.train` and then evaluates them with :func:`sensorppo.analysis.evaluate.evaluate_run`.
 Its directory is an ordinary run directory plus:
 
 - ``job.json``: state (pending | running | done | failed), attempts, start/end times, error and
@@ -19,7 +19,6 @@ makes the named jobs SIGKILL their own process as soon as their first checkpoint
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import fcntl
 import json
 import os
@@ -31,6 +30,8 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from sensorppo.util import atomic_write_text, configure_threads, utc_timestamp
 
 JOB_FILE = "job.json"
 LOCK_FILE = ".job.lock"
@@ -63,10 +64,6 @@ class Job:
         return int(self.config["total_steps"]) * self.num_seeds
 
 
-def now_iso() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-
-
 # ---------------------------------------------------------------- records
 
 
@@ -84,12 +81,11 @@ def read_record(run_dir: str | Path) -> dict[str, Any] | None:
 
 
 def write_record(run_dir: str | Path, record: dict[str, Any]) -> None:
-    """Write ``job.json`` atomically (temporary file + rename)."""
+    """Write ``job.json`` atomically; the grid and the job process both write it, so each process
+    uses a temporary file of its own."""
     path = Path(run_dir) / JOB_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(record, indent=2, sort_keys=True) + "\n", per_process=True)
 
 
 def update_record(run_dir: str | Path, **changes: Any) -> dict[str, Any]:
@@ -250,12 +246,9 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
     Resumes from ``checkpoints/last.pt`` when it exists, evaluates only when training already finished.
     Returns the final record (``state`` done or failed; ``busy`` when another process holds the job).
     """
-    # One thread per worker: more threads per process are several times slower on small models.
-    os.environ["OMP_NUM_THREADS"] = "1"
-    os.environ.setdefault("MKL_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
+    # The entry point of every job process (local, Ray, Slurm): SENSORPPO_THREADS, default 1 (more
+    # threads per process are several times slower on small models).
+    configure_threads()
 
     run_dir = Path(job.run_dir)
     lock = _try_lock(run_dir)
@@ -269,7 +262,7 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
         started = time.time()
         record: dict[str, Any] = {
             "name": job.name, "state": "running", "attempts": int(previous.get("attempts", 0)) + 1,
-            "started": now_iso(), "ended": None, "duration_s": None, "error": None, "traceback": None,
+            "started": utc_timestamp(), "ended": None, "duration_s": None, "error": None, "traceback": None,
             "signal": None, "exit_code": None, "backend": backend, "host": socket.gethostname(),
             "pid": os.getpid(), "resumed_from_step": None, "history": history[-10:],
             # The GPU(s) the backend gave this process (None: not set, the process sees every GPU).
@@ -286,7 +279,7 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
                 record["error"] = f"{type(err).__name__}: {err}"
                 record["traceback"] = traceback.format_exc()
                 print(record["traceback"], flush=True)
-        record["ended"] = now_iso()
+        record["ended"] = utc_timestamp()
         record["duration_s"] = round(time.time() - started, 3)
         write_record(run_dir, record)
         return record
@@ -318,7 +311,7 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
         if stop_watch is not None:
             stop_watch.set()
     if job.eval_episodes > 0:
-        from sensorppo.evaluate import evaluate_run
+        from sensorppo.analysis.evaluate import evaluate_run
 
         evaluate_run(run_dir, eval_failures=list(job.eval_failures), episodes=job.eval_episodes,
                      eval_seed=job.eval_seed)

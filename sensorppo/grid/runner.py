@@ -17,7 +17,8 @@ from typing import Any
 
 from sensorppo.grid.backends import Backend, Finished
 from sensorppo.grid.gpus import MeasureDevice, measure_device
-from sensorppo.grid.jobs import Job, classify, now_iso, read_json, read_record, update_record
+from sensorppo.grid.jobs import Job, classify, read_json, read_record, update_record
+from sensorppo.util import fmt_duration, utc_timestamp
 
 # ---------------------------------------------------------------- planning
 
@@ -52,13 +53,6 @@ def plan_jobs(jobs: list[Job], retry_failed: bool = False) -> Plan:
 
 
 # ---------------------------------------------------------------- progress
-
-
-def fmt_duration(seconds: float) -> str:
-    seconds = int(max(seconds, 0))
-    h, rem = divmod(seconds, 3600)
-    m, s = divmod(rem, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
 def _job_steps(job: Job) -> int:
@@ -96,7 +90,7 @@ class GridLog:
         self.echo = echo
 
     def __call__(self, message: str, echo: bool = True) -> None:
-        line = f"{now_iso()} {message}"
+        line = f"{utc_timestamp()} {message}"
         with self.path.open("a") as f:
             f.write(line + "\n")
         if echo:
@@ -145,7 +139,7 @@ def _record_finish(fin: Finished, log: GridLog) -> tuple[str, str | None]:
     if fin.error is not None and record.get("state") not in ("done", "failed"):
         # The process died before the job could write its own end: say how.
         record = update_record(fin.job.run_dir, state="failed", error=fin.error, signal=fin.signal,
-                               exit_code=fin.exit_code, ended=now_iso(), traceback=None)
+                               exit_code=fin.exit_code, ended=utc_timestamp(), traceback=None)
     state = record.get("state", "failed")
     error = record.get("error") or fin.error
     if state == "done":
@@ -173,12 +167,12 @@ def run_plan(plan: Plan, backend: Backend, out: Path, total_jobs: int, *,
         kind = plan.kinds.get(job.name, "pending")
         record = read_record(job.run_dir) or {}
         if record.get("attempts"):  # keep the last attempt's outcome until the job starts again
-            update_record(job.run_dir, queued=now_iso())
+            update_record(job.run_dir, queued=utc_timestamp())
         else:
-            update_record(job.run_dir, name=job.name, state="pending", queued=now_iso(), attempts=0)
+            update_record(job.run_dir, name=job.name, state="pending", queued=utc_timestamp(), attempts=0)
         log(f"queued  {job.name} ({kind})", echo=False)
     progress = Progress(plan.run, total_jobs, len(plan.done))
-    submitted_at = now_iso()
+    submitted_at = utc_timestamp()
     started: set[str] = set()
     last_progress = time.monotonic()
     done_count = 0
@@ -263,12 +257,9 @@ def row_text(r: dict[str, Any]) -> str:
 
 def _measure(job: Job, steps: int, device: str = "cpu") -> tuple[float, float]:
     """Train ``job``'s config on ``device`` for 2 short iterations; (process steps/s, rollout steps/s) of the 2nd."""
-    import torch
-
     from sensorppo.config import TrainConfig
     from sensorppo.train import train
 
-    torch.set_num_threads(1)
     cfg = TrainConfig.from_dict(job.config)
     mb = max(1, round(cfg.num_minibatches * steps / cfg.num_steps))  # keep the minibatch size
     while steps % mb:

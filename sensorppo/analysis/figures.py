@@ -1,7 +1,8 @@
 """Figures drawn from stored tables only (evaluation returns, training metrics, retention).
 
 Nothing here trains or evaluates: every function reads a pandas table and writes a PNG and a PDF.
-Encoders keep one order and one color across figures, so a figure can be read beside another.
+Encoders keep one order, name and colour across figures (:mod:`sensorppo.analysis.names`), so a
+figure can be read beside another.
 """
 
 from __future__ import annotations
@@ -18,52 +19,15 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.ticker import EngFormatter  # noqa: E402
 
-from sensorppo import stats  # noqa: E402
-
-ENCODER_ORDER = ("mlp", "gru", "lstm", "lru", "transformer", "gtrxl", "units", "mamba", "linoss")
-ENCODER_LABELS = {
-    "mlp": "MLP", "gru": "GRU", "lstm": "LSTM", "lru": "LRU", "transformer": "Transformer",
-    "gtrxl": "GTrXL", "units": "UniTS", "mamba": "Mamba", "linoss": "LinOSS",
-}
-# Paper order: task complexity roughly increasing.
-ENV_ORDER = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4")
-FULL = "none"
-_PALETTE = plt.get_cmap("tab10").colors
-
-
-def encoder_order(names: Iterable[str]) -> list[str]:
-    """Known encoders in the fixed order, then any others alphabetically."""
-    names = set(names)
-    return [e for e in ENCODER_ORDER if e in names] + sorted(names - set(ENCODER_ORDER))
-
-
-def env_order(names: Iterable[str]) -> list[str]:
-    """Paper environments in the paper's order, then any others alphabetically."""
-    names = set(names)
-    return [e for e in ENV_ORDER if e in names] + sorted(names - set(ENV_ORDER))
-
-
-def condition_order(names: Iterable[str]) -> list[str]:
-    """Failure conditions with full observability ("none") first, then the others alphabetically."""
-    names = set(names)
-    return ([FULL] if FULL in names else []) + sorted(names - {FULL})
-
-
-def encoder_label(name: str) -> str:
-    return ENCODER_LABELS.get(name, name)
-
-
-def encoder_color(name: str) -> tuple[float, float, float]:
-    """A fixed color per encoder (known encoders by position, others by a stable hash of the name)."""
-    if name in ENCODER_ORDER:
-        return _PALETTE[ENCODER_ORDER.index(name) % len(_PALETTE)]
-    return _PALETTE[sum(map(ord, name)) % len(_PALETTE)]
-
-
-def condition_title(failure: str, verb: str = "") -> str:
-    """Panel title: "full observability" or "partial observability (<failure preset>)", after ``verb``."""
-    what = "full observability" if failure == FULL else f"partial observability ({failure})"
-    return f"{verb} {what}".strip()
+from sensorppo.analysis import stats  # noqa: E402
+from sensorppo.analysis.names import (  # noqa: E402
+    condition_order,
+    condition_title,
+    encoder_color,
+    encoder_label,
+    encoder_order,
+    env_order,
+)
 
 
 def save_figure(fig: plt.Figure, path: Path | str) -> list[Path]:
@@ -125,7 +89,7 @@ def violin_figure(
     train_failure); a name shows the agents trained under that condition, evaluated under every
     condition. Black markers: pooled median with its 95% percentile bootstrap CI, read from ``summary``
     (columns env, encoder, train_failure, eval_failure, median, median_low, median_high) when given,
-    computed with :func:`sensorppo.stats.median_ci_pooled` otherwise.
+    computed with :func:`sensorppo.analysis.stats.median_ci_pooled` otherwise.
     """
     _require(eval_df, ["env", "encoder", "train_failure", "eval_failure", "seed", "return"], "eval table")
     if train_failure is None:

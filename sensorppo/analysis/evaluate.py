@@ -2,10 +2,10 @@
 
 - Actions are the policy mean; the training normalization statistics are loaded and frozen.
 - The encoder's memory is reset at each episode start (through the episode-start flags).
-- Evaluation seeds are fixed and distinct from training seeds: training seed ``s`` is evaluated on env
-  seed ``eval_seed + s``, and its k-th evaluation episode draws its failures from a stream of its own,
-  keyed by ``(eval_seed, s, k)``, so the k-th episode of every encoder faces the same masks however long
-  the earlier episodes lasted (common random numbers).
+- Evaluation seeds are fixed and distinct from training seeds (:mod:`sensorppo.seeds`): training seed
+  ``s`` is evaluated on env seed ``eval_seed + s``, and its k-th evaluation episode draws its failures
+  from a stream of its own, keyed by ``(eval_seed, s, k)``, so the k-th episode of every encoder faces
+  the same masks however long the earlier episodes lasted (common random numbers).
 - Seeds that failed during training (``failed_seeds`` in status.json) are left out.
 - Per-episode returns and lengths go to ``RUN_DIR/eval.csv`` (rows of re-evaluated conditions replaced).
 """
@@ -22,7 +22,8 @@ import torch
 from sensorppo.checkpoint import LoadedRun, load_run
 from sensorppo.envs.pipeline import EnvPipeline
 from sensorppo.failure import get_preset
-from sensorppo.failure.process import episode_failure_rng
+from sensorppo.seeds import episode_failure_rng, eval_env_seed
+from sensorppo.util import atomic_write
 
 EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length"]
 DEFAULT_EVAL_FAILURES = ("none", "paper")
@@ -31,7 +32,7 @@ DEFAULT_EVAL_FAILURES = ("none", "paper")
 def make_eval_pipeline(run: LoadedRun, eval_failure: str, eval_seed: int) -> EnvPipeline:
     """Envs for evaluating ``run`` under ``eval_failure``, with its training statistics frozen."""
     cfg = run.config
-    seeds = [eval_seed + s for s in cfg.seeds]
+    seeds = [eval_env_seed(eval_seed, s) for s in cfg.seeds]
     settings = cfg.failure_settings.under(eval_failure)  # the trained group layout carries over
     params = settings.resolve()
 
@@ -90,7 +91,6 @@ def evaluate_run(
 
     ``device`` (cpu, cuda, cuda:N, auto) is where the policy runs; the results do not depend on where the
     run was trained."""
-    torch.set_num_threads(1)
     run_dir = Path(run_dir)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -121,9 +121,7 @@ def evaluate_run(
     if path.exists():
         old = pd.read_csv(path)
         table = pd.concat([old[~old.eval_failure.isin(conditions)], table], ignore_index=True)
-    tmp = path.with_name("eval.csv.tmp")
-    table.to_csv(tmp, index=False)
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: table.to_csv(tmp, index=False))
     return table
 
 

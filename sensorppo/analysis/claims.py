@@ -18,10 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from sensorppo import figures, stats
-from sensorppo.figures import condition_order, encoder_label, env_order
+from sensorppo.analysis import stats
+from sensorppo.analysis.names import FULL, condition_order, encoder_label, encoder_order, env_order
 
-FULL = "none"
 CELL = ["env", "encoder", "train_failure", "eval_failure"]
 RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
                      "n_seeds_partial", "n_seeds_full"]
@@ -224,9 +223,8 @@ def _sorted(df: pd.DataFrame) -> pd.DataFrame:
     """Rows in the figures' order: env, train condition, eval condition, encoder."""
     if df.empty:
         return df
-    ranks = {"env": figures.env_order, "encoder": figures.encoder_order,
-             "train_failure": figures.condition_order, "eval_failure": figures.condition_order,
-             "condition": figures.condition_order}
+    ranks = {"env": env_order, "encoder": encoder_order, "train_failure": condition_order,
+             "eval_failure": condition_order, "condition": condition_order}
     keys = [k for k in ("env", "train_failure", "eval_failure", "condition", "encoder") if k in df.columns]
     order = {k: {v: i for i, v in enumerate(ranks[k](df[k]))} for k in keys}
     return df.sort_values(keys, key=lambda col: col.map(order[col.name])).reset_index(drop=True)
@@ -470,7 +468,7 @@ def check_ant_hardest(retention: pd.DataFrame, cond: str) -> Claim:
     rows, hits = [], []
     ret = _matched_retention(retention, cond)
     ret = ret[np.isfinite(ret["low"].astype(float)) & np.isfinite(ret["high"].astype(float))]
-    for enc in figures.encoder_order(ret["encoder"]):
+    for enc in encoder_order(ret["encoder"]):
         g = ret[ret["encoder"] == enc].set_index("env")
         ants = [e for e in g.index if _env_base(e) == HARDEST_ENV]
         others = [e for e in g.index if _env_base(e) != HARDEST_ENV]

@@ -3,9 +3,9 @@
 ``write_report(root)`` walks every run directory under ``root`` (a directory holding config.json),
 reads what each holds (a failed, unfinished or empty run is listed with its state, never fatal; so is
 a seed that failed inside a finished run, whose rows are left out of the statistics),
-computes the tables with :mod:`sensorppo.stats`, draws the figures from those tables with
-:mod:`sensorppo.figures`, checks the paper's claims with :mod:`sensorppo.report_claims`, and writes
-report.md, a self-contained report.html, figures/ and tables/ (CSV) under ``root``.
+computes the tables with :mod:`sensorppo.analysis.stats`, draws the figures from those tables with
+:mod:`sensorppo.analysis.figures`, checks the paper's claims with :mod:`sensorppo.analysis.claims`, and
+writes report.md, a self-contained report.html, figures/ and tables/ (CSV) under ``root``.
 """
 
 from __future__ import annotations
@@ -17,23 +17,23 @@ import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from sensorppo import figures
-from sensorppo.failure.settings import OVERRIDE_NAMES
-from sensorppo.report_claims import (
+from sensorppo.analysis import figures
+from sensorppo.analysis.claims import (
     CELL,
-    FULL,
     TIE_RULE,
     check_claims,
     evaluation_summary,
     probability_of_improvement_table,
     retention_table,
 )
+from sensorppo.analysis.names import FULL
+from sensorppo.failure.settings import OVERRIDE_NAMES
+from sensorppo.util import utc_timestamp
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
 FAILURE_OVERRIDES = OVERRIDE_NAMES
@@ -312,7 +312,7 @@ def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) 
     seed_note = f"; {n_failed_seeds} failed seeds inside them" if n_failed_seeds else ""
     b: list[Block] = [
         Block("h1", f"sensorppo report: {root}"),
-        Block("p", f"Generated {datetime.now(UTC).isoformat(timespec='seconds')}; {len(records)} run "
+        Block("p", f"Generated {utc_timestamp()}; {len(records)} run "
                    f"directories ({', '.join(f'{v} {k}' for k, v in states.items()) or 'none'}{seed_note})."
                    " Full observability = failure condition 'none'; any other condition is partial."),
         Block("h2", "Runs"), Block("table", runs),
@@ -445,7 +445,7 @@ def render_html(blocks: Sequence[Block], title: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
-    """Command line: ``python -m sensorppo.report DIR [--out DIR] [--n-resamples N] [--seed S]``."""
+    """Command line: ``python -m sensorppo.analysis.report DIR [--out DIR] [--n-resamples N] [--seed S]``."""
     parser = argparse.ArgumentParser(prog="sensorppo report", description=__doc__.splitlines()[0])
     parser.add_argument("root", type=Path, help="directory holding run directories")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: ROOT)")
