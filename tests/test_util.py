@@ -95,8 +95,7 @@ def test_library_code_leaves_the_thread_count_alone(tmp_path):
     """Only util.configure_threads sets threads; train, evaluate and the Trainer use whatever is set."""
     callers = sorted(str(p.relative_to(PACKAGE)) for p in PACKAGE.rglob("*.py")
                      if "set_num_threads" in p.read_text())
-    # bound/run_session.py (open_run) still sets its own count; listed so that a new caller fails here.
-    assert callers == ["bound/run_session.py", "util.py"]
+    assert callers == ["util.py"]
 
     from sensorppo.config import TrainConfig
     from sensorppo.train import Trainer, check_config

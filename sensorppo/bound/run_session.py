@@ -207,7 +207,6 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
     from sensorppo.envs.pipeline import make_env
 
     args = args if args is not None else BoundArgs()
-    torch.set_num_threads(1)  # small batches: more threads only contend (several times slower here)
     loader = load if load is not None else _default_load()
     loaded = loader(run_dir, which=args.which) if args.device == "cpu" else loader(run_dir, which=args.which,
                                                                                     device=args.device)
