@@ -24,7 +24,9 @@ commands:
   report     collect every run under DIR into report.md / report.html with figures and claim checks
   grid       run an experiment grid (local process pool, Ray or Slurm), resumable
   bound      the robustness bound (Theorem 5.1) from constants or from a trained run
-  failure    print a failure preset's closed forms (pi_x, effective rates, mixing times)
+  failure    print a failure condition's closed forms (pi_x, effective rates, mixing times); --plot draws it
+  export     export one seed of a run as a standalone ONNX or TorchScript model (normalization baked in)
+  info       what a run is: env, encoder, failure, seeds, progress, recent returns, evaluation, failed seeds
 
 `sensorppo COMMAND --help` lists every option of a command.
 """
@@ -37,7 +39,8 @@ class EvaluateArgs:
     run_dir: Annotated[str, tyro.conf.Positional]
     """The run directory to evaluate."""
     failure: tuple[str, ...] = ("none", "paper")
-    """Failure conditions to evaluate under (presets), e.g. --failure none paper fast-group."""
+    """Failure conditions to evaluate under (presets, optionally with modifiers), e.g. --failure none paper
+    fast-group paper+hold."""
     episodes: int = 100
     """Episodes per seed and condition."""
     eval_seed: int = 1_000_000
@@ -61,11 +64,39 @@ class ReportArgs:
 
 @dataclass(frozen=True)
 class FailureArgs:
-    """Print the closed forms of a failure preset (with optional overrides)."""
+    """Print the closed forms of a failure condition (with optional overrides); --plot draws its masks."""
 
     settings: Annotated[FailureSettings, tyro.conf.arg(name="")] = FailureSettings()
-    obs_dim: int = 11
-    """Observation size, for the exact mixing time (Hopper-v4: 11)."""
+    obs_dim: int | None = None
+    """Observation size, for the exact mixing time (default: the --env's, else 11 as for Hopper-v4)."""
+    plot: str | None = None
+    """Write a figure to this file (PNG, PDF, SVG by its suffix): one episode's mask as a sensors x time
+    heatmap with the groups marked, and the outage-length histogram against the exact law and eq. 2's."""
+    steps: int = 1000
+    """With --plot: steps of the episode drawn."""
+    hist_steps: int = 100_000
+    """With --plot: steps simulated for the outage-length histogram."""
+    seed: int = 0
+    """With --plot: seed of the simulated masks."""
+
+    def observation_size(self) -> int:
+        """--obs-dim, else the env's observation size, else 11."""
+        if self.obs_dim is not None:
+            if self.obs_dim < 1:
+                raise ValueError(f"obs_dim must be >= 1, got {self.obs_dim}")
+            return self.obs_dim
+        env = self.settings.env
+        if env is None:
+            return 11
+        from sensorppo.failure.layouts import LAYOUTS
+
+        if env in LAYOUTS:
+            return LAYOUTS[env].dim
+        from sensorppo.envs.pipeline import make_env
+
+        made = make_env(env)
+        made.close()
+        return int(made.observation_space.shape[0])
 
 
 def _train(args: list[str]) -> int:
@@ -114,12 +145,40 @@ def _failure(args: list[str]) -> int:
     import json
 
     a = tyro.cli(FailureArgs, args=args, prog="sensorppo failure")
-    print(json.dumps(a.settings.resolve().describe(a.obs_dim), indent=2, default=str))
+    obs_dim = a.observation_size()
+    params = a.settings.resolve(obs_dim)
+    info = params.describe(obs_dim)
+    if a.settings.condition != a.settings.preset:
+        info = {"condition": a.settings.condition, **info}
+    print(json.dumps(info, indent=2, default=str))
+    if a.plot is not None:
+        from sensorppo.failure.plot import plot_failure
+        from sensorppo.failure.settings import describe_settings
+
+        for name in ("steps", "hist_steps"):
+            if getattr(a, name) < 2:
+                raise ValueError(f"{name} must be >= 2, got {getattr(a, name)}")
+        where = f" on {a.settings.env}" if a.settings.env else ""
+        path = plot_failure(params, obs_dim, a.plot, steps=a.steps, hist_steps=a.hist_steps, seed=a.seed,
+                            start=a.settings.start, title=f"{describe_settings(a.settings)}{where}, d = {obs_dim}")
+        print(f"figure: {path.resolve()}")
     return 0
 
 
+def _export(args: list[str]) -> int:
+    from sensorppo.deploy.cli import ExportArgs, main_export
+
+    return main_export(tyro.cli(ExportArgs, args=args, prog="sensorppo export"))
+
+
+def _info(args: list[str]) -> int:
+    from sensorppo.deploy.cli import InfoArgs, main_info
+
+    return main_info(tyro.cli(InfoArgs, args=args, prog="sensorppo info"))
+
+
 COMMANDS = {"train": _train, "evaluate": _evaluate, "report": _report, "grid": _grid, "bound": _bound,
-            "failure": _failure}
+            "failure": _failure, "export": _export, "info": _info}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from sensorppo.encoders.base import EncoderConfig
-from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings
+from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, parse_condition, resolve_mask_visible
 from sensorppo.ppo.config import PPOConfig, validate_ppo
 
 PRESETS = ("paper", "cleanrl")
@@ -39,7 +39,9 @@ class TrainConfig(PPOConfig):
     """Architecture preset: paper (shared encoder -> actor/critic heads, mask appended) or cleanrl
     (CleanRL's separate 64-64 tanh actor and critic on the observation only)."""
     failure: str = "paper"
-    """Sensor-failure preset: none, paper, fast-individual, fast-group, mixed, slow-recovery."""
+    """Sensor-failure condition: a preset (none, paper, fast-individual, fast-group, mixed, slow-recovery,
+    iid-dropout, flicker, velocity-only, position-only), optionally with +hold, +noise, +drift, +hidden
+    (e.g. paper+hold; docs/failure-model.md)."""
     p_fail: float | None = None
     """Override the preset's per-sensor failure probability."""
     p_recover: float | None = None
@@ -56,6 +58,19 @@ class TrainConfig(PPOConfig):
     """Failure-chain state at each episode start: a stationary draw, or every sensor up."""
     append_mask: bool | None = None
     """Append the 0/1 sensor mask to the observation (default: True for paper, False for cleanrl)."""
+    fault: Literal["zero", "hold", "noise", "drift"] = "zero"
+    """What a failed sensor reports: zero (0), hold (its last healthy reading), noise (reading plus Gaussian
+    noise of scale fault_scale), drift (reading plus a bias growing while it is down). A condition's
+    +hold/+noise/+drift sets it too."""
+    fault_scale: float = 0.1
+    """noise: standard deviation; drift: step of the random walk or slope of the ramp (normalized units)."""
+    drift_kind: Literal["walk", "ramp"] = "walk"
+    """drift: a random walk (step fault_scale) or a linear ramp (fault_scale per step)."""
+    drift_reset: bool = True
+    """drift: clear the bias when the sensor recovers (False: keep it for its next fault)."""
+    mask_visible: bool = True
+    """The failure-side switch of the mask: False (or a condition's +hidden) hides it from the policy. True
+    leaves it to append_mask and the preset; append_mask True with a hidden mask is an error."""
     seed: int = 1
     """First seed; the run trains seeds seed .. seed + num_seeds - 1."""
     num_seeds: int = 1
@@ -113,16 +128,29 @@ class TrainConfig(PPOConfig):
 
     @property
     def failure_settings(self) -> FailureSettings:
-        """The training failure process: the preset, its overrides and the start mode."""
-        return FailureSettings(preset=self.failure, start=self.failure_start,
+        """The training failure process: the condition, its overrides, the start mode, the fault mode and
+        whether the mask is visible."""
+        return FailureSettings(preset=self.failure, start=self.failure_start, env=self.env, fault=self.fault,
+                               fault_scale=self.fault_scale, drift_kind=self.drift_kind,
+                               drift_reset=self.drift_reset, mask_visible=self.mask_appended,
                                **{name: getattr(self, name) for name in OVERRIDE_NAMES})
 
     @property
     def mask_appended(self) -> bool:
-        return self.append_mask if self.append_mask is not None else self.preset == "paper"
+        """Whether the policy sees the mask bits: append_mask, --no-mask-visible and a condition's +hidden
+        must agree where given; by default True for the paper preset, False for cleanrl."""
+        return resolve_mask_visible(default=self.preset == "paper", append_mask=self.append_mask,
+                                    mask_visible=None if self.mask_visible else False,
+                                    condition=parse_condition(self.failure).mask_visible)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        # Written only when set, so a run with the default fault and visibility keeps the config.json it had
+        # before these fields existed (and readers that predate them still load it).
+        for name in OPTIONAL_FIELDS:
+            if d[name] == _FIELD_DEFAULTS[name]:
+                del d[name]
+        return d
 
     def comparable(self) -> dict[str, Any]:
         """The fields that define the experiment (a resumed or rerun run must match these)."""
@@ -156,6 +184,11 @@ class TrainConfig(PPOConfig):
         return cls.from_dict(json.loads(Path(path).read_text()))
 
 
+OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible")
+"""Fields left out of ``to_dict`` at their defaults (see there)."""
+_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
+
+
 def _check(ok: bool, message: str) -> None:
     if not ok:
         raise ValueError(message)
@@ -163,7 +196,8 @@ def _check(ok: bool, message: str) -> None:
 
 def validate(cfg: TrainConfig) -> None:
     """Reject bad settings before any work starts, naming the field, its value and what is allowed."""
-    _ = cfg.failure_settings  # validates the preset name, the overrides and the start mode
+    _check(isinstance(cfg.mask_visible, bool), f"mask_visible must be True or False, got {cfg.mask_visible!r}")
+    _ = cfg.failure_settings  # validates the condition, the overrides, the start, fault and visibility
     _check(cfg.num_seeds >= 1, f"num_seeds must be >= 1, got {cfg.num_seeds}")
     _check(cfg.num_steps >= 1, f"num_steps must be >= 1, got {cfg.num_steps}")
     _check(

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import sys
 import time
@@ -55,21 +57,38 @@ def truncate_csv(path: Path, keep) -> None:
 
 
 class CsvAppender:
-    """Append rows to a CSV with a fixed header, flushing each write."""
+    """Append rows to a CSV with a fixed header, a whole write at a time.
+
+    Each batch of rows is formatted first and written with one ``write`` + flush; if that fails (a full
+    disk, say) the file is cut back to its last complete row, so it never holds half a line.
+    """
 
     def __init__(self, path: Path, columns: list[str]):
+        self.path = path
         new = not path.exists() or path.stat().st_size == 0
         if not new:  # a resumed run keeps the header its file was started with
             with path.open(newline="") as f:
                 columns = next(csv.reader(f), None) or columns
-        self.file = path.open("a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=columns, extrasaction="ignore")
+        self.columns = columns
+        self.file = path.open("ab")
         if new:
-            self.writer.writeheader()
+            self._write_text(",".join(columns) + "\r\n")
 
     def write(self, rows: list[dict[str, Any]]) -> None:
-        self.writer.writerows(rows)
-        self.file.flush()
+        buffer = io.StringIO()
+        csv.DictWriter(buffer, fieldnames=self.columns, extrasaction="ignore").writerows(rows)
+        self._write_text(buffer.getvalue())
+
+    def _write_text(self, text: str) -> None:
+        size = self.file.tell()
+        try:
+            self.file.write(text.encode())
+            self.file.flush()
+        except OSError as err:
+            with contextlib.suppress(OSError):
+                self.file.truncate(size)  # drop the partial line; earlier rows stay whole
+            raise OSError(err.errno, f"could not append to {self.path} ({err.strerror}); the rows written "
+                                     f"before are intact") from err
 
     def close(self) -> None:
         self.file.close()

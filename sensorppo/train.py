@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import shutil
+import sys
 import time
 import traceback
 from pathlib import Path
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sensorppo.checkpoint import build_agent, load_checkpoint, save_checkpoint
+from sensorppo.checkpoint import LAST, PREVIOUS, build_agent, load_resume_checkpoint, save_checkpoint
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders
@@ -28,6 +29,7 @@ from sensorppo.ppo.update import ppo_update
 from sensorppo.runlog import RunLogger, truncate_csv, write_status
 from sensorppo.seeds import env_seed, minibatch_rng, noise_generator
 from sensorppo.signals import RunStopped, StopSignals
+from sensorppo.util import read_json
 
 
 def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
@@ -72,7 +74,7 @@ def prepare_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
                              f"to start over")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "checkpoints").mkdir(exist_ok=True)
-    resuming = cfg.resume and (run_dir / "checkpoints" / "last.pt").exists()
+    resuming = cfg.resume and any((run_dir / "checkpoints" / n).exists() for n in (LAST, PREVIOUS))
     if not resuming:
         for name in ("metrics.csv", "episodes.csv", "model.pt", "eval.csv"):
             (run_dir / name).unlink(missing_ok=True)
@@ -109,6 +111,7 @@ class Trainer:
                                     self.agent.initial_state(1), device=self.rollout_device)
         self.iteration = 0
         self.global_step = 0
+        self.saved_iteration: int | None = None  # the iteration the newest checkpoint on disk holds
         self.next_obs = torch.as_tensor(self.pipeline.reset(), device=self.rollout_device)
         self.next_start = torch.ones(self.k, dtype=torch.bool, device=self.rollout_device)
         self.state = self.rollout_agent.initial_state(1)
@@ -128,6 +131,7 @@ class Trainer:
 
     def restore(self, data: dict) -> None:
         self.iteration, self.global_step = int(data["iteration"]), int(data["global_step"])
+        self.saved_iteration = None  # a fallback may have restored prev.pt: the next checkpoint rewrites both
         self.agent.load_state_dict(data["agent"])
         self.optimizer.load_state_dict(data["optimizer"])
         self.pipeline.load_state_dict(data["pipeline"])
@@ -151,7 +155,14 @@ class Trainer:
             self.rollout_agent.load_state_dict(self.agent.state_dict())
 
     def checkpoint(self) -> None:
-        save_checkpoint(self.run_dir / "checkpoints" / "last.pt", self.payload())
+        # The previous checkpoint is kept as prev.pt: a corrupt last.pt still leaves one to resume from.
+        save_checkpoint(self.run_dir / "checkpoints" / LAST, self.payload(), keep_previous=True)
+        self.saved_iteration = self.iteration
+
+    def checkpoint_if_needed(self) -> None:
+        """Checkpoint unless the last one already holds this iteration (keeps prev.pt one iteration back)."""
+        if self.saved_iteration != self.iteration:
+            self.checkpoint()
 
     # ---- one iteration ----
     def rollout(self) -> tuple[list[tuple[int, float, int]], float]:
@@ -286,7 +297,10 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
     run_dir, resuming = prepare_run_dir(cfg)
     trainer = Trainer(cfg, run_dir, params)
     if resuming:
-        trainer.restore(load_checkpoint(run_dir / "checkpoints" / "last.pt"))
+        done = (read_json(run_dir / "status.json") or {}).get("iteration")
+        data, message = load_resume_checkpoint(run_dir / "checkpoints", done)
+        print(message, file=sys.stderr, flush=True)
+        trainer.restore(data)
         step = trainer.global_step
         truncate_csv(run_dir / "metrics.csv", lambda r: int(r["global_step"]) <= step)
         truncate_csv(run_dir / "episodes.csv", lambda r: int(r["global_step"]) <= step)
@@ -310,7 +324,7 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
         logger.close()
         trainer.pipeline.close()
     if stop.received is not None and trainer.iteration < cfg.num_iterations:
-        trainer.checkpoint()
+        trainer.checkpoint_if_needed()
         err = RunStopped(stop.received)
         write_status(run_dir, "stopped", signal=err.signal_name, error=str(err), iteration=trainer.iteration,
                      global_step=trainer.global_step, failed_seeds=trainer._failed_json())
@@ -322,7 +336,7 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
         if cfg.progress:
             print(f"run finished: {run_dir.resolve()}", flush=True)
     else:
-        trainer.checkpoint()
+        trainer.checkpoint_if_needed()
         write_status(run_dir, "stopped", iteration=trainer.iteration, global_step=trainer.global_step,
                      failed_seeds=trainer._failed_json())
     return run_dir

@@ -6,10 +6,12 @@ choose their thread count, which must happen before torch starts its thread pool
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 THREADS_ENV = "SENSORPPO_THREADS"
 DEFAULT_THREADS = 1
@@ -40,6 +42,14 @@ def atomic_write_text(path: Path | str, text: str, *, per_process: bool = False)
 
 
 # ---------------------------------------------------------------- time
+
+
+def read_json(path: Path | str) -> dict[str, Any] | None:
+    """A JSON file's content, or None when it is missing or torn."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def utc_timestamp() -> str:

@@ -21,7 +21,7 @@ import torch
 
 from sensorppo.checkpoint import LoadedRun, load_run
 from sensorppo.envs.pipeline import EnvPipeline
-from sensorppo.failure import get_preset
+from sensorppo.failure.settings import parse_condition
 from sensorppo.seeds import episode_failure_rng, eval_env_seed
 from sensorppo.util import atomic_write
 
@@ -96,7 +96,7 @@ def evaluate_run(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     conditions = list(eval_failures or DEFAULT_EVAL_FAILURES)
     for name in conditions:
-        get_preset(name)  # rejects unknown presets before any work
+        parse_condition(name)  # rejects unknown presets and modifiers before any work
     run = load_run(run_dir, which, device=device)
     cfg = run.config
     failed = failed_seeds(run_dir)

@@ -23,9 +23,10 @@ from sensorppo.bound.args import FAILURE_OVERRIDES, BoundArgs, flag, n_sensors, 
 from sensorppo.bound.estimate import TAU_NOTE, tau_for_mask_chain
 from sensorppo.bound.labels import CERTIFIED, GIVEN, LEGEND, tau_label
 from sensorppo.bound.run_estimate import bound_from_run
+from sensorppo.bound.run_session import require_zeroing
 from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import compute_bound
-from sensorppo.failure import FailureParams, resolve_failure
+from sensorppo.failure import FailureParams, FailureSettings, resolve_failure
 
 __all__ = ["BoundArgs", "bound_from_run", "format_terms", "main", "main_bound", "run_bound", "sweep_figure",
            "sweep_severities"]
@@ -42,7 +43,9 @@ def failure_params(args: BoundArgs) -> FailureParams | None:
             f"give either --pi-x or failure-model settings ({', '.join(given)}), not both: "
             "pi_x is a closed form of the failure model"
         )
-    return resolve_failure(args.failure or "paper", **overrides)
+    condition = args.failure or "paper"
+    require_zeroing(FailureSettings(preset=condition), f"--failure {condition!r}")
+    return resolve_failure(condition, **overrides)
 
 
 def _tau(args: BoundArgs, params: FailureParams | None, obs_dim: int) -> tuple[float, dict[str, Any]]:

@@ -19,7 +19,8 @@ from sensorppo.bound.args import FAILURE_OVERRIDES, BoundArgs
 from sensorppo.bound.estimate import mujoco_snapshot
 from sensorppo.bound.measure import PolicyRollout
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
-from sensorppo.failure import FailureParams, resolve_failure
+from sensorppo.failure import FailureParams, FailureSettings, resolve_failure
+from sensorppo.failure.layouts import STATIC_PRESETS
 
 
 def _require_markov(cfg: Any, agent: Any, run_dir: str | Path) -> None:
@@ -52,14 +53,36 @@ def _seed_fn(
     return f
 
 
+def require_zeroing(settings: FailureSettings, what: str) -> None:
+    """Refuse failure settings the theorem does not cover: a fault other than ``zero`` (the theorem's
+    perturbation is a failed feature set to 0) and the static presets (features hidden for good, which the
+    estimate's single pi_x for all sensors cannot express)."""
+    if not settings.fault_spec.is_zero:
+        raise ValueError(
+            f"the bound (Theorem 5.1) is stated for failed features set to 0, but {what} uses fault "
+            f"{settings.fault!r}, whose faulty readings are not 0: the theorem's h_i = |h_i(S)| does not bound "
+            "that perturbation. Take the bound for zeroing with a condition without a fault (e.g. --failure "
+            "paper); see docs/bound.md")
+    if settings.preset in STATIC_PRESETS:
+        raise ValueError(
+            f"{what} uses the static preset {settings.preset!r}, which hides features for good (pi_x = 0 for "
+            "them); the bound's estimate takes one pi_x for all sensors. Give --failure with another preset")
+
+
 def run_failure(args: BoundArgs, cfg: Any) -> FailureParams:
     """The run's training failure model, with the preset and overrides of ``args`` taking precedence.
 
     A run trained with full observations (``none``) is held against the paper's failures by default:
-    under ``none`` nothing is ever masked and the bound is trivially 0.
+    under ``none`` nothing is ever masked and the bound is trivially 0. Settings the theorem does not
+    cover (a fault other than zero, a static preset) are refused (:func:`require_zeroing`).
     """
     trained = "paper" if cfg.failure == "none" else cfg.failure
     preset = args.failure if args.failure is not None else trained
+    if args.failure is not None:
+        require_zeroing(FailureSettings(preset=args.failure), f"--failure {args.failure!r}")
+    else:
+        settings = getattr(cfg, "failure_settings", None) or FailureSettings(preset=trained)
+        require_zeroing(settings, f"the run (trained under {settings.condition!r})")
     overrides = {}
     for name in FAILURE_OVERRIDES:
         value = getattr(args, name)

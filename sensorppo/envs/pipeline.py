@@ -3,9 +3,12 @@
 Per env, the observation and reward go through exactly what CleanRL's ``ppo_continuous_action`` chain
 does (episode statistics on the raw reward -> clip action -> observation normalization -> clip ±10 ->
 reward normalization -> clip ±10), with the sensor-failure mask applied to the *normalized* features and
-the 0/1 mask appended after them (the mask bypasses normalization). The K envs' normalization and masking
-run as single vectorized numpy operations instead of per-env Python wrappers, but each row only ever
-sees its own env's samples, so env k behaves exactly as a lone wrapper chain would.
+the 0/1 mask appended after them (the mask bypasses normalization). A fault mode other than ``zero``
+(``failure.fault``) supplies what the failed features report instead of 0, from per-env state (held
+values, drift biases) and a per-env generator (``failure_rng(seed, stream=1)``), in normalized units and
+clipped like the features. The K envs' normalization and masking run as single vectorized numpy
+operations instead of per-env Python wrappers, but each row only ever sees its own env's samples, so env
+k behaves exactly as a lone wrapper chain would.
 
 Autoreset follows gymnasium 0.29's SyncVectorEnv (what CleanRL was written for): when an episode ends,
 the returned observation is the first observation of the next episode, and the normalization statistics
@@ -26,6 +29,7 @@ from sensorppo.envs.fast_mujoco import make_fast_stepper
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.envs.snapshot import restore_env, snapshot_env
 from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rng
+from sensorppo.failure.faults import FaultModel, derived_fault_rng, fault_rng
 
 
 class NonFiniteError(RuntimeError):
@@ -107,6 +111,9 @@ class EnvPipeline:
         self.append_mask = append_mask
         fseeds = self.seeds if failure_seeds is None else list(failure_seeds)
         self.masks = [MaskProcess(self.failure, self.obs_dim, failure_rng(s), start=failure_start) for s in fseeds]
+        # The paper's zeroing needs no fault state: None keeps that path exactly as it was.
+        self.faults = (None if failure.fault.is_zero else
+                       FaultModel(failure.fault, self.k, self.obs_dim, [fault_rng(s) for s in fseeds]))
         self.episode_failure_rng = episode_failure_rng
         self.episode_index = np.zeros(self.k, dtype=np.int64)  # episodes started per env
         self.obs_rms = BatchedRunningMeanStd(self.k, (self.obs_dim,))
@@ -132,7 +139,11 @@ class EnvPipeline:
         var = self.obs_rms.var if rows is None else self.obs_rms.var[rows]
         # float32 like gymnasium's NormalizeObservation output, then clipped like CleanRL's TransformObservation.
         norm = np.clip(((raw - mean) / np.sqrt(var + 1e-8)).astype(np.float32), -self.obs_clip, self.obs_clip)
-        return apply_mask(norm, mask, self.append_mask)  # float32: the mask bypasses normalization
+        if self.faults is None:
+            return apply_mask(norm, mask, self.append_mask)  # float32: the mask bypasses normalization
+        # Faulty readings stay inside the clip range the policy's inputs always have.
+        readings = np.clip(self.faults.readings(norm, mask, rows), -self.obs_clip, self.obs_clip)
+        return apply_mask(norm, mask, self.append_mask, readings)
 
     def reset(self) -> np.ndarray:
         """Reset every env (seeded with its run seed on the first call); returns ``[K, D_in]``."""
@@ -199,9 +210,13 @@ class EnvPipeline:
 
     def _start_failures(self, k: int) -> np.ndarray:
         """Start env ``k``'s failure chains for a new episode (on its own stream when one is given)."""
+        fault_gen = None
         if self.episode_failure_rng is not None:
             self.masks[k].rng = self.episode_failure_rng(k, int(self.episode_index[k]))
+            fault_gen = derived_fault_rng(self.masks[k].rng)  # the episode's faults: common across policies too
         self.episode_index[k] += 1
+        if self.faults is not None:
+            self.faults.reset([k], None if fault_gen is None else [fault_gen])
         return self.masks[k].reset()
 
     def _normalize_reward(self, rewards: np.ndarray, terminated: np.ndarray) -> np.ndarray:
@@ -214,7 +229,7 @@ class EnvPipeline:
 
     # ---- checkpointing ----
     def state_dict(self) -> dict:
-        return {
+        state = {
             "obs_rms": self.obs_rms.state_dict(),
             "ret_rms": self.ret_rms.state_dict(),
             "discounted": self.discounted.copy(),
@@ -226,6 +241,9 @@ class EnvPipeline:
             "seeded": self._seeded,
             "episode_index": self.episode_index.copy(),
         }
+        if self.faults is not None:  # only with a fault mode, so zeroing checkpoints keep their keys
+            state["faults"] = self.faults.state_dict()
+        return state
 
     def load_state_dict(self, d: dict) -> None:
         self.obs_rms.load_state_dict(d["obs_rms"])
@@ -240,6 +258,11 @@ class EnvPipeline:
             restore_env(e, s)
         self._seeded = d["seeded"]
         self.episode_index = np.array(d.get("episode_index", np.zeros(self.k)), dtype=np.int64)
+        if self.faults is not None:
+            if "faults" not in d:
+                raise ValueError(f"the checkpoint holds no fault state, but this pipeline uses fault "
+                                 f"{self.failure.fault.kind!r}; it was saved by a run with another fault mode")
+            self.faults.load_state_dict(d["faults"])
 
     def close(self) -> None:
         for e in self.envs:

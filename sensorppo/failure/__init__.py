@@ -1,20 +1,26 @@
-"""Two-layer Markov sensor-failure model, its simulation and a gymnasium wrapper."""
+"""Two-layer Markov sensor-failure model, its simulation, fault modes and a gymnasium wrapper."""
 
+from sensorppo.failure.faults import FaultModel, FaultSpec
 from sensorppo.failure.model import FailureParams
-from sensorppo.failure.presets import PRESETS, get_preset, resolve_failure
+from sensorppo.failure.presets import BASELINES, PRESETS, get_preset, preset_names, resolve_failure
 from sensorppo.failure.process import MaskProcess, failure_rng
-from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, apply_mask
+from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, apply_mask, parse_condition
 from sensorppo.failure.wrapper import SensorFailure
 
 __all__ = [
+    "BASELINES",
     "OVERRIDE_NAMES",
     "PRESETS",
     "FailureSettings",
     "apply_mask",
     "FailureParams",
+    "FaultModel",
+    "FaultSpec",
     "MaskProcess",
     "SensorFailure",
     "failure_rng",
     "get_preset",
+    "parse_condition",
+    "preset_names",
     "resolve_failure",
 ]

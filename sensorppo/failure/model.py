@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import binom
 
+from sensorppo.failure.faults import FaultSpec
+
 GroupsSpec = int | tuple[tuple[int, ...], ...]
 
 _PROB_FIELDS = ("p_fail", "p_recover", "p_group_fail", "p_group_recover")
@@ -89,6 +91,13 @@ class FailureParams:
     ``groups`` is either a number of groups (features split into that many contiguous blocks, as
     ``np.array_split`` does) or explicit, disjoint feature-index lists that must partition
     ``0..obs_dim-1`` (checked in :meth:`group_index`, where ``obs_dim`` is known).
+
+    ``hidden`` lists features that are never observed (a static mask: each behaves as a sensor that is
+    down from the start and never recovers, p_fail = 1, p_recover = 0); their chains still run, so the
+    random numbers drawn are the same with or without it. ``fault`` is what a faulty sensor reports
+    (:mod:`sensorppo.failure.faults`); it changes no closed form. The scalar closed forms (``pi_x``, the
+    effective rates, the outage means) are those of a feature that is not hidden; :meth:`availability`
+    gives the per-feature ``pi_x`` (0 for hidden features).
     """
 
     p_fail: float
@@ -96,8 +105,11 @@ class FailureParams:
     p_group_fail: float
     p_group_recover: float
     groups: GroupsSpec = 3
+    hidden: tuple[int, ...] = ()
+    fault: FaultSpec = FaultSpec()
 
     def __post_init__(self) -> None:
+        self._check_hidden_and_fault()
         for name in _PROB_FIELDS:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
@@ -132,6 +144,17 @@ class FailureParams:
                 seen.add(i)
         object.__setattr__(self, "groups", lists)
 
+    def _check_hidden_and_fault(self) -> None:
+        try:
+            hidden = tuple(sorted({int(i) for i in self.hidden}))
+        except TypeError as err:
+            raise TypeError(f"hidden must be a sequence of feature indices, got {self.hidden!r}") from err
+        if hidden and hidden[0] < 0:
+            raise ValueError(f"hidden holds a negative feature index {hidden[0]}")
+        object.__setattr__(self, "hidden", hidden)
+        if not isinstance(self.fault, FaultSpec):
+            raise TypeError(f"fault must be a FaultSpec, got {self.fault!r}")
+
     # ----- structure -------------------------------------------------------------------------------------
 
     @property
@@ -140,9 +163,14 @@ class FailureParams:
         return self.groups if isinstance(self.groups, int) else len(self.groups)
 
     def group_index(self, obs_dim: int) -> np.ndarray:
-        """Group of each feature: an int array of length ``obs_dim`` with values in ``0..G-1``."""
+        """Group of each feature: an int array of length ``obs_dim`` with values in ``0..G-1``.
+
+        Also checks the hidden features against ``obs_dim``."""
         if obs_dim < 1:
             raise ValueError(f"obs_dim must be >= 1, got {obs_dim}")
+        if self.hidden and self.hidden[-1] >= obs_dim:
+            raise ValueError(f"hidden feature {self.hidden[-1]} is out of range for an observation of "
+                             f"{obs_dim} features (indices 0..{obs_dim - 1})")
         out = np.empty(obs_dim, dtype=np.int64)
         if isinstance(self.groups, int):
             if self.groups > obs_dim:
@@ -165,7 +193,18 @@ class FailureParams:
             out[list(g)] = j
         return out
 
+    def observed(self, obs_dim: int) -> np.ndarray:
+        """Bool array of length ``obs_dim``: False for the hidden features."""
+        self.group_index(obs_dim)
+        keep = np.ones(obs_dim, dtype=bool)
+        keep[list(self.hidden)] = False
+        return keep
+
     # ----- closed forms ----------------------------------------------------------------------------------
+
+    def availability(self, obs_dim: int) -> np.ndarray:
+        """Per-feature stationary availability: ``pi_x`` for observed features, 0 for hidden ones."""
+        return np.where(self.observed(obs_dim), self.pi_x, 0.0)
 
     @property
     def pi_z(self) -> float:
@@ -321,8 +360,16 @@ class FailureParams:
                 "for its setting matches pi_x (~0.614), not eq. 2 (0.81)."
             ),
         }
+        if self.hidden:
+            out["hidden"] = list(self.hidden)
+            out["hidden_note"] = ("pi_x and the outage numbers are those of an observed feature; hidden features "
+                                  "have pi_x = 0")
+        if not self.fault.is_zero:
+            out.update(self.fault.describe())
         if obs_dim is not None:
             out["obs_dim"] = obs_dim
+            if self.hidden:
+                out["availability_mean"] = float(self.availability(obs_dim).mean())
             out["t_mix_1/4"] = self.exact_mixing_time(obs_dim, 0.25)
             out["t_mix_1/8"] = self.exact_mixing_time(obs_dim, 0.125)
         return out

@@ -4,12 +4,18 @@
 (fast individual failures, fast group failures, mixed dynamics, slow recovery with prolonged outages);
 the numbers below are ours, chosen so the availability pi_x stays near the paper's (~0.6-0.7) and the
 regimes differ in *how* features go missing rather than how often. See docs/failure-model.md.
+
+Baselines, also two-layer chains so every closed form holds: ``iid-dropout`` and ``flicker`` are memoryless
+(``BASELINES``), ``velocity-only`` and ``position-only`` hide one half of a MuJoCo v4 task's observation
+for good (static presets: they need the env, see :mod:`sensorppo.failure.layouts`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from types import MappingProxyType
 
+from sensorppo.failure.layouts import STATIC_PRESETS, static_hidden
 from sensorppo.failure.model import FailureParams, GroupsSpec
 
 PRESETS: MappingProxyType[str, FailureParams] = MappingProxyType({
@@ -31,23 +37,56 @@ PRESETS: MappingProxyType[str, FailureParams] = MappingProxyType({
 })
 
 
-def get_preset(name: str) -> FailureParams:
-    """The preset called ``name``; unknown names raise a ValueError listing the known ones."""
-    try:
+BASELINES: MappingProxyType[str, FailureParams] = MappingProxyType({
+    # Memoryless dropout of single sensors: p_fail + p_recover = 1, so each step every sensor is down with
+    # probability 0.35, independently of the past; groups never fail. pi_x = 0.65, outages Geometric(0.65).
+    "iid-dropout": FailureParams(p_fail=0.35, p_recover=0.65, p_group_fail=0.0, p_group_recover=1.0, groups=3),
+    # Whole-observation flicker: one group holding every sensor, whose own chains never fail; the group
+    # chain is memoryless (0.35 + 0.65 = 1). pi_x = 0.65, blackouts Geometric(0.65).
+    "flicker": FailureParams(p_fail=0.0, p_recover=1.0, p_group_fail=0.35, p_group_recover=0.65, groups=1),
+})
+
+# Kept features never fail (p_fail = 0, every group up); the hidden ones come from the env's layout.
+_STATIC_CHAINS = FailureParams(p_fail=0.0, p_recover=1.0, p_group_fail=0.0, p_group_recover=1.0, groups=3)
+
+
+def preset_names() -> list[str]:
+    """Every failure preset name: the regimes, the memoryless baselines, the static presets."""
+    return [*PRESETS, *BASELINES, *STATIC_PRESETS]
+
+
+def check_preset_name(name: str) -> None:
+    """Reject a name that is no preset, listing the known ones."""
+    if name not in preset_names():
+        raise ValueError(f"unknown failure preset {name!r}; known presets: {', '.join(preset_names())}")
+
+
+def get_preset(name: str, env_id: str | None = None, obs_dim: int | None = None) -> FailureParams:
+    """The preset called ``name``; unknown names raise a ValueError listing the known ones.
+
+    The static presets need ``env_id`` (one of the four MuJoCo v4 tasks) and accept ``obs_dim`` for an
+    observation with extra features (Ant-v4's contact forces); the others ignore both.
+    """
+    check_preset_name(name)
+    if name in PRESETS:
         return PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown failure preset {name!r}; known presets: {', '.join(PRESETS)}") from None
+    if name in BASELINES:
+        return BASELINES[name]
+    return dataclasses.replace(_STATIC_CHAINS, hidden=static_hidden(name, env_id, obs_dim))
 
 
 def resolve_failure(preset: str | FailureParams = "paper", **overrides: float | GroupsSpec | None) -> FailureParams:
-    """Start from ``preset`` (a name or a FailureParams) and replace every override given as non-None.
+    """Start from ``preset`` (a failure condition such as ``paper`` or ``paper+hold``, or a FailureParams)
+    and replace every override given as non-None.
 
     The override names are :data:`sensorppo.failure.settings.OVERRIDE_NAMES` (p_fail, p_recover,
-    p_group_fail, p_group_recover, groups); others are rejected with that list.
+    p_group_fail, p_group_recover, groups); others are rejected with that list. A condition's fault
+    modifier sets the fault (default parameters); its visibility modifier concerns the observation, not
+    the process, and is not part of the result.
     """
-    from sensorppo.failure.settings import resolve_params  # settings imports this module
+    from sensorppo.failure.settings import FailureSettings, resolve_params  # settings imports this module
 
-    base = get_preset(preset) if isinstance(preset, str) else preset
+    base = FailureSettings(preset=preset).resolve() if isinstance(preset, str) else preset
     if not isinstance(base, FailureParams):
         raise TypeError(f"preset must be a preset name or FailureParams, got {preset!r}")
     return resolve_params(base, overrides)

@@ -24,7 +24,8 @@ class MaskProcess:
 
     Every ``reset`` and ``step`` draws exactly ``obs_dim + G`` uniforms (sensors first, then groups),
     whatever the start mode or the current state, so the masks a generator produces depend only on
-    that generator and on the number of calls.
+    that generator and on the number of calls. Hidden features (``params.hidden``) are 0 in every mask;
+    their chains run all the same.
     """
 
     def __init__(
@@ -39,6 +40,8 @@ class MaskProcess:
         self.params = params
         self.obs_dim = int(obs_dim)
         self.group_index = params.group_index(self.obs_dim)
+        # None when nothing is hidden, so the default mask is computed exactly as before.
+        self._observed = params.observed(self.obs_dim) if params.hidden else None
         self.n_groups = params.n_groups
         self.rng = rng
         self.start = start
@@ -51,7 +54,10 @@ class MaskProcess:
 
     def _mask(self) -> np.ndarray:
         assert self._z is not None and self._y is not None
-        return (self._z & self._y[self.group_index]).astype(np.float32)
+        up = self._z & self._y[self.group_index]
+        if self._observed is not None:
+            up = up & self._observed
+        return up.astype(np.float32)
 
     def reset(self) -> np.ndarray:
         """Draw a start state (stationary law, or everything up) and return its mask (float32 0/1)."""

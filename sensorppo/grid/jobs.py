@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sensorppo.util import atomic_write_text, configure_threads, utc_timestamp
+from sensorppo.util import atomic_write_text, configure_threads, read_json, utc_timestamp
 
 JOB_FILE = "job.json"
 LOCK_FILE = ".job.lock"
@@ -65,14 +65,6 @@ class Job:
 
 
 # ---------------------------------------------------------------- records
-
-
-def read_json(path: Path) -> dict[str, Any] | None:
-    """A JSON file's content, or None when it is missing or torn."""
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def read_record(run_dir: str | Path) -> dict[str, Any] | None:
@@ -190,7 +182,8 @@ def classify(job: Job) -> str:
     state = (read_record(run_dir) or {}).get("state")
     if state == "failed":
         return "failed"
-    if state in ("running", "done") or (run_dir / "checkpoints" / "last.pt").exists():
+    if state in ("running", "done", "stopped") or any((run_dir / "checkpoints" / n).exists()
+                                                      for n in ("last.pt", "prev.pt")):
         return "interrupted"
     return "pending"
 
@@ -224,14 +217,11 @@ def _kill_after_first_checkpoint(run_dir: Path, started: float) -> threading.Eve
 
 
 def _checkpoint_step(run_dir: Path) -> int | None:
-    path = run_dir / "checkpoints" / "last.pt"
-    if not path.exists():
-        return None
-    from sensorppo.checkpoint import load_checkpoint
+    from sensorppo.checkpoint import CheckpointError, load_resume_checkpoint
 
     try:
-        return int(load_checkpoint(path)["global_step"])
-    except Exception:  # a checkpoint train cannot read either; train reports it
+        return int(load_resume_checkpoint(run_dir / "checkpoints")[0]["global_step"])
+    except CheckpointError:  # none usable: train reports it
         return None
 
 

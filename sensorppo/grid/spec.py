@@ -360,10 +360,11 @@ def with_overrides(
 
 
 def known_failures() -> list[str]:
-    """Names of the failure presets (``sensorppo.failure.PRESETS``)."""
-    from sensorppo.failure import PRESETS
+    """Names of the failure presets (``sensorppo.failure.presets.preset_names``); a failures entry is a
+    condition ``PRESET[+MODIFIER...]`` such as ``paper+hold`` (``sensorppo.failure.settings.parse_condition``)."""
+    from sensorppo.failure.presets import preset_names
 
-    return list(PRESETS)
+    return preset_names()
 
 
 def check_names(spec: GridSpec) -> None:
@@ -381,11 +382,18 @@ def check_names(spec: GridSpec) -> None:
     for enc in spec.encoders:
         if enc not in encoders:
             raise SpecError(f"unknown encoder {enc!r}; known encoders: {', '.join(encoders)}")
+    from sensorppo.failure.settings import FailureSettings
+
     presets = known_failures()
     for what, names in (("failure", spec.failures), ("eval failure", spec.eval_failures)):
         for name in names:
-            if name not in presets:
+            if name.split("+")[0] not in presets:
                 raise SpecError(f"unknown {what} preset {name!r}; known presets: {', '.join(presets)}")
+            for env in spec.envs:  # parses the modifiers; checks presets defined by an env's layout
+                try:
+                    FailureSettings(preset=name, env=env)
+                except ValueError as err:
+                    raise SpecError(f"{what} condition {name!r}: {err}") from None
 
 
 def seed_chunks(seeds: Sequence[int], per_job: int) -> list[tuple[int, int]]:
@@ -420,6 +428,11 @@ def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job
                         cfg = TrainConfig.from_dict(values)
                     except (TypeError, ValueError) as err:
                         raise SpecError(f"job {name}: invalid training config: {err}") from None
+                    for condition in spec.eval_failures:  # e.g. +hidden on a policy that sees the mask
+                        try:
+                            cfg.failure_settings.under(condition)
+                        except ValueError as err:
+                            raise SpecError(f"job {name}: eval failure {condition!r}: {err}") from None
                     jobs.append(Job(name=name, run_dir=str(out / name), config=cfg.to_dict(),
                                     eval_failures=spec.eval_failures, eval_episodes=spec.eval_episodes,
                                     eval_seed=spec.eval_seed))
