@@ -166,7 +166,7 @@ class RayBackend(Backend):
     name = "ray"
 
     def __init__(self, address: str | None = None, cpus_per_job: float = 1, workers: int | None = None,
-                 gpus_per_job: float = 0.0):
+                 gpus_per_job: float = 0.0, retries: int = 2):
         try:
             import ray
         except ImportError:
@@ -186,7 +186,10 @@ class RayBackend(Backend):
             self.owns_ray = True
         if gpus_per_job > 0:
             self._check_gpus(gpus_per_job)
-        self.remote = ray.remote(run_job).options(num_cpus=cpus_per_job, num_gpus=gpus_per_job, max_retries=0)
+        # A task whose worker dies (node lost, OOM kill) is retried and resumes from the run's checkpoint;
+        # an exception raised by the job is its result (recorded as failed), not retried.
+        self.remote = ray.remote(run_job).options(num_cpus=cpus_per_job, num_gpus=gpus_per_job,
+                                                  max_retries=int(retries), retry_exceptions=False)
         self.refs: dict[Any, Job] = {}
 
     def _check_gpus(self, gpus_per_job: float) -> None:
@@ -275,15 +278,22 @@ class SlurmBackend(Backend):
 
     def __init__(self, folder: str | Path, cluster: str = "slurm", partition: str | None = None,
                  time_min: int = 1440, cpus_per_job: int = 1, workers: int | None = None,
-                 mem_gb: float | None = None, gpus_per_job: float = 0.0, gres: str | None = None):
+                 mem_gb: float | None = None, gpus_per_job: float = 0.0, gres: str | None = None,
+                 requeues: int = 3):
         import submitit
+
+        from sensorppo.grid.requeue import RequeueingJob
 
         if cluster not in SLURM_CLUSTERS:
             raise ValueError(f"slurm cluster {cluster!r} is not one of {', '.join(SLURM_CLUSTERS)}")
         params = slurm_parameters(cluster, partition, time_min, cpus_per_job, workers, mem_gb, gpus_per_job, gres)
         _package_on_pythonpath()
         self.cluster = cluster
-        self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster)
+        # Requeued on time limit or preemption up to ``requeues`` times (submitit's max_num_timeout).
+        self.executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster,
+                                              slurm_max_num_timeout=int(requeues),
+                                              local_max_num_timeout=int(requeues))
+        self.job_fn = RequeueingJob()
         self.executor.update_parameters(**params)
         self.window = None if cluster == "slurm" else max(1, workers or os.cpu_count() or 1)
         self.queue: deque[Job] = deque()
@@ -297,7 +307,7 @@ class SlurmBackend(Backend):
         free = len(self.queue) if self.window is None else self.window - len(self.jobs)
         batch = [self.queue.popleft() for _ in range(min(free, len(self.queue)))]
         if batch:
-            handles = self.executor.map_array(run_job, batch, [self.name] * len(batch))
+            handles = self.executor.map_array(self.job_fn, batch, [self.name] * len(batch))
             self.jobs.extend(zip(batch, handles, strict=True))
 
     def wait(self, timeout: float) -> list[Finished]:

@@ -83,6 +83,10 @@ class GridArgs:
     """Memory per Slurm job in GB (default: the partition's)."""
     slurm_gres: str | None = None
     """Raw Slurm --gres of each job (gpu:a100:1, shard:1); it replaces the --gpus-per-job request."""
+    slurm_requeues: int = 3
+    """Times a Slurm job requeues itself on its time limit or preemption, resuming from its checkpoint."""
+    ray_retries: int = 2
+    """Times Ray retries a job whose worker died (it resumes from its checkpoint); job errors are not retried."""
     report: bool = True
     """Write the report over the grid directory at the end (sensorppo.analysis.report.write_report)."""
     poll: float = 1.0
@@ -102,10 +106,11 @@ def make_backend(args: GridArgs, out: Path, spec: GridSpec | None = None) -> Bac
     if args.backend == "local":
         return LocalBackend(args.workers, parse_gpu_list(args.gpus) if args.gpus is not None else None)
     if args.backend == "ray":
-        return RayBackend(args.ray_address, cpus, args.workers, gpus_per_job=gpus)
+        return RayBackend(args.ray_address, cpus, args.workers, gpus_per_job=gpus, retries=args.ray_retries)
     return SlurmBackend(out / "_submitit", cluster=args.slurm_cluster, partition=args.slurm_partition,
                         time_min=args.slurm_time, cpus_per_job=cpus, workers=args.workers,
-                        mem_gb=args.slurm_mem_gb, gpus_per_job=gpus, gres=args.slurm_gres)
+                        mem_gb=args.slurm_mem_gb, gpus_per_job=gpus, gres=args.slurm_gres,
+                        requeues=args.slurm_requeues)
 
 
 def gpu_share(args: GridArgs, spec: GridSpec) -> float:

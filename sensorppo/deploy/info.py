@@ -1,0 +1,123 @@
+"""``sensorppo info RUN_DIR``: what a run is and how far it got, from the files it wrote.
+
+Reads ``config.json``, ``status.json``, ``episodes.csv`` (recent training returns), ``eval.csv`` (when
+the run was evaluated) and which checkpoints exist; loads no model, so it is instant on any run,
+finished, running or failed.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+from pathlib import Path
+from typing import Any
+
+from sensorppo.config import TrainConfig
+from sensorppo.failure.settings import describe_settings
+
+RECENT_EPISODES = 10
+"""Training episodes per seed averaged into "recent return" (the progress line's window)."""
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _float(text: str | None) -> float:
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan
+
+
+def _recent_returns(rows: list[dict[str, str]], seeds: list[int]) -> dict[str, dict[str, Any]]:
+    per_seed: dict[int, list[float]] = {s: [] for s in seeds}
+    for row in rows:
+        seed = int(row["seed"])
+        if seed in per_seed:
+            per_seed[seed].append(_float(row["return"]))
+    out = {}
+    for seed, returns in per_seed.items():
+        recent = [r for r in returns[-RECENT_EPISODES:] if math.isfinite(r)]
+        out[str(seed)] = {"recent_mean": statistics.fmean(recent) if recent else None,
+                          "recent_episodes": len(recent), "episodes": len(returns)}
+    return out
+
+
+def _evaluation(rows: list[dict[str, str]]) -> dict[str, dict[str, Any]]:
+    """Per evaluation condition: episodes, seeds, pooled median and mean, and each seed's mean."""
+    by_cond: dict[str, dict[int, list[float]]] = {}
+    for row in rows:
+        by_cond.setdefault(row["eval_failure"], {}).setdefault(int(row["seed"]), []).append(_float(row["return"]))
+    out = {}
+    for cond, per_seed in by_cond.items():
+        pooled = [r for rs in per_seed.values() for r in rs]
+        seed_means = {str(s): statistics.fmean(rs) for s, rs in sorted(per_seed.items())}
+        out[cond] = {"episodes": len(pooled), "seeds": sorted(per_seed), "median": statistics.median(pooled),
+                     "mean": statistics.fmean(pooled), "seed_means": seed_means}
+    return out
+
+
+def run_info(run_dir: str | Path) -> dict[str, Any]:
+    """A run's summary as a JSON-ready dict (see the module docstring for the sources)."""
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json; runs are written by "
+                                f"sensorppo train or sensorppo grid)")
+    cfg = TrainConfig.load(cfg_path)
+    status = json.loads((run_dir / "status.json").read_text()) if (run_dir / "status.json").exists() else {}
+    steps_done = status.get("global_step")
+    if steps_done is None:  # a run killed before its first status write: the metrics tell
+        metrics = _read_csv(run_dir / "metrics.csv")
+        steps_done = int(metrics[-1]["global_step"]) if metrics else 0
+    info: dict[str, Any] = {
+        "run_dir": str(run_dir), "env": cfg.env, "encoder": cfg.encoder, "preset": cfg.preset,
+        "failure": describe_settings(cfg.failure_settings), "mask_appended": cfg.mask_appended,
+        "seeds": cfg.seeds, "state": status.get("state", "unknown"),
+        "steps_done": int(steps_done), "total_steps": cfg.total_steps,
+        "iteration": status.get("iteration"), "num_iterations": cfg.num_iterations,
+        "updated": status.get("updated"), "error": status.get("error"),
+        "failed_seeds": {str(s): why for s, why in (status.get("failed_seeds") or {}).items()},
+        "checkpoints": [name for name in ("model.pt", "checkpoints/last.pt") if (run_dir / name).exists()],
+        "training_returns": _recent_returns(_read_csv(run_dir / "episodes.csv"), cfg.seeds),
+        "evaluation": _evaluation(_read_csv(run_dir / "eval.csv")),
+    }
+    return info
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.1f}"
+
+
+def format_info(info: dict[str, Any]) -> str:
+    """The summary in a few lines."""
+    lines = [
+        f"{info['run_dir']}: {info['env']}, encoder {info['encoder']} (preset {info['preset']}, mask "
+        f"{'appended' if info['mask_appended'] else 'not appended'}), trained under failure {info['failure']}",
+        f"seeds {', '.join(map(str, info['seeds']))} | {info['state']} | {info['steps_done']:,}/"
+        f"{info['total_steps']:,} steps per seed (iteration {info['iteration'] or 0}/{info['num_iterations']}) | "
+        f"checkpoints: {', '.join(info['checkpoints']) or 'none'}",
+    ]
+    if info["error"]:
+        lines.append(f"error: {info['error']}")
+    rets = info["training_returns"]
+    lines.append(f"recent training return (mean of each seed's last {RECENT_EPISODES} episodes): " + ", ".join(
+        f"seed {s} {_fmt(r['recent_mean'])}" + (f" ({r['recent_episodes']} ep.)"
+                                                 if r["recent_episodes"] < RECENT_EPISODES else "")
+        for s, r in rets.items()))
+    if info["evaluation"]:
+        for cond, ev in info["evaluation"].items():
+            per_seed = ", ".join(f"{s}: {_fmt(m)}" for s, m in ev["seed_means"].items())
+            lines.append(f"evaluation under {cond}: median {_fmt(ev['median'])}, mean {_fmt(ev['mean'])} "
+                         f"({ev['episodes']} episodes; per-seed means {per_seed})")
+    else:
+        lines.append("evaluation: none (no eval.csv; sensorppo evaluate RUN_DIR writes it)")
+    failed = info["failed_seeds"]
+    lines.append("failed seeds: " + ("; ".join(f"{s} ({why})" for s, why in failed.items()) if failed else "none"))
+    return "\n".join(lines)

@@ -1,0 +1,301 @@
+"""A trained policy of one seed, acting on raw environment observations: ``sensorppo.load(RUN_DIR)``.
+
+The policy applies what the training pipeline applied before the agent saw an observation: the run's
+frozen normalization statistics (this seed's row), clipping to ``±obs_clip``, zeroing failed features
+and, when the run appended it, the 0/1 mask. It does so by calling the pipeline's own code
+(:meth:`sensorppo.envs.pipeline.EnvPipeline._process`, which calls
+:func:`sensorppo.failure.settings.apply_mask`), so a deployed policy sees exactly what it was trained on.
+
+The run's agent holds K seeds stacked along a leading axis; :func:`load` slices the chosen seed's
+parameters out and builds a one-seed agent with the same config. Example (``run_dir``: a trained run)::
+
+    >>> import numpy as np
+    >>> import sensorppo
+    >>> policy = sensorppo.load(run_dir)                  # the run's first seed, model.pt
+    >>> state = policy.initial_state(2)                   # memory for 2 parallel streams
+    >>> obs = np.zeros((2, policy.obs_dim))               # raw observations, one row per stream
+    >>> mask = np.ones((2, policy.obs_dim))               # 1 = sensor working, 0 = failed
+    >>> start = np.array([True, True])                    # first step of an episode: memory reset
+    >>> action, state = policy.act(obs, mask, state, episode_start=start)
+    >>> action.shape == (2, policy.act_dim)
+    True
+
+Actions are the policy mean by default (``deterministic=False`` samples the Gaussian); like training,
+the policy does not clip them: clip to the env's action space before stepping.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sensorppo.agent import Agent
+from sensorppo.checkpoint import LoadedRun, build_agent, load_run
+from sensorppo.config import TrainConfig
+from sensorppo.devices import resolve_device
+from sensorppo.envs.pipeline import EnvPipeline
+from sensorppo.envs.running_stats import BatchedRunningMeanStd
+
+NumpyState = dict[str, np.ndarray]
+CRITIC_PREFIX = "critic_"
+"""Prefix of the critic encoder's state keys (only runs with a separate critic encoder carry any)."""
+
+
+def failed_seeds(run_dir: str | Path) -> dict[int, str]:
+    """Seeds frozen during training, with the reason: evaluation's own rule (``status.json``)."""
+    from sensorppo.analysis.evaluate import failed_seeds as read
+
+    return read(run_dir)
+
+
+class _ObservedReadings:
+    """What failed sensors report for a run trained under a fault mode other than ``zero`` (hold, noise,
+    drift): training simulated those readings; a deployed policy is given the real ones, in the caller's
+    observation, so they are shown as observed (normalized and clipped like every feature)."""
+
+    @staticmethod
+    def readings(norm: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        return norm
+
+
+class _FrozenObservations:
+    """The pipeline's observation processing with its statistics frozen, for one seed.
+
+    :meth:`process` is :meth:`EnvPipeline._process` itself, bound to this object's attributes (the
+    statistics, clip, mask setting and fault readings), so there is one implementation of what an agent sees.
+    """
+
+    _process = EnvPipeline._process
+
+    def __init__(self, obs_rms: dict[str, np.ndarray], row: int, obs_clip: float, append_mask: bool,
+                 zero_failed: bool = True):
+        self.obs_rms = BatchedRunningMeanStd(1, (obs_rms["mean"].shape[1],))
+        self.obs_rms.load_state_dict({key: np.asarray(obs_rms[key])[row : row + 1]
+                                      for key in ("mean", "var", "count")})
+        self.frozen = True
+        self.obs_clip = obs_clip
+        self.append_mask = append_mask
+        self.faults = None if zero_failed else _ObservedReadings()
+
+    def process(self, raw: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``raw`` [n, d] float64 and ``mask`` [n, d] float32 -> the agent's input [n, d or 2d] float32."""
+        return self._process(raw, mask)
+
+
+def single_seed_agent(run: LoadedRun, index: int, seed: int) -> Agent:
+    """A one-seed agent holding slot ``index`` of ``run.agent`` (built from the run's config).
+
+    Every parameter and persistent buffer of an ensemble agent leads with the seed axis K; the slot's
+    slice of each is loaded into an agent built for the one seed."""
+    k = run.agent.k
+    full = run.agent.state_dict()
+    for name, value in full.items():
+        if value.dim() == 0 or value.shape[0] != k:
+            raise ValueError(f"{run.run_dir}: {name} has shape {list(value.shape)}, without the leading seed "
+                             f"axis of size {k}; cannot take one seed out of this agent")
+    cfg = dataclasses.replace(run.config, seed=seed, num_seeds=1)
+    agent = build_agent(cfg, run.in_dim, run.act_dim)
+    agent.load_state_dict({name: value[index : index + 1].clone() for name, value in full.items()})
+    return agent.eval()
+
+
+def policy_key(agent_key: str) -> str:
+    """Agent state key (``a/h``, ``c/h``) -> policy state key (``h``, ``critic_h``)."""
+    if agent_key.startswith("a/"):
+        return agent_key[2:]
+    if agent_key.startswith("c/"):
+        return CRITIC_PREFIX + agent_key[2:]
+    raise ValueError(f"unexpected agent state key {agent_key!r} (expected an 'a/' or 'c/' prefix)")
+
+
+class Policy:
+    """One seed of a trained run: raw observations and masks in, actions (and values) out, on NumPy arrays.
+
+    Attributes: ``env_id``, ``encoder``, ``seed``, ``obs_dim`` (raw features d), ``act_dim``, ``in_dim``
+    (what the agent sees: d, or 2d with the mask appended), ``append_mask``, ``obs_clip``, ``config``
+    (the run's :class:`~sensorppo.config.TrainConfig`), ``agent`` (the one-seed agent),
+    ``obs_mean``/``obs_var`` (this seed's frozen normalization statistics), ``state_shapes`` and
+    ``zero_failed`` (failed features replaced by 0, the paper's model; False for a run trained under a fault
+    mode such as hold or drift, whose failed sensors' readings are shown as observed).
+    """
+
+    def __init__(self, run: LoadedRun, seed: int, which: str = "final", device: str = "cpu"):
+        cfg = run.config
+        if seed not in cfg.seeds:
+            raise ValueError(f"seed {seed!r} is not a seed of {run.run_dir} (its seeds: "
+                             f"{', '.join(str(s) for s in cfg.seeds)})")
+        self.run_dir = Path(run.run_dir)
+        self.which = which
+        self.config: TrainConfig = cfg
+        self.seed = int(seed)
+        self.seed_index = cfg.seeds.index(seed)
+        self.env_id, self.encoder = cfg.env, cfg.encoder
+        self.in_dim, self.act_dim = run.in_dim, run.act_dim
+        self.obs_dim = int(np.asarray(run.obs_rms["mean"]).shape[1])
+        self.append_mask = cfg.mask_appended
+        self.obs_clip = float(cfg.obs_clip)
+        self.global_step = run.global_step
+        fault = getattr(cfg.failure_settings.resolve(), "fault", None)
+        # Failed features are zeroed (the paper's model) unless the run trained under another fault mode.
+        self.zero_failed = fault is None or fault.is_zero
+        self._observations = _FrozenObservations(run.obs_rms, self.seed_index, self.obs_clip, self.append_mask,
+                                                 self.zero_failed)
+        self.obs_mean = self._observations.obs_rms.mean[0].copy()
+        self.obs_var = self._observations.obs_rms.var[0].copy()
+        self.device = resolve_device(device)
+        self.agent = single_seed_agent(run, self.seed_index, self.seed).to(self.device)
+        self._agent_keys = list(self.agent.initial_state(1))
+        self._keys = [policy_key(k) for k in self._agent_keys]
+        # The actor alone gives the action; a separate critic encoder with memory must step along too.
+        self._critic_state = any(k.startswith("c/") for k in self._agent_keys)
+        self.state_shapes: dict[str, tuple[int, ...]] = {
+            policy_key(k): tuple(v.shape[2:]) for k, v in self.agent.initial_state(1).items()}
+
+    def __repr__(self) -> str:
+        return (f"Policy(env={self.env_id}, encoder={self.encoder}, seed={self.seed}, obs_dim={self.obs_dim}, "
+                f"act_dim={self.act_dim}, mask_appended={self.append_mask}, run_dir={str(self.run_dir)!r})")
+
+    # ---- state ----
+    def initial_state(self, n: int) -> NumpyState:
+        """Fresh memory for ``n`` parallel streams: ``{key: float32 [n, ...]}`` (``{}`` for the MLP)."""
+        if not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"n (the number of streams) must be an integer >= 1, got {n!r}")
+        state = self.agent.initial_state(int(n))
+        return {policy_key(k): v[0].cpu().numpy() for k, v in state.items()}
+
+    # ---- acting ----
+    def act(self, obs: np.ndarray, mask: np.ndarray | None = None, state: NumpyState | None = None,
+            episode_start: np.ndarray | None = None, deterministic: bool = True,
+            rng: np.random.Generator | torch.Generator | None = None) -> tuple[np.ndarray, NumpyState]:
+        """One step for ``n`` streams: ``(action [n, act_dim] float32, next state)``.
+
+        Args:
+            obs: raw env observations ``[n, obs_dim]`` (any float dtype).
+            mask: 0/1 sensor mask ``[n, obs_dim]`` (1 = working); None = every sensor working.
+            state: memory from :meth:`initial_state` or the previous call; None = fresh memory.
+            episode_start: ``[n]`` bool, True where ``obs`` is the first observation of an episode (that
+                stream's memory is reset first); None = no resets.
+            deterministic: the policy mean (as evaluation acts) if True, else a Gaussian sample.
+            rng: numpy or torch generator for the sample (None: a fresh, unseeded numpy generator).
+        """
+        action, _, state = self._step(obs, mask, state, episode_start, deterministic, rng, want_value=False)
+        return action, state
+
+    def act_and_value(self, obs: np.ndarray, mask: np.ndarray | None = None, state: NumpyState | None = None,
+                      episode_start: np.ndarray | None = None, deterministic: bool = True,
+                      rng: np.random.Generator | torch.Generator | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, NumpyState]:
+        """:meth:`act` plus the critic's value ``[n]`` float32 (in the run's normalized-reward units)."""
+        return self._step(obs, mask, state, episode_start, deterministic, rng, want_value=True)
+
+    def preprocess(self, obs: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """What the agent sees for raw ``obs`` and ``mask``: ``[n, in_dim]`` float32."""
+        raw, m = self._check_obs(obs, mask)
+        return self._observations.process(raw, m)
+
+    def _step(self, obs, mask, state, episode_start, deterministic, rng, want_value):
+        raw, m = self._check_obs(obs, mask)
+        n = raw.shape[0]
+        state = self.initial_state(n) if state is None else state
+        self._check_state(state, n)
+        start = self._check_start(episode_start, n)
+        x = torch.as_tensor(self._observations.process(raw, m), device=self.device).view(1, 1, n, -1)
+        st = {ak: torch.as_tensor(np.asarray(state[pk], dtype=np.float32), device=self.device).unsqueeze(0)
+              for ak, pk in zip(self._agent_keys, self._keys, strict=True)}
+        start_t = torch.as_tensor(start, device=self.device).view(1, 1, n)
+        with torch.no_grad():
+            if want_value or self._critic_state:
+                mean, value, new = self.agent(x, st, start_t)
+            else:
+                mean, new = self.agent.policy_mean(x, st, start_t)
+                value = None
+            mean = mean.view(n, self.act_dim)
+            action = mean if deterministic else mean + self.agent.log_std[0].exp() * self._noise(n, rng)
+        new_state = {pk: new[ak][0].cpu().numpy() for ak, pk in zip(self._agent_keys, self._keys, strict=True)}
+        values = None if value is None else value.view(n).cpu().numpy()
+        return action.cpu().numpy(), values, new_state
+
+    def _noise(self, n: int, rng: np.random.Generator | torch.Generator | None) -> torch.Tensor:
+        if rng is None:
+            rng = np.random.default_rng()
+        if isinstance(rng, np.random.Generator):
+            noise = torch.as_tensor(rng.standard_normal((n, self.act_dim)), dtype=torch.float32)
+        elif isinstance(rng, torch.Generator):
+            noise = torch.randn((n, self.act_dim), generator=rng, device=rng.device)
+        else:
+            raise ValueError(f"rng must be a numpy.random.Generator, a torch.Generator or None, "
+                             f"got {type(rng).__name__}")
+        return noise.to(self.device)
+
+    # ---- checks: every message names the wrong value and what is allowed ----
+    def _check_obs(self, obs: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        raw = np.asarray(obs, dtype=np.float64)
+        d = self.obs_dim
+        if raw.ndim != 2 or raw.shape[0] < 1 or raw.shape[1] != d:
+            hint = ""
+            if raw.ndim == 1 and raw.shape[0] == d:
+                hint = "; add a batch axis: obs[None]"
+            elif raw.ndim >= 1 and raw.shape[-1] == 2 * d:
+                hint = ("; that looks like features with the mask appended (SensorFailure's default): pass "
+                        "SensorFailure(env, append_mask=False) observations and info['sensor_mask'] as mask")
+            raise ValueError(f"obs must be [n >= 1, {d}] raw {self.env_id} observations, got shape "
+                             f"{list(raw.shape)}{hint}")
+        if mask is None:
+            return raw, np.ones(raw.shape, dtype=np.float32)
+        m = np.asarray(mask, dtype=np.float32)
+        if m.shape != raw.shape:
+            raise ValueError(f"mask must have the shape of obs, {list(raw.shape)}, got {list(m.shape)}")
+        if not np.isin(m, (0.0, 1.0)).all():
+            bad = m[~np.isin(m, (0.0, 1.0))]
+            raise ValueError(f"mask must hold 0 (failed) or 1 (working) only, got values such as {bad[:3].tolist()}")
+        return raw, m
+
+    def _check_state(self, state: NumpyState, n: int) -> None:
+        if not isinstance(state, dict) or set(state) != set(self._keys):
+            got = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"state must be a dict with keys {sorted(self._keys)} (from policy.initial_state(n) "
+                             f"or the previous act), got {got}")
+        for key, shape in self.state_shapes.items():
+            got = tuple(np.shape(state[key]))
+            if got != (n, *shape):
+                raise ValueError(f"state[{key!r}] must be [{n}, {', '.join(map(str, shape))}] for n={n} streams, "
+                                 f"got {list(got)}")
+
+    @staticmethod
+    def _check_start(episode_start: np.ndarray | None, n: int) -> np.ndarray:
+        if episode_start is None:
+            return np.zeros(n, dtype=bool)
+        start = np.asarray(episode_start)
+        if start.shape != (n,):
+            raise ValueError(f"episode_start must be [{n}] (one flag per stream), got shape {list(start.shape)}")
+        if start.dtype != bool and not np.isin(start, (0, 1)).all():
+            raise ValueError(f"episode_start must be bool (or 0/1), got values {start.tolist()}")
+        return start.astype(bool)
+
+
+def load(run_dir: str | Path, seed: int | None = None, which: str = "final", device: str = "cpu") -> Policy:
+    """Load one seed of a trained run as a :class:`Policy`.
+
+    Args:
+        run_dir: a run directory written by ``sensorppo train``.
+        seed: a training seed of the run (default: its first); seeds frozen in training are refused.
+        which: ``final`` (``model.pt``) or ``last`` (``checkpoints/last.pt``, for unfinished runs).
+        device: where the network runs (cpu, cuda, cuda:N, auto).
+    """
+    run = load_run(run_dir, which, device="cpu")  # slice on the CPU, then move the one-seed agent
+    seeds = run.config.seeds
+    seed = seeds[0] if seed is None else seed
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed not in seeds:
+        raise ValueError(f"seed {seed!r} is not a seed of {run_dir} (its seeds: {', '.join(map(str, seeds))})")
+    failed = failed_seeds(run_dir)
+    if int(seed) in failed:
+        healthy = [s for s in seeds if s not in failed]
+        raise ValueError(f"seed {seed} of {run_dir} failed in training ({failed[int(seed)]}); healthy seeds: "
+                         f"{', '.join(map(str, healthy)) or 'none'}")
+    return Policy(run, int(seed), which=which, device=device)
+
+
+__all__ = ["Policy", "load", "single_seed_agent"]
