@@ -38,9 +38,23 @@ class EvaluateArgs:
 
     run_dir: Annotated[str, tyro.conf.Positional]
     """The run directory to evaluate."""
-    failure: tuple[str, ...] = ("none", "paper")
+    failure: tuple[str, ...] = ()
     """Failure conditions to evaluate under (presets, optionally with modifiers), e.g. --failure none paper
-    fast-group paper+hold."""
+    fast-group paper+hold paper+unannounced (mask bits fed as all ones). Default: none paper, unless
+    --sweep-availability or --fault-matrix is given (then only those)."""
+    sweep_availability: tuple[float, ...] = ()
+    """Also evaluate under the training condition's chains (paper for a run trained under none) with p_fail
+    and p_group_fail rescaled to each stationary availability pi_x in (0, 1], e.g. --sweep-availability 1.0
+    0.9 0.8 0.7 0.6 0.5; rows labelled CONDITION@LEVEL, the level in eval.csv's availability column."""
+    fault_matrix: bool = False
+    """Also evaluate under the training preset (paper for none) with each fault mode (zero, hold, noise,
+    drift), the mask shown and +unannounced (+hidden for a run trained with the mask hidden)."""
+    trace: bool = False
+    """Save the first evaluation episode of the first seed under each condition (masks, raw and seen
+    observations, actions, rewards) to RUN_DIR/traces/CONDITION.npz."""
+    video: bool = False
+    """Also write each traced episode as RUN_DIR/traces/CONDITION.gif (.mp4 with an FFmpeg backend) where
+    MuJoCo renders offscreen (MUJOCO_GL=egl or osmesa); skipped with the reason otherwise. Implies --trace."""
     episodes: int = 100
     """Episodes per seed and condition."""
     eval_seed: int = 1_000_000
@@ -113,11 +127,28 @@ def _evaluate(args: list[str]) -> int:
     from sensorppo.analysis.evaluate import evaluate_run, summarize
 
     a = tyro.cli(EvaluateArgs, args=args, prog="sensorppo evaluate")
-    table = evaluate_run(a.run_dir, list(a.failure), episodes=a.episodes, eval_seed=a.eval_seed, which=a.which,
-                         device=a.device)
+    video = a.video and _video_possible(a.run_dir)
+    table = evaluate_run(a.run_dir, list(a.failure) or None, episodes=a.episodes, eval_seed=a.eval_seed,
+                         which=a.which, device=a.device, sweep_availability=a.sweep_availability,
+                         fault_matrix=a.fault_matrix, trace=a.trace or a.video, video=video)
     print(summarize(table).to_string(index=False))
     print(f"per-episode returns in {(Path(a.run_dir) / 'eval.csv').resolve()}")
+    if a.trace or a.video:
+        print(f"traces in {(Path(a.run_dir) / 'traces').resolve()}")
     return 0
+
+
+def _video_possible(run_dir: str) -> bool:
+    """Whether MuJoCo renders the run's env offscreen here; says why not on stderr (the evaluation goes on)."""
+    import json
+
+    from sensorppo.analysis.traces import render_unavailable
+
+    env = json.loads((Path(run_dir) / "config.json").read_text()).get("env", "Hopper-v4")
+    reason = render_unavailable(env)
+    if reason is not None:
+        print(f"sensorppo evaluate: video skipped: {reason}", file=sys.stderr)
+    return reason is None
 
 
 def _report(args: list[str]) -> int:

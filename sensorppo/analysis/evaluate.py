@@ -8,66 +8,140 @@
   the same masks however long the earlier episodes lasted (common random numbers).
 - Seeds that failed during training (``failed_seeds`` in status.json) are left out.
 - Per-episode returns and lengths go to ``RUN_DIR/eval.csv`` (rows of re-evaluated conditions replaced).
+- Besides named conditions (``paper``, ``paper+hold``, ``paper+unannounced``), a run can be evaluated over
+  an availability sweep and a fault-mode matrix (:mod:`sensorppo.analysis.conditions`), and one episode
+  per condition saved as a trace (:mod:`sensorppo.analysis.traces`). docs/evaluation.md.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
 
+from sensorppo.analysis.conditions import (
+    EvalCondition,
+    matrix_conditions,
+    named_condition,
+    split_unannounced,
+    sweep_conditions,
+)
+from sensorppo.analysis.traces import (
+    TraceRecorder,
+    render_unavailable,
+    save_trace,
+    trace_path,
+    video_suffix,
+    write_video,
+)
 from sensorppo.checkpoint import LoadedRun, load_run
-from sensorppo.envs.pipeline import EnvPipeline
-from sensorppo.failure.settings import parse_condition
+from sensorppo.envs.pipeline import EnvPipeline, StepResult
 from sensorppo.seeds import episode_failure_rng, eval_env_seed
 from sensorppo.util import atomic_write
 
-EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length"]
+EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length",
+                "availability"]
+"""eval.csv's columns. ``availability`` is the sweep's pi_x, empty for named conditions; files written
+before it existed lack it and still load (the report reads it when present)."""
 DEFAULT_EVAL_FAILURES = ("none", "paper")
 
 
-def make_eval_pipeline(run: LoadedRun, eval_failure: str, eval_seed: int) -> EnvPipeline:
-    """Envs for evaluating ``run`` under ``eval_failure``, with its training statistics frozen."""
+class EvalPipeline(EnvPipeline):
+    """The training pipeline with two evaluation-side additions that change nothing else:
+
+    - ``unannounced``: the mask bits of every observation it returns are set to 1 (the features still
+      fail): the policy is told every sensor is healthy;
+    - the last raw observation and raw reward of each env are kept (``last_raw``, ``last_reward``) for
+      traces.
+    """
+
+    def __init__(self, *args, unannounced: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        if unannounced and not self.append_mask:
+            raise ValueError("unannounced needs the mask appended to the observation (append_mask=True)")
+        self.unannounced = unannounced
+        self.last_raw = np.zeros((self.k, self.obs_dim))
+        self.last_reward = np.zeros(self.k)
+
+    def _announce(self, obs: np.ndarray) -> np.ndarray:
+        if self.unannounced:
+            obs[..., self.obs_dim:] = 1.0  # the mask bits are the last obs_dim columns
+        return obs
+
+    def reset(self) -> np.ndarray:
+        return self._announce(super().reset())
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        res = super().step(actions)
+        self._announce(res.obs)
+        if res.final_obs is not None:
+            self._announce(res.final_obs)
+        return res
+
+    def _process(self, raw: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        if rows is None:
+            self.last_raw[:] = raw
+        else:
+            self.last_raw[rows] = raw
+        return super()._process(raw, mask, rows)
+
+    def _normalize_reward(self, rewards: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+        self.last_reward[:] = rewards
+        return super()._normalize_reward(rewards, terminated)
+
+
+def make_eval_pipeline(run: LoadedRun, eval_failure: str | EvalCondition, eval_seed: int) -> EvalPipeline:
+    """Envs for evaluating ``run`` under ``eval_failure`` (a condition name or an :class:`EvalCondition`),
+    with its training statistics frozen."""
     cfg = run.config
+    cond = (eval_failure if isinstance(eval_failure, EvalCondition)
+            else named_condition(cfg.failure_settings, eval_failure))  # the trained group layout carries over
     seeds = [eval_env_seed(eval_seed, s) for s in cfg.seeds]
-    settings = cfg.failure_settings.under(eval_failure)  # the trained group layout carries over
-    params = settings.resolve()
 
     def episode_rng(k: int, episode: int) -> np.random.Generator:
         return episode_failure_rng(eval_seed, cfg.seeds[k], episode)
 
-    pipe = EnvPipeline(cfg.env, seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
-                       reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                       failure_start=settings.start, fast_env=cfg.fast_env,
-                       episode_failure_rng=episode_rng)
+    pipe = EvalPipeline(cfg.env, seeds, cond.params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
+                        reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
+                        failure_start=cond.settings.start, fast_env=cfg.fast_env,
+                        episode_failure_rng=episode_rng, unannounced=cond.unannounced)
     pipe.obs_rms.load_state_dict(run.obs_rms)
     pipe.frozen = True
     return pipe
 
 
 def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: int | None = None,
-                 skip: set[int] | frozenset[int] = frozenset()) -> list[list[tuple[float, int]]]:
+                 skip: set[int] | frozenset[int] = frozenset(),
+                 trace: TraceRecorder | None = None) -> list[list[tuple[float, int]]]:
     """Play ``episodes`` deterministic episodes per seed; returns per-seed lists of (return, length).
 
     Seed indices in ``skip`` (failed in training) act with zeros and their episodes are not counted.
+    ``trace`` (on an :class:`EvalPipeline`) records the first episode of its env index.
     """
     agent, k = run.agent, pipe.k
     dev = agent.device
     idle = torch.tensor([i in skip for i in range(k)], device=dev)
     agent.eval()
     results: list[list[tuple[float, int]]] = [[] for _ in range(k)]
-    obs = torch.as_tensor(pipe.reset(), device=dev)
+    first = pipe.reset()
+    if trace is not None:
+        trace.begin(pipe, first)
+    obs = torch.as_tensor(first, device=dev)
     start = torch.ones(k, dtype=torch.bool, device=dev)
     state = agent.initial_state(1)
     steps = 0
     with torch.no_grad():
         while min(len(r) for i, r in enumerate(results) if i not in skip) < episodes:
             mean, state = agent.policy_mean(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
-            action = mean.view(k, -1).masked_fill(idle.view(k, 1), 0.0)
-            res = pipe.step(action.cpu().numpy())
+            action = mean.view(k, -1).masked_fill(idle.view(k, 1), 0.0).cpu().numpy()
+            res = pipe.step(action)
+            if trace is not None:
+                trace.step(pipe, action, res)
             for i, ret, length in res.episodes:
                 if len(results[i]) < episodes:
                     results[i].append((ret, length))
@@ -86,43 +160,100 @@ def evaluate_run(
     eval_seed: int = 1_000_000,
     which: str = "final",
     device: str = "cpu",
+    sweep_availability: Sequence[float] = (),
+    fault_matrix: bool = False,
+    trace: bool = False,
+    video: bool = False,
 ) -> pd.DataFrame:
     """Evaluate a trained run under each failure condition; writes and returns the tidy eval table.
 
     ``device`` (cpu, cuda, cuda:N, auto) is where the policy runs; the results do not depend on where the
-    run was trained."""
+    run was trained. Without ``eval_failures`` the conditions are none and paper, unless a sweep or the
+    matrix is asked for (then only those):
+
+    - ``sweep_availability``: the training chains (paper for a run trained under none) rescaled to each
+      stationary availability pi_x, rows labelled ``CONDITION@LEVEL`` with the level in ``availability``;
+    - ``fault_matrix``: the training preset (paper for none) with each fault mode, the mask shown and
+      ``+unannounced`` (``+hidden`` for a run trained with the mask hidden);
+    - ``trace``: the first episode of the first evaluated seed under each condition, saved to
+      ``RUN_DIR/traces/<condition>.npz``; ``video`` (implies ``trace``) also writes it as a GIF/MP4 where
+      MuJoCo can render offscreen, and warns with the reason where it cannot.
+    """
     run_dir = Path(run_dir)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    conditions = list(eval_failures or DEFAULT_EVAL_FAILURES)
-    for name in conditions:
-        parse_condition(name)  # rejects unknown presets and modifiers before any work
+    extra = bool(sweep_availability) or fault_matrix
+    names = list(eval_failures or ([] if extra else DEFAULT_EVAL_FAILURES))
+    for name in names:
+        split_unannounced(name)  # rejects unknown presets and modifiers before any work
     run = load_run(run_dir, which, device=device)
     cfg = run.config
+    conditions = _conditions(run, names, sweep_availability, fault_matrix)
     failed = failed_seeds(run_dir)
     skip = {i for i, s in enumerate(cfg.seeds) if s in failed}
     if len(skip) == len(cfg.seeds):
         raise ValueError(f"{run_dir}: every seed failed in training ({failed}); nothing to evaluate")
+    trace = trace or video  # the video replays the traced episode
+    if video and (reason := render_unavailable(cfg.env)) is not None:
+        warnings.warn(f"video skipped: {reason}", RuntimeWarning, stacklevel=2)
+        video = False
+    traced = next(i for i in range(len(cfg.seeds)) if i not in skip)
     rows = []
     for cond in conditions:
+        recorder = TraceRecorder(traced) if trace else None
         pipe = make_eval_pipeline(run, cond, eval_seed)
         try:
-            per_seed = run_episodes(run, pipe, episodes, skip=skip)
+            per_seed = run_episodes(run, pipe, episodes, skip=skip, trace=recorder)
+            groups = pipe.group_index
         finally:
             pipe.close()
+        if recorder is not None:
+            _save_trace(run, cond, recorder, groups, eval_seed, video)
         for i, (seed, eps) in enumerate(zip(cfg.seeds, per_seed, strict=True)):
             if i in skip:
                 continue
             for j, (ret, length) in enumerate(eps):
                 rows.append({"env": cfg.env, "encoder": cfg.encoder, "train_failure": cfg.failure,
-                             "eval_failure": cond, "seed": seed, "episode": j, "return": ret, "length": length})
+                             "eval_failure": cond.label, "seed": seed, "episode": j, "return": ret,
+                             "length": length, "availability": cond.availability})
     table = pd.DataFrame(rows, columns=EVAL_COLUMNS)
     path = run_dir / "eval.csv"
     if path.exists():
         old = pd.read_csv(path)
-        table = pd.concat([old[~old.eval_failure.isin(conditions)], table], ignore_index=True)
+        table = pd.concat([old[~old.eval_failure.isin([c.label for c in conditions])], table], ignore_index=True)
     atomic_write(path, lambda tmp: table.to_csv(tmp, index=False))
     return table
+
+
+def _conditions(run: LoadedRun, names: list[str], levels: Sequence[float], matrix: bool) -> list[EvalCondition]:
+    """Every condition to evaluate, resolved (and so validated) before any episode; a label once."""
+    trained = run.config.failure_settings
+    if matrix:
+        names = names + [n for n in matrix_conditions(trained) if n not in names]
+    out = [named_condition(trained, n) for n in dict.fromkeys(names)]
+    if levels:
+        out += sweep_conditions(trained, levels)
+    return out
+
+
+def _save_trace(run: LoadedRun, cond: EvalCondition, recorder: TraceRecorder, groups: np.ndarray,
+                eval_seed: int, video: bool) -> None:
+    """Write the recorded episode (and its video) under RUN_DIR/traces/."""
+    cfg = run.config
+    seed = cfg.seeds[recorder.index]
+    arrays = recorder.arrays(groups)
+    meta = {"condition": cond.label, "env": cfg.env, "encoder": cfg.encoder, "train_failure": cfg.failure,
+            "seed": seed, "episode": 0, "eval_seed": eval_seed, "return": recorder.episode_return,
+            "length": len(arrays["rewards"]), "availability": cond.availability,
+            "unannounced": cond.unannounced, "mask_visible": bool(cfg.mask_appended)}
+    save_trace(trace_path(run.run_dir, cond.label), arrays, meta)
+    if video:
+        try:
+            write_video({**arrays, **meta}, trace_path(run.run_dir, cond.label, video_suffix()),
+                        eval_env_seed(eval_seed, seed))
+        except Exception as exc:  # a video is an extra: the evaluation's rows must still be written
+            warnings.warn(f"video of {cond.label!r} not written: {type(exc).__name__}: {exc}", RuntimeWarning,
+                          stacklevel=3)
 
 
 def failed_seeds(run_dir: str | Path) -> dict[int, str]:
@@ -137,3 +268,7 @@ def summarize(table: pd.DataFrame) -> pd.DataFrame:
     """Median, mean and episode count per (eval condition, seed), for the command line."""
     return (table.groupby(["eval_failure", "seed"])["return"]
             .agg(median="median", mean="mean", episodes="count").reset_index())
+
+
+__all__ = ["DEFAULT_EVAL_FAILURES", "EVAL_COLUMNS", "EvalPipeline", "evaluate_run", "failed_seeds",
+           "make_eval_pipeline", "run_episodes", "summarize"]

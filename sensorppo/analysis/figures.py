@@ -7,6 +7,7 @@ figure can be read beside another.
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -100,7 +101,8 @@ def violin_figure(
         raise ValueError(f"no evaluation rows for train_failure={train_failure!r}")
     envs, conds = env_order(df["env"]), condition_order(df["eval_failure"])
     encoders = encoder_order(df["encoder"])
-    fig, axes = _grid(len(envs), len(conds), max(3.6, 0.75 * len(encoders) + 1.0), 2.6)
+    panel_width = max(3.6, 0.75 * len(encoders) + 1.0)
+    fig, axes = _grid(len(envs), len(conds), panel_width, 2.6)
     for r, env in enumerate(envs):
         for c, cond in enumerate(conds):
             ax = axes[r, c]
@@ -114,7 +116,9 @@ def violin_figure(
             ax.set_xlim(-0.6, len(encoders) - 0.4)
             ax.grid(axis="y", alpha=0.3)
             if r == 0:
-                ax.set_title(condition_title(cond, "evaluated under"), fontsize=10)
+                # Wrapped to the panel: long conditions (paper+hold+unannounced) would run into the next one.
+                ax.set_title(textwrap.fill(condition_title(cond, "evaluated under"), int(11 * panel_width)),
+                             fontsize=10)
             if c == 0:
                 ax.set_ylabel(f"{env}\nepisodic return")
             if r < len(envs) - 1:

@@ -22,7 +22,7 @@ from typing import Any
 
 import pandas as pd
 
-from sensorppo.analysis import figures
+from sensorppo.analysis import figures, robustness
 from sensorppo.analysis.claims import (
     CELL,
     TIE_RULE,
@@ -237,15 +237,20 @@ def write_report(root: Path | str, out_dir: Path | str | None = None, n_resample
     evals = [r.eval for r in records if r.eval is not None]
     metrics = [r.metrics for r in records if r.metrics is not None]
     eval_df = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame(columns=[*EVAL_COLUMNS, "run"])
+    eval_df, sweep_df = robustness.split_sweep(eval_df)  # sweep rows have their own curves and AUC
     summary = evaluation_summary(eval_df, n_resamples, seed)
     retention = retention_table(eval_df, n_resamples, seed)
     poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
     claims = check_claims(summary, retention, eval_df, n_resamples, seed)
+    curves, auc = robustness.curve_table(sweep_df, n_resamples, seed), robustness.auc_table(sweep_df, n_resamples, seed)
+    matrix = robustness.matrix_table(summary)
     for name, table in (("runs", runs), ("failed", failed), ("evaluation", summary), ("retention", retention),
-                        ("poi", poi)):
+                        ("poi", poi), ("curves", curves), ("auc", auc), ("fault_matrix", matrix)):
         table.to_csv(out / "tables" / f"{name}.csv", index=False)
     figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics, n_resamples, seed)
     blocks = _blocks(root, records, runs, failed, summary, retention, poi, claims, figs)
+    traces = robustness.collect_traces([(r.name, r.path) for r in records])
+    blocks += [Block(*s) for s in robustness.sections(out / "figures", curves, auc, matrix, traces)]
     (out / "report.md").write_text(render_markdown(blocks, out))
     html = out / "report.html"
     html.write_text(render_html(blocks, title=f"sensorppo report: {root.resolve().name}"))

@@ -448,3 +448,76 @@ def probability_of_improvement(
 def intervals_overlap(a: Estimate, b: Estimate) -> bool:
     """True when the two confidence intervals share at least one point."""
     return a.low <= b.high and b.low <= a.high
+
+
+# ------------------------------------------------------------------------------- robustness curves
+
+
+def area_under_curve(levels: Sequence[float], values: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Trapezoid area of ``values`` over ``levels``, divided by the range of the levels (the curve's mean
+    height over the range, in return units). ``values`` is [..., n_levels]; levels need not be sorted."""
+    x = np.asarray(levels, dtype=float)
+    y = np.asarray(values, dtype=float)
+    if x.ndim != 1 or x.size < 2 or y.shape[-1] != x.size:
+        raise ValueError(f"need at least 2 levels and one value per level, got {x.size} levels and values of "
+                         f"shape {y.shape}")
+    if np.unique(x).size != x.size:
+        raise ValueError(f"levels must be distinct, got {x.tolist()}")
+    order = np.argsort(x)
+    x, y = x[order], y[..., order]
+    area = np.sum(np.diff(x) * (y[..., 1:] + y[..., :-1]) / 2.0, axis=-1)  # numpy 1.26 has no np.trapezoid
+    return area / (x[-1] - x[0])
+
+
+def _paired_replicates(per_level: list[list[np.ndarray]], statistic: str, n_resamples: int,
+                       rng: np.random.Generator) -> np.ndarray:
+    """[n_resamples, n_levels] replicates of ``statistic``: each replicate draws seeds once, with
+    replacement, and takes the statistic over the pooled episodes of those seeds at every level."""
+    data = [_pad(arrays) for arrays in per_level]
+    fns = [_statistic_fn(statistic, nan_aware=bool(np.isnan(d).any())) for d in data]  # NaN only pads
+    n_seeds, width = len(per_level[0]), max(d.shape[1] for d in data)
+    batch = max(1, _BATCH_ELEMENTS // (n_seeds * width))
+    out = np.empty((n_resamples, len(data)))
+    for start in range(0, n_resamples, batch):
+        b = min(batch, n_resamples - start)
+        seeds = rng.integers(0, n_seeds, size=(b, n_seeds))  # the same seeds at every level: paired
+        for j, (d, fn) in enumerate(zip(data, fns, strict=True)):
+            out[start : start + b, j] = fn(d[seeds].reshape(b, -1))
+    return out
+
+
+def auc_stratified_ci(
+    levels: Sequence[float],
+    returns_by_level: Sequence[ReturnsBySeed],
+    statistic: StatisticName = "median",
+    confidence: float = 0.95,
+    n_resamples: int = DEFAULT_RESAMPLES,
+    seed: int = 0,
+) -> Estimate:
+    """Area under the curve of ``statistic`` against availability (:func:`area_under_curve`), with a CI
+    from resampling seeds.
+
+    ``returns_by_level[j]`` holds the returns at ``levels[j]`` grouped by seed, the seeds in the same order
+    at every level (seed i is one trained policy evaluated at every level). A replicate draws seeds once
+    and uses them at every level, so a policy's whole curve moves together (a paired cluster bootstrap);
+    drawing seeds per level independently would mix curves of different policies.
+    """
+    _check_common(confidence, n_resamples)
+    if len(levels) != len(returns_by_level):
+        raise ValueError(f"got {len(levels)} levels but returns for {len(returns_by_level)}")
+    per_level = [as_seed_arrays(r, f"returns at level {lv}") for lv, r in zip(levels, returns_by_level, strict=True)]
+    n_seeds = {len(a) for a in per_level}
+    if len(n_seeds) != 1:
+        raise ValueError(f"every level needs the same seeds, got seed counts {[len(a) for a in per_level]}")
+    point = [point_estimate(a, statistic) for a in per_level]
+    estimate = float(area_under_curve(levels, point))
+    reps = area_under_curve(levels, _paired_replicates(per_level, statistic, n_resamples,
+                                                       np.random.default_rng(seed)))
+    low, high = _percentile_ci(reps, confidence)
+    return Estimate(
+        estimate=estimate, low=low, high=high,
+        method=(f"AUC of {_LABELS[statistic]} over availability (trapezoid / range), stratified bootstrap over "
+                f"seeds, paired across levels {100 * confidence:g}%"),
+        n_seeds=n_seeds.pop(), n_episodes=int(sum(a.size for arrays in per_level for a in arrays)),
+        confidence=confidence,
+    )

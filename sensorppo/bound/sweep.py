@@ -2,14 +2,14 @@
 
 A severity scales both failure probabilities (``p_fail`` and ``p_group_fail``) of a base failure model
 by a factor s >= 0 (each capped at 1); recovery probabilities and groups stay fixed. s = 0 is the
-failure-free model (pi_x = 1); s is found by bisection for each requested pi_x.
+failure-free model (pi_x = 1); s is found by bisection for each requested pi_x. The rescaling lives in
+:mod:`sensorppo.failure.severity`, shared with the evaluation's robustness curves.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,40 +20,7 @@ from sensorppo.bound.labels import CERTIFIED, tau_label
 from sensorppo.bound.measure import RolloutFn, measured_degradation
 from sensorppo.bound.theorem import ArrayLike, compute_bound
 from sensorppo.failure import FailureParams
-
-
-def scaled_failure(base: FailureParams, scale: float) -> FailureParams:
-    """``base`` with p_fail and p_group_fail multiplied by ``scale`` (capped at 1)."""
-    if not scale >= 0.0:
-        raise ValueError(f"scale must be >= 0, got {scale}")
-    return replace(base, p_fail=min(1.0, base.p_fail * scale),
-                   p_group_fail=min(1.0, base.p_group_fail * scale))
-
-
-def severity_for_pi_x(base: FailureParams, target: float, tol: float = 1e-10) -> FailureParams:
-    """The scaled model (see :func:`scaled_failure`) whose availability pi_x equals ``target``."""
-    if not 0.0 < target <= 1.0:
-        raise ValueError(f"target pi_x must be in (0, 1], got {target}")
-    if target == 1.0:
-        return scaled_failure(base, 0.0)
-    rates = [p for p in (base.p_fail, base.p_group_fail) if p > 0.0]
-    if not rates:
-        raise ValueError("the base failure model never fails (p_fail = p_group_fail = 0); nothing to scale")
-    hi = 1.0 / min(rates)  # every nonzero failure probability reaches 1 here
-    floor = scaled_failure(base, hi).pi_x
-    if target < floor:
-        raise ValueError(
-            f"pi_x = {target} is out of reach by scaling the failure probabilities of this model "
-            f"(the lowest is {floor:.4f}, with every failure probability at 1)"
-        )
-    lo = 0.0  # pi_x decreases in the scale: pi_x(lo) >= target >= pi_x(hi)
-    while hi - lo > tol * max(1.0, hi):
-        mid = 0.5 * (lo + hi)
-        if scaled_failure(base, mid).pi_x > target:
-            lo = mid
-        else:
-            hi = mid
-    return scaled_failure(base, 0.5 * (lo + hi))
+from sensorppo.failure.severity import scaled_failure, severity_for_pi_x  # noqa: F401  (also the bound's names)
 
 
 def sweep_severities(

@@ -31,6 +31,10 @@ FAULT_MODIFIERS = tuple(k for k in FAULT_KINDS if k != "zero")
 """Condition modifiers that set the fault mode."""
 HIDDEN_MODIFIER = "hidden"
 """Condition modifier that hides the 0/1 mask from the policy."""
+UNANNOUNCED_MODIFIER = "unannounced"
+"""Evaluation-only modifier: the mask bits are appended but all ones, so the policy is told that every
+sensor is healthy (undetected failures). :mod:`sensorppo.analysis.conditions` parses it; every other
+reader of conditions refuses it (a policy cannot be trained on a mask that never changes)."""
 
 
 class Condition(NamedTuple):
@@ -50,6 +54,10 @@ def parse_condition(name: str) -> Condition:
     check_preset_name(preset)
     known = (*FAULT_MODIFIERS, HIDDEN_MODIFIER)
     for mod in modifiers:
+        if mod == UNANNOUNCED_MODIFIER:
+            raise ValueError(f"failure condition {name!r}: +{UNANNOUNCED_MODIFIER} is an evaluation-side modifier "
+                             "(the mask bits are fed as all ones); only `sensorppo evaluate --failure` accepts it, "
+                             f"not training, grid specs or the wrapper; modifiers here: {', '.join(known)}")
         if mod not in known:
             raise ValueError(f"unknown modifier {mod!r} in failure condition {name!r}; modifiers: "
                              f"{', '.join(known)} (e.g. paper+hold, paper+hidden)")
@@ -229,5 +237,6 @@ def describe_settings(settings: FailureSettings) -> str:
 
 
 __all__ = ["DRIFT_KINDS", "FAULT_KINDS", "FAULT_MODIFIERS", "FAULT_NAMES", "HIDDEN_MODIFIER", "OVERRIDE_NAMES",
+           "UNANNOUNCED_MODIFIER",
            "Condition", "FailureSettings", "GroupsSpec", "apply_mask", "describe_settings", "parse_condition",
            "resolve_mask_visible", "resolve_params"]
