@@ -278,6 +278,9 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
 
 
 def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> None:
+    # Everything the job will run is imported now, so a job runs one version of the code from start to
+    # end even when the installed package changes while it trains (an editable install under a grid).
+    from sensorppo.analysis.evaluate import evaluate_run
     from sensorppo.config import TrainConfig
 
     cfg = TrainConfig.from_dict(job.config)
@@ -301,7 +304,6 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
         if stop_watch is not None:
             stop_watch.set()
     if job.eval_episodes > 0:
-        from sensorppo.analysis.evaluate import evaluate_run
 
         evaluate_run(run_dir, eval_failures=list(job.eval_failures), episodes=job.eval_episodes,
                      eval_seed=job.eval_seed)
