@@ -4,6 +4,7 @@ Each encoder lives in its own module and registers itself by name on import.
 """
 
 import importlib
+import pkgutil
 
 from sensorppo.encoders.base import (
     Encoder,
@@ -14,8 +15,12 @@ from sensorppo.encoders.base import (
     register_encoder,
 )
 
-# Importing each module registers its encoder.
-for _name in ("mlp", "gru", "lstm", "lru", "transformer", "gtrxl", "units", "mamba", "linoss"):
+# Every public module of this package is an encoder that registers itself on import (shared code lives in
+# modules whose names start with "_", and in base): adding an encoder is adding its file.
+ENCODER_MODULES = tuple(sorted(m.name for m in pkgutil.iter_modules(__path__)
+                               if not m.name.startswith("_") and m.name != "base"))
+for _name in ENCODER_MODULES:
     importlib.import_module(f"sensorppo.encoders.{_name}")
 
-__all__ = ["Encoder", "EncoderConfig", "State", "build_encoder", "known_encoders", "register_encoder"]
+__all__ = ["ENCODER_MODULES", "Encoder", "EncoderConfig", "State", "build_encoder", "known_encoders",
+           "register_encoder"]
