@@ -428,7 +428,7 @@ def test_ray_backend_declares_gpus_per_job(monkeypatch, capsys):
     fake = _FakeRay(gpus=1.0, initialized=True)
     monkeypatch.setitem(sys.modules, "ray", fake)
     RayBackend(cpus_per_job=2, gpus_per_job=0.25)
-    assert fake.options == {"num_cpus": 2, "num_gpus": 0.25, "max_retries": 0}
+    assert fake.options == {"num_cpus": 2, "num_gpus": 0.25, "max_retries": 2, "retry_exceptions": False}
     RayBackend()
     assert fake.options["num_gpus"] == 0.0  # default: no GPU
     fake = _FakeRay(gpus=0, initialized=False)  # a local instance on a machine without GPUs

@@ -159,7 +159,9 @@ def selective_scan(
     """
     # The hand-written scan is fp32 throughout: under bf16 autocast its inputs arrive in bf16 and are cast up.
     with torch.autocast(device_type=delta.device.type, enabled=False):
-        return _SelectiveScan.apply(*(v.float() for v in (delta, dx, a, b_sel, c_sel, keep, h0)))
+        low = (torch.bfloat16, torch.float16)  # only half precision is cast up: float64 (gradcheck) stays
+        args = (delta, dx, a, b_sel, c_sel, keep, h0)
+        return _SelectiveScan.apply(*(v.float() if v.dtype in low else v for v in args))
 
 
 class MambaMixer(nn.Module):
