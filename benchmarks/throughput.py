@@ -3,8 +3,9 @@
 One invocation measures every configuration (Stable-Baselines3 PPO and sb3-contrib RecurrentPPO, each
 sensorppo encoder at each seed count, the env pipeline alone and raw gymnasium) on Hopper-v4 with the
 paper's PPO settings, each in a fresh subprocess (``--one CONFIG_JSON``), interleaved over repeats, and
-writes medians, ratios and targets to ``OUT/throughput.json`` and ``OUT/throughput.md``.
-See benchmarks/README.md for what each row and ratio means.
+writes medians, ratios and targets to ``OUT/throughput.json`` and ``OUT/throughput.md``. With
+``--before PATH`` it instead compares the sensorppo rows of this checkout and another one
+(``benchmarks/before_after.py``). See benchmarks/README.md for what each row and ratio means.
 """
 
 from __future__ import annotations
@@ -238,7 +239,12 @@ def run_one(config_json: str) -> None:
     """Child entry point: measure one configuration and print its result as one tagged JSON line."""
     c = json.loads(config_json)
     try:
-        out = MEASURES[c["kind"]](c) | {"ok": True}
+        measure = _before_after().measure_minibatch if c["kind"] == "minibatch" else MEASURES[c["kind"]]
+        out = measure(c) | {"ok": True}
+        if c["kind"] in ("sensorppo", "minibatch"):
+            import sensorppo
+
+            out["sensorppo_path"] = str(Path(sensorppo.__file__).resolve().parents[1])
     except Exception as err:  # one broken configuration must not stop the benchmark
         out = {"ok": False, "error": f"{type(err).__name__}: {err}", "traceback": traceback.format_exc()}
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
@@ -249,9 +255,24 @@ def run_one(config_json: str) -> None:
 # Orchestration (parent process)
 # ======================================================================================================
 
-def spawn(c: dict[str, Any], timeout: float) -> dict[str, Any]:
-    """Measure ``c`` in a fresh interpreter; failures come back as ``{"ok": False, "error": ...}``."""
+def _before_after() -> Any:
+    """The before/after module beside this file (whether this file runs as a script or as a module)."""
+    if __package__:
+        from benchmarks import before_after
+    else:
+        import before_after
+    return before_after
+
+
+def spawn(c: dict[str, Any], timeout: float, pythonpath: Path | None = None) -> dict[str, Any]:
+    """Measure ``c`` in a fresh interpreter; failures come back as ``{"ok": False, "error": ...}``.
+
+    ``pythonpath``: a checkout to import ``sensorppo`` from (put first on ``PYTHONPATH``) instead of the
+    installed one.
+    """
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if pythonpath is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(pythonpath), *filter(None, [os.environ.get("PYTHONPATH")])])
     load = os.getloadavg()[0]
     try:
         proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--one", json.dumps(c)],
@@ -265,7 +286,7 @@ def spawn(c: dict[str, Any], timeout: float) -> dict[str, Any]:
         res = {"ok": False, "error": f"exit status {proc.returncode} and no result; stderr: "
                                      f"{proc.stderr.strip()[-600:]}"}
     res["loadavg_1m"] = load
-    if res.get("ok"):
+    if res.get("ok") and "rollout_s" in res:
         busy = res["rollout_s"] + res["update_s"]
         res["sps"] = res["steps"] / busy
         res["sps_per_seed"] = res["sps"] / c["seeds"]
@@ -420,6 +441,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="smoke run: num_steps 256, 1 epoch")
     p.add_argument("--num-steps", type=int, default=None,
                    help="rollout length per seed (default 2048); minibatches stay 64 steps, epochs stay 10")
+    p.add_argument("--epochs", type=int, default=None, help="update epochs (default 10; 1 with --quick)")
     p.add_argument("--encoders", nargs="+", default=list(ENCODERS), metavar="NAME",
                    help=f"sensorppo encoders to measure (default: all of {' '.join(ENCODERS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 8], metavar="K", help="seed counts per process")
@@ -437,11 +459,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("bench-out"), help="output directory")
     p.add_argument("--profile", metavar="NAME",
                    help="profile one iteration of encoder NAME (or sb3-ppo, sb3-recurrentppo) per --seeds K")
+    p.add_argument("--before", metavar="PATH",
+                   help="another checkout of sensorppo: measure the sensorppo rows in both, interleaved, and "
+                        "report before/after ratios (OUT/before-after.md) instead of the benchmark")
+    p.add_argument("--minibatch-reps", type=int, default=0, metavar="N",
+                   help="with --before: also time one training minibatch per configuration, N timed repeats")
     p.add_argument("--one", metavar="CONFIG_JSON", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one is not None:
         return args
-    for name in ("repeats", "iterations", "env_steps"):
+    for name in ("repeats", "iterations", "env_steps", "epochs"):
         value = getattr(args, name)
         if value is not None and value < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
@@ -453,6 +480,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     bad = [e for e in args.encoders if e not in allowed]
     if bad:
         p.error(f"unknown encoder(s) {bad}; allowed: {', '.join(allowed)}")
+    if args.minibatch_reps < 0:
+        p.error(f"--minibatch-reps must be >= 0, got {args.minibatch_reps}")
+    if args.minibatch_reps and args.before is None:
+        p.error("--minibatch-reps needs --before")
+    if args.before is not None and args.profile is not None:
+        p.error("--before and --profile do not go together")
     if args.profile is not None and args.profile not in [*allowed, *PEERS]:
         p.error(f"--profile {args.profile!r} is not one of: {', '.join([*allowed, *PEERS])}")
     return args
@@ -463,7 +496,8 @@ def settings_of(args: argparse.Namespace) -> dict[str, Any]:
     # A shorter rollout keeps the paper's 64-step minibatches and 10 epochs, so every sample gets the same
     # update work and steps/s is unchanged up to per-iteration overhead (GAE, lr schedule).
     minibatches = MINIBATCHES if num_steps == 2048 else max(1, num_steps // 64)
-    return {"num_steps": num_steps, "epochs": 1 if args.quick else 10,
+    epochs = args.epochs or (1 if args.quick else 10)
+    return {"num_steps": num_steps, "epochs": epochs,
             "minibatches": minibatches, "iterations": args.iterations, "warmup": args.warmup,
             "env_steps": args.env_steps or (2048 if args.quick else 20480), "quick": args.quick}
 
@@ -491,6 +525,9 @@ def main(argv: list[str] | None = None) -> None:
     settings = settings_of(args)
     if args.profile is not None:
         profile(args, settings)
+        return
+    if args.before is not None:
+        _before_after().run(args, settings, spawn, machine_info, ENV_ID)
         return
     configs = plan(args, settings)
     started = time.time()

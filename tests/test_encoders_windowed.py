@@ -10,10 +10,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import sensorppo.encoders._window as window_mod
+import sensorppo.encoders.units as units_mod
 from sensorppo.encoders import EncoderConfig, build_encoder
 from sensorppo.encoders._window import sinusoid_table, unfold_windows
-from sensorppo.encoders.units import _Dropout, _VarAttention
-from sensorppo.nn.ensemble import SeedInit
+from sensorppo.encoders.units import _VarAttention
+from sensorppo.nn.ensemble import DROPPED, Dropout, SeedInit, dropout_mask, dropout_shift
 
 D_IN = 6  # 3 features + 3 mask bits
 L = 5
@@ -489,25 +491,143 @@ def test_units_checkpoint_recompute_replays_the_dropout_masks():
         torch.testing.assert_close(grads[0][name], g, atol=1e-5, rtol=1e-5, msg=name)
 
 
-def test_units_dropout_draws_like_nn_dropout_with_a_bool_mask():
-    x = torch.randn(64, 32, requires_grad=True)
-    ours, ref = _Dropout(0.25), nn.Dropout(0.25)
+def test_dropout_is_inverted_dropout_with_independent_elements():
+    p = 0.25
+    x = torch.randn(4, 50_000, requires_grad=True)  # a seed axis of 4
+    drop = Dropout(p).train()
     torch.manual_seed(2)
-    y = ours(x)
-    torch.manual_seed(2)
-    y_ref = ref(x)
-    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-7)
+    y = drop(x)
+    kept = y != 0
+    torch.testing.assert_close(y[kept], x[kept] * (1 / (1 - p)), rtol=0, atol=0)
+    rate = 1.0 - kept.float().mean(1)  # per seed: ~ p, sd sqrt(p(1-p)/n) ~ 0.002
+    assert (rate - p).abs().max() < 0.01, rate.tolist()
+    same = (kept[0] == kept[1]).float().mean()  # independent seeds agree with prob p^2 + (1-p)^2
+    assert abs(same.item() - (p * p + (1 - p) ** 2)) < 0.01
     g = torch.randn_like(y)
     (gx,) = torch.autograd.grad(y, x, g)
-    (gx_ref,) = torch.autograd.grad(y_ref, x, g)
-    torch.testing.assert_close(gx, gx_ref, rtol=0, atol=1e-7)
-    saved = []
+    torch.testing.assert_close(gx, g * kept / (1 - p), rtol=0, atol=1e-6)
+    torch.manual_seed(2)
+    torch.testing.assert_close(drop(x), y, rtol=0, atol=0)  # the default generator drives it
+    assert drop.eval()(x) is x and Dropout(0.0).train()(x) is x
+    m = dropout_mask((3, 7), 0.5, keep_value=1.0)
+    assert m.dtype == torch.float32 and set(m.unique().tolist()) <= {0.0, 1.0}
 
-    def pack(t):
-        saved.append(t.dtype)
-        return t
 
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        ours(x)
-    assert saved == [torch.bool]
-    assert ours.eval()(x) is x and _Dropout(0.0)(x) is x
+@pytest.mark.parametrize("act", [F.gelu, torch.relu])
+def test_dropout_shift_equals_a_mask_after_the_activation(act):
+    """act(a + shift) == act(a) * keep, gradients included, for activations flat at 0 far left."""
+    torch.manual_seed(3)
+    a = (torch.randn(3, 4000) * 30).requires_grad_()  # wide range, far negative values included
+    shift = dropout_shift(a.shape, 0.3)
+    keep = (shift == 0).float()
+    assert abs(1 - keep.mean().item() - 0.3) < 0.02
+    assert set(shift.unique().tolist()) <= {0.0, torch.tensor(DROPPED).item()}
+    ours, ref = act(a + shift), act(a) * keep
+    torch.testing.assert_close(ours, ref, rtol=0, atol=0)
+    g = torch.randn_like(ours)
+    torch.testing.assert_close(torch.autograd.grad(ours, a, g)[0], torch.autograd.grad(ref, a, g)[0], rtol=0, atol=0)
+
+
+def test_dropout_mask_rate_is_exact_for_extreme_p():
+    assert (dropout_mask((1000,), 0.0) == 1.0).all()
+    assert (dropout_mask((1001,), 1e-9) == 1.0 / (1 - 1e-9)).float().mean() > 0.999
+
+
+@pytest.mark.parametrize("align", ["right", "left"])
+def test_transformer_forward_equals_per_window_encoding(align):
+    """forward() computes layer 1's rows and Q/K/V per observation; the per-window path gives the same
+    features and the same gradients."""
+    enc = _make("transformer", seeds=(3, 4), cfg=_small(transformer_align=align)).train()
+    x = _obs(9, 2, 3, seed=3)
+    starts = torch.zeros(9, 2, 3, dtype=torch.bool)
+    starts[4, 0, 1] = True
+    starts[2, 1, 2] = True
+    _, warm = enc(_obs(3, 2, 3, seed=5), enc.initial_state(3), torch.zeros(3, 2, 3, dtype=torch.bool))
+    weight = torch.randn(9, 2, 3, enc.out_dim)
+    grads = []
+    for path in ("forward", "windows"):
+        enc.zero_grad()
+        if path == "forward":
+            y, _ = enc(x, warm, starts)
+        else:
+            tokens, valid, _ = unfold_windows(x, warm, starts, L)
+            n = 3 * 9
+            valid = valid.reshape(2, n, L)
+            z = enc.pool_windows(enc.encode_windows(tokens.reshape(2, n, L, D_IN), valid), valid)
+            y = z.view(2, 3, 9, -1).permute(2, 0, 1, 3)
+        (y * weight).sum().backward()
+        grads.append((y.detach(), {name: q.grad.clone() for name, q in enc.named_parameters()}))
+    torch.testing.assert_close(grads[0][0], grads[1][0], atol=1e-5, rtol=1e-5)
+    for name, g in grads[1][1].items():
+        torch.testing.assert_close(grads[0][1][name], g, atol=1e-5, rtol=1e-5, msg=name)
+
+
+def _record_masks(monkeypatch) -> list[torch.Tensor]:
+    """Record every dropout mask the windowed layers draw (in draw order)."""
+    drawn: list[torch.Tensor] = []
+
+    def recording(*args, **kwargs):
+        m = dropout_mask(*args, **kwargs)
+        drawn.append(m.clone())
+        return m
+
+    monkeypatch.setattr(window_mod, "dropout_mask", recording)
+    monkeypatch.setattr(Dropout, "mask", lambda self, like: recording(like.shape, self.p, like.device))
+    return drawn
+
+
+def test_transformer_layer_dropout_masks_enter_where_nn_dropout_does(monkeypatch):
+    """Train mode with dropout: the layer equals nn.TransformerEncoderLayer's formula evaluated with the
+    masks it drew (attention weights, residual branches, inside the feed-forward), gradients included."""
+    p = 0.3
+    enc = _make("transformer", seeds=(3, 4), cfg=_small(dropout=p)).train()
+    layer = enc.layers[0]
+    x = torch.randn(2, 5, L, enc.out_dim, requires_grad=True)
+    valid = torch.rand(2, 5, L) > 0.3
+    valid[..., -1] = True
+    mask = valid.reshape(-1, 1, 1, L)
+    drawn = _record_masks(monkeypatch)
+    out = layer(x, mask)
+    heads, dh, hid = layer.self_attn.num_heads, layer.self_attn.head_dim, enc.out_dim
+    m_attn, m_res1, m_ff, m_res2 = drawn[:heads], drawn[heads], drawn[heads + 1], drawn[heads + 2]
+
+    def lin(mod, u):
+        return torch.einsum("k...i,kio->k...o", u, mod.weight) + mod.bias.view(2, *([1] * (u.dim() - 2)), -1)
+
+    def ln(mod, u):
+        return F.layer_norm(u, (hid,)) * mod.weight.view(2, 1, 1, -1) + mod.bias.view(2, 1, 1, -1)
+
+    qkv = lin(layer.self_attn.in_proj, x).reshape(10, L, 3 * hid)
+    outs = []
+    for i in range(heads):
+        q, k, v = (qkv[..., (j * heads + i) * dh : (j * heads + i + 1) * dh] for j in range(3))
+        s = (q @ k.transpose(1, 2)) / math.sqrt(dh)
+        s = s.masked_fill(~valid.reshape(10, 1, L), float("-inf"))
+        outs.append((torch.softmax(s, -1) * m_attn[i]) @ v)
+    sa = lin(layer.self_attn.out_proj, torch.cat(outs, -1).view(2, 5, L, hid))
+    h = ln(layer.norm1, x + sa * m_res1)
+    ff = lin(layer.linear2, torch.relu(lin(layer.linear1, h)) * m_ff.view(2, 5, L, -1) / (1 - p))
+    ref = ln(layer.norm2, h + ff * m_res2)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(out)
+    ours = torch.autograd.grad(out, [x, *layer.parameters()], g)
+    theirs = torch.autograd.grad(ref, [x, *layer.parameters()], g)
+    for a, b in zip(ours, theirs, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_units_chunked_windows_give_the_same_features_and_gradients(monkeypatch):
+    x = _obs(6, 2, 3, seed=4)
+    starts = torch.zeros(6, 2, 3, dtype=torch.bool)
+    starts[2, 0, 1] = True
+    enc = _make("units", seeds=(3, 4)).train()
+    results = []
+    for budget in (10**9, 2 * 3 * (2 + L + 1) * 4):  # one chunk; chunks of 4 windows per seed
+        monkeypatch.setattr(units_mod, "CHUNK_TOKENS", budget)
+        enc.zero_grad()
+        y, _ = enc(x, enc.initial_state(3), starts)
+        (y * torch.linspace(-1.0, 1.0, y.numel()).view(y.shape)).sum().backward()
+        results.append((y.detach(), {n: q.grad.clone() for n, q in enc.named_parameters()}))
+    torch.testing.assert_close(results[0][0], results[1][0], atol=1e-5, rtol=1e-5)
+    for name, g in results[0][1].items():
+        torch.testing.assert_close(results[1][1][name], g, atol=1e-5, rtol=1e-5, msg=name)

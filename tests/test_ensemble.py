@@ -10,6 +10,7 @@ import torch
 from sensorppo.config import TrainConfig
 from sensorppo.envs.pipeline import EnvPipeline
 from sensorppo.failure import get_preset
+from sensorppo.nn.ensemble import per_seed_grad_clip_
 from sensorppo.train import train
 
 LOSS_COLUMNS = ["policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"]
@@ -68,3 +69,45 @@ def test_fast_env_path_equals_gymnasium_step():
         assert rf.episodes == rs.episodes
         ends += len(rf.episodes)
     assert ends > 0
+
+
+def _loop_clip_(params, max_norm, k):
+    """Reference: the sum-of-squares norm per seed and a per-parameter loop (the earlier implementation)."""
+    sq = torch.zeros(k)
+    grads = [p.grad for p in params if p.grad is not None]
+    for g in grads:
+        sq += g.detach().reshape(k, -1).pow(2).sum(1)
+    norms = sq.sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(k, *([1] * (g.dim() - 1))))
+    return norms
+
+
+def test_per_seed_grad_clip_is_clip_grad_norm_per_seed():
+    k = 5
+    g = torch.Generator().manual_seed(0)
+    shapes = [(4,), (3, 6), (2, 2, 7), (1,)]
+    params = [torch.nn.Parameter(torch.zeros(k, *s)) for s in shapes]
+    params.append(torch.nn.Parameter(torch.zeros(k, 3)))  # no gradient: skipped
+    scale = torch.tensor([0.0, 0.01, 0.3, 2.0, 40.0])  # seed 0: zero gradient; seeds 1-2 below the max norm
+    grads = [torch.randn(k, *s, generator=g) * scale.view(k, *([1] * len(s))) for s in shapes]
+    for p, gr in zip(params[:-1], grads, strict=True):
+        p.grad = gr.clone()
+    norms = per_seed_grad_clip_(params, 0.5, k)
+    clipped = [p.grad.clone() for p in params[:-1]]
+    for s in range(k):
+        solo = [torch.nn.Parameter(torch.zeros(*sh)) for sh in shapes]
+        for p, gr in zip(solo, grads, strict=True):
+            p.grad = gr[s].clone()
+        ref = torch.nn.utils.clip_grad_norm_(solo, 0.5)
+        torch.testing.assert_close(norms[s], ref, rtol=1e-6, atol=0)
+        for p, c in zip(solo, clipped, strict=True):
+            torch.testing.assert_close(c[s], p.grad, rtol=1e-6, atol=1e-12)
+    for p, gr in zip(params[:-1], grads, strict=True):
+        p.grad = gr.clone()
+    ref_norms = _loop_clip_(params[:-1], 0.5, k)
+    torch.testing.assert_close(norms, ref_norms, rtol=1e-6, atol=0)
+    for p, c in zip(params[:-1], clipped, strict=True):
+        torch.testing.assert_close(p.grad, c, rtol=1e-6, atol=1e-12)
+    assert params[-1].grad is None

@@ -11,7 +11,9 @@ pass over ``S``; see docs/encoders/transformer.md).
 
 Attention. Projections carry a leading seed axis ``K`` (:class:`EnsembleLinear`); the parameter-free
 attention itself runs with the seeds folded into the batch (``[K * N, heads, L, d_h]``) through
-``F.scaled_dot_product_attention``, whose bool masks mean True = attend.
+``F.scaled_dot_product_attention``, whose bool masks mean True = attend; with dropout active (train mode)
+it is written out (:func:`attention_with_dropout`) and the feed-forward keeps only its dropped activations
+(:class:`_FeedForward`), so that masks are cheap to draw and apply.
 """
 
 from __future__ import annotations
@@ -21,13 +23,16 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from sensorppo.encoders.base import State
 from sensorppo.nn.ensemble import (
+    Dropout,
     EnsembleLayerNorm,
     EnsembleLinear,
     SeedInit,
     constant,
+    dropout_mask,
     torch_default_linear,
     xavier_uniform,
 )
@@ -53,10 +58,10 @@ def window_initial_state(k: int, batch: int, window: int, dim: int) -> State:
     }
 
 
-def unfold_windows(
+def window_sequence(
     x: Tensor, state: State, episode_start: Tensor, window: int
 ) -> tuple[Tensor, Tensor, State]:
-    """Cut one length-``window`` window per step from the carried prefix and ``x``.
+    """The carried prefix and ``x`` as one sequence ``S``, the validity of every window cut from it.
 
     Args:
         x: ``[T, K, B, D]`` new observations.
@@ -65,9 +70,10 @@ def unfold_windows(
         window: ``L``.
 
     Returns:
-        ``tokens [K, B, T, L, D]`` (invalid rows zeroed), ``valid [K, B, T, L]`` bool (slot ``L-1``
-        always True, valid slots always a suffix), and the new state (the last ``L - 1`` observations,
-        validity relative to the last step, invalid rows zeroed).
+        ``seq [K, B, L-1+T, D]`` (carried rows as stored, invalid ones zero), ``valid [K, B, T, L]`` bool
+        (window ``t`` is ``seq[:, :, t : t + L]``; slot ``L-1`` always True, valid slots always a suffix),
+        and the new state (the last ``L - 1`` observations, validity relative to the last step, invalid rows
+        zeroed).
     """
     if x.dim() != 4 or x.shape[0] < 1:
         raise ValueError(f"x must be [T >= 1, K, B, D], got shape {tuple(x.shape)}")
@@ -92,19 +98,32 @@ def unfold_windows(
     ep = torch.cat([ep_new.new_zeros(k, b, window - 1), ep_new], dim=2)
     exists = torch.cat([prev_valid, prev_valid.new_ones(k, b, t_len)], dim=2)
     if t_len == 1:
-        # Rollout step: S is the window; no unfold needed.
-        valid = (exists & (ep == ep_new)).unsqueeze(2)  # [K, B, 1, L]
-        tokens = (seq * valid.squeeze(2).unsqueeze(-1)).unsqueeze(2)
+        valid = (exists & (ep == ep_new)).unsqueeze(2)  # rollout step: S is the one window
     else:
-        ep_win = ep.unfold(2, window, 1)  # [K, B, T, L]
-        valid = exists.unfold(2, window, 1) & (ep_win == ep_new.unsqueeze(-1))
-        tokens = seq.unfold(2, window, 1).transpose(-1, -2) * valid.unsqueeze(-1)
+        valid = exists.unfold(2, window, 1) & (ep.unfold(2, window, 1) == ep_new.unsqueeze(-1))
+        valid = valid.contiguous()  # ops on overlapping views may pick a permuted layout
     last_valid = valid[:, :, -1, 1:]  # validity of the kept slots relative to the last step
-    new_state = {
-        "window": tokens[:, :, -1, 1:].reshape(k, b, (window - 1) * d),
-        "valid": last_valid.to(torch.float32),
-    }
+    kept = seq[:, :, seq.shape[2] - (window - 1) :] * last_valid.unsqueeze(-1)
+    new_state = {"window": kept.reshape(k, b, (window - 1) * d), "valid": last_valid.to(torch.float32)}
+    return seq, valid, new_state
+
+
+def unfold_windows(
+    x: Tensor, state: State, episode_start: Tensor, window: int
+) -> tuple[Tensor, Tensor, State]:
+    """Cut one length-``window`` window per step from the carried prefix and ``x``.
+
+    Arguments as in :func:`window_sequence`. Returns ``tokens [K, B, T, L, D]`` (invalid rows zeroed),
+    ``valid [K, B, T, L]`` bool and the new state of :func:`window_sequence`.
+    """
+    seq, valid, new_state = window_sequence(x, state, episode_start, window)
+    tokens = seq.unfold(2, window, 1).transpose(-1, -2) * valid.unsqueeze(-1)
     return tokens, valid, new_state
+
+
+def window_views(seq_features: Tensor, window: int) -> Tensor:
+    """Per-observation features ``[K, B, S, F]`` -> the windows' rows ``[K, B, S - L + 1, L, F]`` (a view)."""
+    return seq_features.unfold(2, window, 1).transpose(-1, -2)
 
 
 def fold_mask(key_valid: Tensor | None) -> Tensor | None:
@@ -115,6 +134,75 @@ def fold_mask(key_valid: Tensor | None) -> Tensor | None:
 
 
 # ---------------------------------------------------------------- attention layers
+
+
+def attention_with_dropout(qkv: Tensor, heads: int, key_valid: Tensor | None, drop: Dropout) -> Tensor:
+    """Multi-head ``softmax(q k^T / sqrt(d_h)) v`` with inverted dropout on the attention weights.
+
+    ``qkv [B, L, 3 dim]`` (q | k | v, each in contiguous head chunks), ``key_valid``: bool ``[B, L]``
+    (True = attend) or None; returns the heads side by side, ``[B, L, dim]``. The same function as
+    ``F.scaled_dot_product_attention(..., dropout_p=p)``, which on CPU takes its unfused path with dropout
+    anyway. Written out per head on strided views of ``qkv`` (no head-major copies of q, k and v), with the
+    key mask as an additive bias of the score matmul and the dropout mask from :func:`dropout_mask`.
+    """
+    b, length, width = qkv.shape
+    dh = width // (3 * heads)
+    parts = qkv.split(dh, dim=-1)  # one backward concatenation, not a zero-filled gradient per slice
+    bias = None
+    if key_valid is not None:  # every row keeps its own step, so no row is all -inf
+        bias = torch.zeros(b, 1, length, dtype=qkv.dtype, device=qkv.device)
+        bias.masked_fill_(~key_valid.view(b, 1, length), float("-inf"))
+    outs = []
+    for i in range(heads):
+        q, k, v = parts[i], parts[heads + i], parts[2 * heads + i]
+        if bias is None:
+            scores = torch.bmm(q, k.transpose(1, 2)).mul_(dh**-0.5)
+        else:
+            scores = torch.baddbmm(bias, q, k.transpose(1, 2), alpha=dh**-0.5)
+        weights = torch.softmax(scores, dim=-1)
+        outs.append(torch.bmm(drop(weights), v))
+    return torch.cat(outs, dim=-1)
+
+
+class _FeedForward(torch.autograd.Function):
+    """``b2 + scale * (relu(x W1 + b1) * keep) W2`` (``keep`` a 0/1 mask, or None for no dropout) that keeps
+    only ``x`` and the masked activations ``y`` for backward.
+
+    ``relu`` and the mask apply in place on the first matmul's output (no second wide tensor), and ``y > 0``
+    exactly where both pass the gradient, so neither the pre-activation nor the mask is stored. The dropout
+    scale ``1 / (1 - p)`` goes into the second matmul (``alpha``) and, in backward, onto the narrow incoming
+    gradient instead of the wide activations. ``x [K, M, D]``, ``w1 [K, D, F]``, ``b1 [K, F]``, ``keep
+    [K, M, F]``, ``w2 [K, F, D]``, ``b2 [K, D]``.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w1: Tensor, b1: Tensor, w2: Tensor, b2: Tensor, keep: Tensor | None,  # noqa: D102
+                scale: float) -> Tensor:
+        y = torch.baddbmm(b1.unsqueeze(1), x, w1).clamp_min_(0.0)
+        if keep is not None:
+            y.mul_(keep)
+        ctx.save_for_backward(x, w1, y, w2)
+        ctx.scale = scale
+        # Under autocast (bf16) the matmuls above ran in the autocast dtype; the backward's do too.
+        device = x.device.type
+        ctx.autocast = (device, torch.get_autocast_dtype(device), torch.is_autocast_enabled(device))
+        return torch.baddbmm(b2.unsqueeze(1), y, w2, alpha=scale)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:  # noqa: D102
+        x, w1, y, w2 = ctx.saved_tensors
+        device, dtype, enabled = ctx.autocast
+        with torch.autocast(device, dtype=dtype, enabled=enabled):
+            scaled = grad * ctx.scale if ctx.scale != 1.0 else grad
+            d_a = torch.ops.aten.threshold_backward(torch.bmm(scaled, w2.transpose(1, 2)).to(y.dtype), y, 0)
+            needs = ctx.needs_input_grad
+            d_x = torch.bmm(d_a, w1.transpose(1, 2)) if needs[0] else None
+            d_w1 = torch.bmm(x.transpose(1, 2), d_a) if needs[1] else None
+            d_b1 = d_a.sum(1) if needs[2] else None
+            d_w2 = torch.bmm(y.transpose(1, 2), scaled) if needs[3] else None
+            d_b2 = grad.sum(1) if needs[4] else None
+        return d_x, d_w1, d_b1, d_w2, d_b2, None, None
 
 
 class EnsembleMultiheadAttention(nn.Module):
@@ -131,19 +219,25 @@ class EnsembleMultiheadAttention(nn.Module):
         self.dim = dim
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
-        self.dropout = dropout
+        self.drop = Dropout(dropout)
         self.in_proj = EnsembleLinear(seed_init, dim, 3 * dim, weight_init=xavier_uniform())
         self.out_proj = EnsembleLinear(seed_init, dim, dim, weight_init=torch_default_linear(dim),
                                        bias_init=constant(0.0))
 
-    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, mask: Tensor | None = None, qkv: Tensor | None = None) -> Tensor:
         """Self-attention over axis -2 of ``x [K, N, L, dim]``; ``mask``: SDPA bool mask (True = attend)
-        broadcastable to ``[K*N, heads, L, L]`` (e.g. from :func:`fold_mask`)."""
+        of shape ``[K*N, 1, 1, L]`` (from :func:`fold_mask`). ``qkv``: ``in_proj(x)`` when the caller has it
+        already (``[K, N, L, 3 dim]``)."""
         k, n, length, _ = x.shape
-        qkv = self.in_proj(x).view(k * n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(
-            qkv[0], qkv[1], qkv[2], attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
-        )
+        if qkv is None:
+            qkv = self.in_proj(x)
+        if self.drop.active:
+            key_valid = None if mask is None else mask.view(k * n, length)
+            out = attention_with_dropout(qkv.view(k * n, length, 3 * self.dim), self.num_heads, key_valid,
+                                         self.drop)
+            return self.out_proj(out.view(k, n, length, self.dim))
+        q, key, value = qkv.view(k * n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, key, value, attn_mask=mask)
         return self.out_proj(out.transpose(1, 2).reshape(k, n, length, self.dim))
 
 
@@ -166,15 +260,31 @@ class EnsembleTransformerEncoderLayer(nn.Module):
                                       bias_init=torch_default_linear(ff_size))
         self.norm1 = EnsembleLayerNorm(seed_init, dim)
         self.norm2 = EnsembleLayerNorm(seed_init, dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def _ff(self, x: Tensor) -> Tensor:
-        return self.drop(self.linear2(self.drop(torch.relu(self.linear1(x)))))
+        k, width = x.shape[0], x.shape[-1]
+        flat = x.reshape(k, -1, width)
+        keep, scale = None, 1.0
+        if self.drop.active:
+            p = self.drop.p
+            keep = dropout_mask((k, flat.shape[1], self.linear1.out_features), p, x.device, keep_value=1.0)
+            scale = 1.0 / (1.0 - p)
+        out = _FeedForward.apply(flat, self.linear1.weight, self.linear1.bias, self.linear2.weight,
+                                 self.linear2.bias, keep, scale)
+        return out.view(x.shape)
 
-    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        """``x [K, N, L, dim]``; ``mask`` as in :meth:`EnsembleMultiheadAttention.forward`."""
+    def _residual(self, x: Tensor, branch: Tensor) -> Tensor:
+        """``x + drop(branch)``, as one ``addcmul`` when dropping."""
+        if not self.drop.active:
+            return x + branch
+        return torch.addcmul(x, branch, self.drop.mask(branch))
+
+    def forward(self, x: Tensor, mask: Tensor | None = None, qkv: Tensor | None = None) -> Tensor:
+        """``x [K, N, L, dim]``; ``mask`` as in :meth:`EnsembleMultiheadAttention.forward`; ``qkv``: the
+        attention's input projection if already computed (of ``x``, or of ``norm1(x)`` for pre-LN)."""
         if self.norm_first:
-            x = x + self.drop(self.self_attn(self.norm1(x), mask))
-            return x + self._ff(self.norm2(x))
-        x = self.norm1(x + self.drop(self.self_attn(x, mask)))
-        return self.norm2(x + self._ff(x))
+            x = self._residual(x, self.self_attn(self.norm1(x), mask, qkv))
+            return self._residual(x, self._ff(self.norm2(x)))
+        x = self.norm1(self._residual(x, self.self_attn(x, mask, qkv)))
+        return self.norm2(self._residual(x, self._ff(x)))

@@ -35,77 +35,89 @@ def _forget_bias_init(value: float) -> InitFn:
 
 def lstm_scan_forward(
     gi: Tensor, h: Tensor, c: Tensor, w_hh: Tensor, keep: Tensor, resets: list[bool], keep_gates: bool = False
-) -> tuple[Tensor, Tensor, Tensor | None]:
+) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor] | None]:
     """One LSTM layer over T steps.
 
     ``gi`` ``[K, T, B, 4H]`` (input projection incl. both biases), ``h``, ``c`` ``[K, B, H]``, ``w_hh``
-    ``[K, H, 4H]``, ``keep`` ``[K, T, B, 1]``. Returns all ``h_t`` and all ``c_t`` ``[K, T, B, H]``
-    and, if ``keep_gates``, the gate pre-activations per step.
+    ``[K, H, 4H]``, ``keep`` ``[K, T, B, 1]``. Returns all ``h_t`` and all ``c_t`` ``[K, T, B, H]`` and, if
+    ``keep_gates``, what the backward needs per step: the gate activations ``i|f|g|o`` ``[K, T, B, 4H]`` and
+    ``tanh(c_t)``.
     """
     hid = h.shape[-1]
-    hs, cs, pre = [], [], []
+    hs, cs, sifs, gs, os_, tcs = [], [], [], [], [], []
     for t, g_in in enumerate(gi.unbind(1)):
         if resets[t]:
             h = h * keep[:, t]
             c = c * keep[:, t]
         a = torch.baddbmm(g_in, h, w_hh)  # [K, B, 4H]
-        i, f = torch.sigmoid(a[..., : 2 * hid]).chunk(2, dim=-1)
+        sif = torch.sigmoid(a[..., : 2 * hid])
+        i, f = sif[..., :hid], sif[..., hid:]
         g = torch.tanh(a[..., 2 * hid : 3 * hid])
         o = torch.sigmoid(a[..., 3 * hid :])
         c = torch.addcmul(f * c, i, g)
-        h = o * torch.tanh(c)
+        tc = torch.tanh(c)
+        h = o * tc
         hs.append(h)
         cs.append(c)
         if keep_gates:
-            pre.append(a)
-    gates = torch.stack(pre, dim=1) if keep_gates else None
-    return torch.stack(hs, dim=1), torch.stack(cs, dim=1), gates
+            sifs.append(sif)
+            gs.append(g)
+            os_.append(o)
+            tcs.append(tc)
+    saved = None
+    if keep_gates:
+        act = torch.cat([torch.stack(sifs, dim=1), torch.stack(gs, dim=1), torch.stack(os_, dim=1)], dim=-1)
+        saved = (act, torch.stack(tcs, dim=1))
+    return torch.stack(hs, dim=1), torch.stack(cs, dim=1), saved
 
 
 class LSTMScan(torch.autograd.Function):
-    """:func:`lstm_scan_forward` with a backward that forms the weight gradient in one matmul."""
+    """:func:`lstm_scan_forward` with a backward that forms the weight gradient in one matmul.
+
+    The forward keeps the gate activations and ``tanh(c)``, so the backward recomputes none of them, and
+    the per-step gradients go straight into a preallocated ``[K, T, B, 4H]`` buffer.
+    """
 
     @staticmethod
     def forward(ctx, gi, h0, c0, w_hh, keep, resets):  # noqa: D102
-        hs, cs, pre = lstm_scan_forward(gi, h0, c0, w_hh, keep, resets, keep_gates=True)
+        hs, cs, (act, tc) = lstm_scan_forward(gi, h0, c0, w_hh, keep, resets, keep_gates=True)
         ctx.resets = resets
-        ctx.save_for_backward(h0, c0, w_hh, keep, hs, cs, pre)
+        ctx.save_for_backward(h0, c0, w_hh, keep, hs, cs, act, tc)
         return hs, cs
 
     @staticmethod
     @once_differentiable
     def backward(ctx, d_hs, d_cs):  # noqa: D102
-        h0, c0, w_hh, keep, hs, cs, pre = ctx.saved_tensors
+        h0, c0, w_hh, keep, hs, cs, act, tc = ctx.saved_tensors
         resets = ctx.resets
         k, t_len, b, hid = hs.shape
         h_prev = previous_states(h0, hs, keep, resets)
         c_prev = previous_states(c0, cs, keep, resets)
-        i, f = torch.sigmoid(pre[..., : 2 * hid]).chunk(2, dim=-1)
-        g = torch.tanh(pre[..., 2 * hid : 3 * hid])
-        o = torch.sigmoid(pre[..., 3 * hid :])
-        tc = torch.tanh(cs)
+        i, f, g, o = act.split(hid, dim=-1)
         # Local derivatives for all steps at once.
-        dc_dh = o * (1.0 - tc * tc)  # dc_t += dh_t * dc_dh
-        m_c = torch.cat([g * i * (1.0 - i), c_prev * f * (1.0 - f), i * (1.0 - g * g)], dim=-1)
-        m_c = m_c.view(k, t_len, b, 3, hid)  # d a_{i,f,g} = dc_t * m_c
-        m_o = tc * o * (1.0 - o)  # d a_o = dh_t * m_o
+        dc_dh = torch.addcmul(o, o * tc, tc, value=-1.0)  # o (1 - tanh(c)^2): dc_t += dh_t * dc_dh
+        m_c = torch.empty(k, t_len, b, 3, hid, dtype=hs.dtype, device=hs.device)  # d a_{i,f,g} = dc_t * m_c
+        torch.mul(g, torch.addcmul(i, i, i, value=-1.0), out=m_c[..., 0, :])
+        torch.mul(c_prev, torch.addcmul(f, f, f, value=-1.0), out=m_c[..., 1, :])
+        torch.addcmul(i, i * g, g, value=-1.0, out=m_c[..., 2, :])
+        m_o = tc * torch.addcmul(o, o, o, value=-1.0)  # d a_o = dh_t * m_o
         w_t = w_hh.transpose(1, 2).contiguous()
-        d_pre = [None] * t_len
+        d_pre = torch.empty(k, t_len, b, 4 * hid, dtype=hs.dtype, device=hs.device)
         carry_h = carry_c = None
         for t in range(t_len - 1, -1, -1):
             dh = d_hs[:, t] if carry_h is None else d_hs[:, t] + carry_h
             dc = d_cs[:, t] if carry_c is None else d_cs[:, t] + carry_c
             dc = torch.addcmul(dc, dh, dc_dh[:, t])
-            da = torch.cat([(dc.unsqueeze(-2) * m_c[:, t]).view(k, b, 3 * hid), dh * m_o[:, t]], dim=-1)
-            d_pre[t] = da
+            da = d_pre[:, t]
+            torch.mul(dc.unsqueeze(-2), m_c[:, t], out=da[..., : 3 * hid].view(k, b, 3, hid))
+            torch.mul(dh, m_o[:, t], out=da[..., 3 * hid :])
             carry_h = torch.bmm(da, w_t)
             carry_c = dc * f[:, t]
             if resets[t]:
                 carry_h = carry_h * keep[:, t]
                 carry_c = carry_c * keep[:, t]
-        d_gi = torch.stack(d_pre, dim=1)
-        d_w = torch.bmm(h_prev.reshape(k, t_len * b, hid).transpose(1, 2), d_gi.view(k, t_len * b, -1))
-        return d_gi, carry_h, carry_c, d_w, None, None
+        d_w = torch.bmm(h_prev.reshape(k, t_len * b, hid).transpose(1, 2), d_pre.view(k, t_len * b, -1))
+        return d_pre, carry_h, carry_c, d_w, None, None
 
 
 class LSTMEncoder(StackedCellEncoder):

@@ -3,6 +3,13 @@
 Per step ``t``: window ``X_t`` of the last ``L`` observations (invalid slots zeroed and key-masked),
 ``H = Enc(X_t W_in + b_in + P)``, ``alpha = softmax over valid slots of w^T h_j``,
 ``z_t = sum_j alpha_j h_j``.
+
+A call with ``T`` steps computes ``T`` windows cut from the ``L - 1 + T`` observations of the carried prefix
+and the new steps. Layer 1's input rows and its Q/K/V projections are affine in the observation, apart
+from a per-slot constant: ``h_j = v_j (x W_in) + (b_in + P_j)`` and ``[q|k|v]_j = v_j (x W_in W_qkv) +
+((b_in + P_j) W_qkv + b_qkv)`` (``v_j`` the 0/1 validity of slot ``j``), so the two matmuls run once per
+observation, not once per window slot (``L`` times fewer rows), and each window gathers its rows. A
+single step (``T = 1``, the rollout) has one window per stream and takes the per-window path.
 See docs/encoders/transformer.md for every choice.
 """
 
@@ -15,8 +22,9 @@ from sensorppo.encoders._window import (
     EnsembleTransformerEncoderLayer,
     fold_mask,
     sinusoid_table,
-    unfold_windows,
     window_initial_state,
+    window_sequence,
+    window_views,
 )
 from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, torch_default_linear
@@ -65,30 +73,74 @@ class TransformerEncoder(Encoder):
     def forward(self, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"transformer expects {self.in_dim} input features, got {x.shape[-1]}")
-        tokens, valid, new_state = unfold_windows(x, state, episode_start, self.window)
+        seq, valid, new_state = window_sequence(x, state, episode_start, self.window)
         t_len, k, b, _ = x.shape
         n = b * t_len
-        valid = valid.reshape(k, n, self.window)
-        h = self.encode_windows(tokens.reshape(k, n, self.window, self.in_dim), valid)
+        if t_len == 1:  # a rollout step: one window per stream, nothing shared between windows
+            tokens = seq * valid.view(k, b, self.window, 1)
+            valid = valid.reshape(k, n, self.window)
+            h = self.encode_windows(tokens.view(k, n, self.window, self.in_dim), valid)
+        else:
+            h, qkv = self.first_layer_inputs(seq, valid)
+            valid = valid.reshape(k, n, self.window)
+            mask = fold_mask(valid)
+            h = self.layers[0](h, mask, qkv)
+            for layer in self.layers[1:]:
+                h = layer(h, mask)
         z = self.pool_windows(h, valid)
         return z.view(k, b, t_len, -1).permute(2, 0, 1, 3), new_state
 
+    def first_layer_inputs(self, seq: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """Layer 1's input rows ``[K, N, L, H]`` and their Q/K/V ``[K, N, L, 3H]`` for the windows of ``seq``.
+
+        ``seq [K, B, S, D]`` and ``valid [K, B, T, L]`` as from :func:`window_sequence`. The same values as
+        ``w_in(tokens) + positions`` and ``in_proj`` of that, with both matmuls done per observation.
+        """
+        k, b, s, d = seq.shape
+        t, length = valid.shape[2], self.window
+        proj = self.layers[0].self_attn.in_proj
+        hidden = self.out_dim
+        a = torch.bmm(seq.reshape(k, b * s, d), self.w_in.weight)  # x W_in per observation
+        aq = torch.bmm(a, proj.weight).view(k, b, s, 3 * hidden)  # x W_in W_qkv
+        slot_const = self.w_in.bias.unsqueeze(1) + self.pe  # [K, L, H]: b_in + P_j
+        slot_qkv = torch.baddbmm(proj.bias.unsqueeze(1), slot_const, proj.weight)  # [K, L, 3H]
+        weight = valid.unsqueeze(-1).to(seq.dtype)  # [K, B, T, L, 1]
+        if self.align == "right":
+            shape = (k, 1, 1, length)
+            const, const_qkv = slot_const.view(*shape, hidden), slot_qkv.view(*shape, 3 * hidden)
+        else:  # per-window slot positions: gather the per-position constants
+            idx = self.slot_index(valid.reshape(k, b * t, length)).view(k, b, t, length)
+            seeds = torch.arange(k, device=idx.device).view(k, 1, 1, 1)
+            const, const_qkv = slot_const[seeds, idx], slot_qkv[seeds, idx]
+        # The validity factor goes first: its strides fix a row-major layout for the result (the window
+        # views have equal strides along their step and slot axes).
+        h = torch.addcmul(const, weight, window_views(a.view(k, b, s, hidden), length))
+        qkv = torch.addcmul(const_qkv, weight, window_views(aq, length))
+        return h.view(k, b * t, length, hidden), qkv.view(k, b * t, length, 3 * hidden)
+
     def encode_windows(self, tokens: Tensor, valid: Tensor) -> Tensor:
-        """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, L, H]``."""
+        """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, L, H]``.
+
+        The per-window form of what :meth:`forward` computes (it reaches the same values through
+        :meth:`first_layer_inputs`); for windows that were not cut from one sequence.
+        """
         h = self.w_in(tokens) + self.positions(valid)
         mask = fold_mask(valid)
         for layer in self.layers:
             h = layer(h, mask)
         return h
 
+    def slot_index(self, valid: Tensor) -> Tensor:
+        """Left alignment: the position of slot ``j`` is ``j - #invalid`` (clamped at 0), ``[K, N, L]``."""
+        # Valid slots are a suffix, so shifting the positions equals rolling the tokens to the front.
+        n_invalid = self.window - valid.sum(-1, keepdim=True)
+        return (torch.arange(self.window, device=valid.device) - n_invalid).clamp(min=0)
+
     def positions(self, valid: Tensor) -> Tensor:
         """Sinusoid per slot: slot ``j`` for right alignment, ``j - #invalid`` for left alignment."""
         if self.align == "right":
             return self.pe
-        # Valid slots are a suffix, so shifting the positions equals rolling the tokens to the front.
-        n_invalid = self.window - valid.sum(-1, keepdim=True)
-        idx = (torch.arange(self.window, device=valid.device) - n_invalid).clamp(min=0)
-        return self.pe[idx]
+        return self.pe[self.slot_index(valid)]
 
     def pool_windows(self, h: Tensor, valid: Tensor) -> Tensor:
         """Attention pooling over valid slots: ``[K, N, L, H] -> [K, N, H]``."""

@@ -16,9 +16,11 @@ from torch.utils.checkpoint import checkpoint
 from sensorppo.encoders._window import fold_mask, sinusoid_table, unfold_windows, window_initial_state
 from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
 from sensorppo.nn.ensemble import (
+    Dropout,
     EnsembleLayerNorm,
     EnsembleLinear,
     SeedInit,
+    dropout_shift,
     normal,
     seed_view,
     torch_default_linear,
@@ -27,6 +29,8 @@ from sensorppo.nn.ensemble import (
 INSTANCE_NORMS = ("none", "masked", "detached")
 POOLS = ("flatten", "mean")
 HEAD_HEADS = 8  # the CLS head's cross-attention heads, fixed in UniTS
+CHUNK_TOKENS = 16384
+"""Tokens (windows x variables x tokens per variable, all seeds together) per chunk of windows in a pass."""
 
 
 def _linear(seed_init: SeedInit, i: int, o: int, bias: bool = True) -> EnsembleLinear:
@@ -39,39 +43,6 @@ def _heads(x: Tensor, heads: int) -> Tensor:
     """``[K, N, V, T, D] -> [K*N*V, heads, T, D/heads]``."""
     t, d = x.shape[-2:]
     return x.reshape(-1, t, heads, d // heads).transpose(1, 2)
-
-
-class _MaskDropout(torch.autograd.Function):
-    """Inverted dropout that keeps a bool mask for backward (``F.dropout`` on CPU keeps a float one)."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, p: float) -> Tensor:
-        # Same Bernoulli(1 - p) draws as F.dropout's noise tensor, so the masks match it exactly.
-        keep = torch.empty(x.shape, dtype=torch.bool, device=x.device).bernoulli_(1.0 - p)
-        ctx.save_for_backward(keep)
-        ctx.scale = 1.0 / (1.0 - p)
-        return torch.where(keep, x, 0.0).mul_(ctx.scale)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
-        (keep,) = ctx.saved_tensors
-        return torch.where(keep, grad, 0.0).mul_(ctx.scale), None
-
-
-class _Dropout(nn.Module):
-    """``nn.Dropout`` (train mode only) with the same draws, storing 1 byte per element for backward."""
-
-    def __init__(self, p: float):
-        super().__init__()
-        self.p = p
-
-    def forward(self, x: Tensor) -> Tensor:
-        if not self.training or self.p == 0.0:
-            return x
-        return _MaskDropout.apply(x, self.p)
-
-    def extra_repr(self) -> str:
-        return f"p={self.p}"
 
 
 class _Gate(nn.Module):
@@ -93,7 +64,7 @@ class _SeqAttention(nn.Module):
         self.heads = heads
         self.qkv = _linear(seed_init, dim, 3 * dim, bias=False)
         self.proj = _linear(seed_init, dim, dim)
-        self.drop = _Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(self, u: Tensor, mask: Tensor | None) -> Tensor:
         q, k, v = self.qkv(u).chunk(3, dim=-1)
@@ -111,7 +82,7 @@ class _VarAttention(nn.Module):
         self.heads = heads
         self.qkv = _linear(seed_init, dim, 3 * dim, bias=False)
         self.proj = _linear(seed_init, dim, dim)
-        self.drop = _Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(self, u: Tensor, tok_weight: Tensor) -> Tensor:
         """``u [K, N, V, T, D]``; ``tok_weight [K, N, 1, T, 1]`` float 0/1 token validity."""
@@ -147,7 +118,7 @@ class _DynamicMlp(nn.Module):
         self.prompt_w = seed_init.param((prompts, quarter), bound)
         self.prompt_b = seed_init.param((prompts,), bound)
         self.fc2 = _linear(seed_init, hidden, dim)
-        self.drop = _Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def token_mixer(self) -> tuple[Tensor, Tensor]:
         """The ``[K, T, T]`` token-mixing matrix and ``[K, T]`` bias of DynamicLinear, CLS passed through."""
@@ -189,12 +160,19 @@ class _DynamicMlp(nn.Module):
         # matrix (per window, [K, N, T, T], broadcast over variables); the other half needs no zeroing.
         mix = mix.unsqueeze(1) * tok_weight.view(k, n, 1, t)
         mixed = torch.matmul(mix.unsqueeze(2), h_mix).add_(bias.view(k, 1, 1, t, 1))
-        # GELU and fc2 on the two halves separately (no concatenated copy of the wide activation).
-        g1 = self.drop(F.gelu(mixed)).view(k, -1, half)
-        g2 = self.drop(F.gelu(h_pass))
+        # GELU, dropout and fc2 on the two halves separately (no concatenated copy of the wide activation).
+        # Dropout shifts the dropped pre-activations far left (GELU 0, slope 0 there), so no mask is kept for
+        # backward; its 1 / (1 - p) scales the fc2 matmul.
+        mixed = mixed.view(k, -1, half)
+        scale = 1.0
+        if self.drop.active:
+            p = self.drop.p
+            mixed = mixed + dropout_shift(mixed.shape, p, mixed.device).to(mixed.dtype)
+            h_pass = h_pass + dropout_shift(h_pass.shape, p, h_pass.device).to(h_pass.dtype)
+            scale = 1.0 / (1.0 - p)
         w2 = self.fc2.weight
-        out = torch.baddbmm(self.fc2.bias.unsqueeze(1), g1, w2[:, :half])
-        out = torch.baddbmm(out, g2, w2[:, half:])
+        out = torch.baddbmm(self.fc2.bias.unsqueeze(1), F.gelu(mixed), w2[:, :half], alpha=scale)
+        out = torch.baddbmm(out, F.gelu(h_pass), w2[:, half:], alpha=scale)
         return self.drop(out.view(u.shape))
 
 
@@ -232,7 +210,7 @@ class _ClsHead(nn.Module):
         self.fc1 = _linear(seed_init, dim, 8 * dim)
         self.fc2 = _linear(seed_init, 8 * dim, dim)
         self.gate = _Gate(seed_init, dim)
-        self.drop = _Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(self, z: Tensor, mask: Tensor | None) -> Tensor:
         z = self.proj_in(z)
@@ -280,7 +258,7 @@ class UnitsEncoder(Encoder):
         self.pos = seed_init.param((cfg.window, dim), _sinusoid_init)
         self.prompt = seed_init.param((self.n_vars, cfg.prompt_tokens, dim), normal(0.0, 0.02))
         self.cls = seed_init.param((self.n_vars, 1, dim), normal(0.0, 0.02))
-        self.embed_drop = _Dropout(dropout)
+        self.embed_drop = Dropout(dropout)
         self.blocks = nn.ModuleList(
             _Block(seed_init, dim, cfg.num_heads, ff, cfg.prompt_tokens, cfg.window, dropout)
             for _ in range(layers)
@@ -305,16 +283,27 @@ class UnitsEncoder(Encoder):
     def encode_windows(self, tokens: Tensor, valid: Tensor) -> Tensor:
         """Windows ``[K, N, L, in_dim]`` (invalid rows zeroed), validity ``[K, N, L]`` -> ``[K, N, H]``.
 
-        With ``units_checkpoint_windows = c > 0`` and gradients enabled, the windows go through in chunks
-        of ``c`` per seed whose activations are not kept but recomputed in backward (windows are
-        independent, so chunking changes nothing; the RNG state is restored, so dropout masks match).
+        Windows are independent, so they go through in chunks of windows without changing the function:
+        chunks of about :data:`CHUNK_TOKENS` tokens (all seeds together) by default, which keeps each
+        chunk's working set near the cache sizes (a K = 8 training minibatch in one piece took 1.4-1.7x the
+        CPU time of chunks of 8 windows per seed; its peak resident memory was about a fifth lower, the
+        allocator's share). With ``units_checkpoint_windows = c > 0`` and gradients enabled, chunks of ``c``
+        windows per seed do not keep their activations but recompute them in backward (the RNG state is
+        restored, so dropout masks match).
         """
-        n, chunk = tokens.shape[1], self.checkpoint_windows
-        if chunk <= 0 or chunk >= n or not torch.is_grad_enabled():
+        k, n = tokens.shape[:2]
+        if self.checkpoint_windows > 0 and torch.is_grad_enabled():
+            chunk = self.checkpoint_windows
+            if chunk >= n:
+                return self._encode(tokens, valid)
+            parts = [checkpoint(self._encode, tokens[:, i : i + chunk], valid[:, i : i + chunk],
+                                use_reentrant=False) for i in range(0, n, chunk)]
+            return torch.cat(parts, 1)
+        chunk = max(1, CHUNK_TOKENS // (k * self.n_vars * (self.prompts + self.window + 1)))
+        if chunk >= n:
             return self._encode(tokens, valid)
-        parts = [checkpoint(self._encode, tokens[:, i : i + chunk], valid[:, i : i + chunk], use_reentrant=False)
-                 for i in range(0, n, chunk)]
-        return torch.cat(parts, 1)
+        return torch.cat([self._encode(tokens[:, i : i + chunk], valid[:, i : i + chunk])
+                          for i in range(0, n, chunk)], 1)
 
     def _encode(self, tokens: Tensor, valid: Tensor) -> Tensor:
         k, n = tokens.shape[:2]
