@@ -98,7 +98,7 @@ def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
     cfg = TrainConfig(env=ENV_ID, encoder=encoder, preset=preset, failure="paper", num_seeds=c["seeds"],
                       num_steps=c["num_steps"], update_epochs=c["epochs"], num_minibatches=c["minibatches"],
                       total_steps=c["num_steps"] * iterations, run_dir=str(tmp), tensorboard=False,
-                      progress=False)
+                      progress=False, device=c.get("device", "cpu"), precision=c.get("precision", "fp32"))
     out: dict[str, Any] = {}
     # Shrunk rollouts (--quick) can hold fewer segments than minibatches; use the largest count that fits.
     if not build_agent(dataclasses.replace(cfg, num_seeds=1), 4, 1).stateless:
@@ -455,6 +455,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="measure SB3 PPO and RecurrentPPO")
     p.add_argument("--ceiling", action=argparse.BooleanOptionalAction, default=True,
                    help="measure the env pipeline alone and raw gymnasium")
+    p.add_argument("--device", default="cpu", help="where the update runs: cpu, cuda, cuda:N, auto (sensorppo rows)")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="encoder arithmetic (sensorppo rows)")
     p.add_argument("--timeout", type=float, default=7200.0, help="seconds allowed per configuration run")
     p.add_argument("--out", type=Path, default=Path("bench-out"), help="output directory")
     p.add_argument("--profile", metavar="NAME",
@@ -499,7 +501,8 @@ def settings_of(args: argparse.Namespace) -> dict[str, Any]:
     epochs = args.epochs or (1 if args.quick else 10)
     return {"num_steps": num_steps, "epochs": epochs,
             "minibatches": minibatches, "iterations": args.iterations, "warmup": args.warmup,
-            "env_steps": args.env_steps or (2048 if args.quick else 20480), "quick": args.quick}
+            "env_steps": args.env_steps or (2048 if args.quick else 20480), "quick": args.quick,
+            "device": args.device, "precision": args.precision}
 
 
 def profile(args: argparse.Namespace, settings: dict[str, Any]) -> None:
