@@ -98,7 +98,7 @@ def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
     cfg = TrainConfig(env=ENV_ID, encoder=encoder, preset=preset, failure="paper", num_seeds=c["seeds"],
                       num_steps=c["num_steps"], update_epochs=c["epochs"], num_minibatches=c["minibatches"],
                       total_steps=c["num_steps"] * iterations, run_dir=str(tmp), tensorboard=False,
-                      progress=False, device=c.get("device", "cpu"), precision=c.get("precision", "fp32"))
+                      progress=False, **_optional_fields(TrainConfig, c))
     out: dict[str, Any] = {}
     # Shrunk rollouts (--quick) can hold fewer segments than minibatches; use the largest count that fits.
     if not build_agent(dataclasses.replace(cfg, num_seeds=1), 4, 1).stateless:
@@ -129,6 +129,23 @@ def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
     trainer.pipeline.close()
     shutil.rmtree(tmp, ignore_errors=True)
     return out | {"steps": k * cfg.num_steps * c["iterations"], "rollout_s": rollout_s, "update_s": update_s}
+
+
+OPTIONAL_DEFAULTS = {"device": "cpu", "precision": "fp32"}
+"""Settings passed to ``TrainConfig`` only where it has them (``--before`` may measure an older checkout)."""
+
+
+def _optional_fields(config_class: type, c: dict[str, Any]) -> dict[str, Any]:
+    """The settings of ``OPTIONAL_DEFAULTS`` that ``config_class`` knows; a non-default one it lacks is an error."""
+    known = {f.name for f in dataclasses.fields(config_class)}
+    out = {}
+    for key, default in OPTIONAL_DEFAULTS.items():
+        value = c.get(key, default)
+        if key in known:
+            out[key] = value
+        elif value != default:
+            raise ValueError(f"this checkout's TrainConfig has no {key!r} field (asked for {value!r})")
+    return out
 
 
 def measure_sb3(c: dict[str, Any]) -> dict[str, Any]:
