@@ -174,6 +174,7 @@ class Trainer:
                             1).to(rdev)
         std = agent.log_std.detach().exp()
         frozen = (~self.active).to(rdev)
+        any_frozen = bool(frozen.any())  # a Python bool: no per-step reduction (or device sync) in the loop
         obs, start, state = self.next_obs, self.next_start, self.state
         episodes: list[tuple[int, float, int]] = []
         t_start = time.perf_counter()
@@ -183,7 +184,7 @@ class Trainer:
                 mean, value, state = agent(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
                 mean = mean.view(k, -1)
                 action = mean + std * noise[t]
-                if frozen.any():  # a frozen seed's weights may be non-finite: its env gets zero actions
+                if any_frozen:  # a frozen seed's weights may be non-finite: its env gets zero actions
                     action[frozen] = 0.0
                 logprob = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
                 if cfg.check_finite:
@@ -192,6 +193,7 @@ class Trainer:
                 if res.nonfinite:
                     self._freeze({k: f"rollout step {t}: {why}" for k, why in res.nonfinite.items()})
                     frozen = (~self.active).to(rdev)
+                    any_frozen = True
                 reward = torch.as_tensor(res.reward, dtype=torch.float32, device=rdev)
                 if cfg.bootstrap_truncated and (res.truncated & ~res.terminated).any():
                     boot = torch.as_tensor(res.truncated & ~res.terminated, device=rdev)
