@@ -158,7 +158,7 @@ def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu") -> 
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist (is the run finished? try which='last')")
     data = load_checkpoint(path)
-    cfg = TrainConfig.from_dict(data["config"])
+    cfg = TrainConfig.from_record(data["config"])
     agent = build_agent(cfg, data["in_dim"], data["act_dim"])
     agent.load_state_dict(data["agent"])
     agent.to(resolve_device(device))

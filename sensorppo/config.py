@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from sensorppo.encoders.base import EncoderConfig
+from sensorppo.encoders import EncoderConfig, encoder_config, known_encoders
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, parse_condition, resolve_mask_visible
 from sensorppo.ppo.config import PPOConfig, validate_ppo
 
@@ -156,7 +156,7 @@ class TrainConfig(PPOConfig):
         """The fields that define the experiment (a resumed or rerun run must match these)."""
         d = self.to_dict()
         for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every", "fast_env",
-                    "device", "rollout_device", "check_finite"):
+                    "device", "rollout_device", "check_finite", "adam_kernel"):
             d.pop(key)
         return d
 
@@ -180,10 +180,18 @@ class TrainConfig(PPOConfig):
         path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
     @classmethod
+    def from_record(cls, d: dict[str, Any]) -> TrainConfig:
+        """A config as a run recorded it (config.json, a checkpoint): keys added later take the value such a
+        run actually used (``adam_kernel``: foreach, the only kernel before the key existed)."""
+        return cls.from_dict({**RECORD_DEFAULTS, **d})
+
+    @classmethod
     def load(cls, path: Path) -> TrainConfig:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return cls.from_record(json.loads(Path(path).read_text()))
 
 
+RECORD_DEFAULTS = {"adam_kernel": "foreach"}
+"""Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
 OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
@@ -210,11 +218,8 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.rollout_device in ("auto", "cpu", "device"),
            f"rollout_device must be auto, cpu or device, got {cfg.rollout_device!r}")
     _check(cfg.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {cfg.checkpoint_every}")
-    a = cfg.arch
-    _check(a.hidden_size >= 1, f"hidden_size must be >= 1, got {a.hidden_size}")
-    _check(a.num_layers is None or a.num_layers >= 1, f"num_layers must be >= 1, got {a.num_layers}")
-    _check(a.num_heads >= 1 and a.hidden_size % a.num_heads == 0,
-           f"num_heads ({a.num_heads}) must be >= 1 and divide hidden_size ({a.hidden_size})")
-    _check(a.dropout is None or 0.0 <= a.dropout < 1.0, f"dropout must be in [0, 1), got {a.dropout}")
-    _check(a.window >= 1, f"window must be >= 1, got {a.window}")
-    _check(a.memory_len >= 1, f"memory_len must be >= 1, got {a.memory_len}")
+    # Only the chosen encoder's knobs are checked (its config's own check); the encoder checks the rest
+    # (sizes that depend on the input) when it is built.
+    # An unknown encoder name is reported where the encoder is built, with the known names.
+    if cfg.encoder in known_encoders():
+        encoder_config(cfg.encoder, cfg.arch).check()

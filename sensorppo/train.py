@@ -102,7 +102,8 @@ class Trainer:
         self.rollout_agent = (self.agent if self.rollout_device == self.device
                               else copy.deepcopy(self.agent).to(self.rollout_device))
         # Per-seed step counts: a seed that stops early (target_kl) or is frozen keeps its own Adam state.
-        self.optimizer = SeedAdam(self.agent.parameters(), self.k, lr=cfg.learning_rate, eps=cfg.adam_eps)
+        self.optimizer = SeedAdam(self.agent.parameters(), self.k, lr=cfg.learning_rate, eps=cfg.adam_eps,
+                                  kernel=cfg.adam_kernel)
         self.failed_seeds: dict[int, str] = {}  # seed -> why it was frozen; the other seeds go on
         # Every random stream of a seed is derived in sensorppo.seeds.
         self.noise_gens = [noise_generator(s) for s in seeds]

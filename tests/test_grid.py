@@ -87,6 +87,8 @@ BASE = {"envs": ["Pendulum-v1"], "encoders": ["mlp"], "failures": ["none"], "see
     ({"encoders": []}, "axis encoders is empty"),
     ({"seeds": 0}, "axis seeds is empty"),
     ({"seeds": []}, "axis seeds is empty"),
+    ({"seeds_per_job_by_encoder": 2}, "seeds_per_job_by_encoder must be a table of encoder = integer"),
+    ({"seeds_per_job_by_encoder": {"gru": 0}}, "seeds_per_job_by_encoder.gru must be an integer >= 1"),
 ])
 def test_parse_spec_rejects_bad_keys_and_empty_axes(change, message):
     with pytest.raises(SpecError) as err:
@@ -99,6 +101,7 @@ def test_parse_spec_rejects_bad_keys_and_empty_axes(change, message):
     ({"encoders": ["rnn"]}, "unknown encoder 'rnn'; known encoders:"),
     ({"failures": ["sometimes"]}, "unknown failure preset 'sometimes'; known presets: none, paper"),
     ({"eval": {"failures": ["never"]}}, "unknown eval failure preset 'never'"),
+    ({"seeds_per_job_by_encoder": {"transfomer": 1}}, "unknown encoder 'transfomer'; known encoders:"),
     ({"train": {"num_steps": 64, "num_minibatches": 3}, "total_steps": 128}, "divisible by num_minibatches"),
     ({"total_steps": 128}, "total_steps (128) must be at least one rollout"),
 ])
@@ -146,6 +149,17 @@ def test_overrides_seeds_and_chunks(tmp_path):
     assert jobs[0].eval_episodes == 3
     with pytest.raises(SpecError, match="expected key=value"):
         with_overrides(spec, sets=["learning_rate"])
+
+
+def test_seeds_per_job_by_encoder_splits_only_that_encoder(tmp_path):
+    by = parse_spec({**BASE, "encoders": ["mlp", "gru"], "seeds": 4, "seeds_per_job": 4,
+                     "seeds_per_job_by_encoder": {"gru": 1}})
+    names = [j.name for j in expand_jobs(by, tmp_path)]
+    assert [n for n in names if "/mlp/" in n] == ["Pendulum-v1/mlp/none/seeds-1-4"]
+    assert [n for n in names if "/gru/" in n] == [f"Pendulum-v1/gru/none/seeds-{s}-{s}" for s in range(1, 5)]
+    cleared = with_overrides(by, seeds_per_job=4)  # --seeds-per-job sets one size for every encoder
+    assert cleared.seeds_per_job_by_encoder == {}
+    assert all(j.name.endswith("seeds-1-4") for j in expand_jobs(cleared, tmp_path))
 
 
 def test_shipped_specs():

@@ -153,10 +153,13 @@ def test_single_seed_agent_is_the_ensemble_slot(runs):
                 with torch.no_grad():
                     mean_k, value_k, state_k = run.agent(x, state_k, start)
                     mean_1, value_1, state_1 = single(x[:, k : k + 1], state_1, start[:, k : k + 1])
-                assert torch.equal(mean_1[:, 0], mean_k[:, k]), (encoder, seed, t)
-                assert torch.equal(value_1[:, 0], value_k[:, k])
+                # Float rounding only: a batched elementwise kernel may round one element of a K-seed tensor
+                # differently from the same element alone (seen: 1 ulp in Mamba's SSM state on an AMD EPYC).
+                close = {"rtol": 1e-6, "atol": 1e-8}
+                torch.testing.assert_close(mean_1[:, 0], mean_k[:, k], **close, msg=f"{encoder} seed {seed} t {t}")
+                torch.testing.assert_close(value_1[:, 0], value_k[:, k], **close)
                 for key in state_1:
-                    assert torch.equal(state_1[key][0], state_k[key][k])
+                    torch.testing.assert_close(state_1[key][0], state_k[key][k], **close, msg=f"{encoder} {key}")
 
 
 def test_batch_rows_are_independent_streams(runs):

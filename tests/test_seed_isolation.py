@@ -11,7 +11,7 @@ import torch
 
 from sensorppo.checkpoint import load_checkpoint
 from sensorppo.config import TrainConfig
-from sensorppo.ppo.optim import SeedAdam
+from sensorppo.ppo.optim import KERNELS, SeedAdam
 from sensorppo.train import Trainer, train
 
 SHAPES = [(3, 5, 4), (3, 4), (3, 2)]
@@ -27,10 +27,11 @@ def _grads(step: int) -> list[torch.Tensor]:
     return [torch.randn(*s, generator=g) for s in SHAPES]
 
 
-def test_seed_adam_matches_torch_adam_bitwise():
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_seed_adam_matches_torch_adam_bitwise(kernel):
     a, b = _params(), _params()
-    ours = SeedAdam(a, 3, lr=3e-4, eps=1e-5)
-    ref = torch.optim.Adam(b, lr=3e-4, eps=1e-5, foreach=True)
+    ours = SeedAdam(a, 3, lr=3e-4, eps=1e-5, kernel=kernel)
+    ref = torch.optim.Adam(b, lr=3e-4, eps=1e-5, **{kernel: True})
     for step in range(20):
         for pa, pb, g in zip(a, b, _grads(step), strict=True):
             pa.grad, pb.grad = g.clone(), g.clone()
@@ -40,12 +41,13 @@ def test_seed_adam_matches_torch_adam_bitwise():
         assert torch.equal(pa, pb)
 
 
-def test_paused_seed_is_untouched_and_each_seed_matches_its_own_step_count():
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_paused_seed_is_untouched_and_each_seed_matches_its_own_step_count(kernel):
     """Seed 1 skips steps 3-5; every seed must equal the same seed stepped alone on its own schedule."""
     ens = _params()
-    opt = SeedAdam(ens, 3, lr=1e-2, eps=1e-5)
+    opt = SeedAdam(ens, 3, lr=1e-2, eps=1e-5, kernel=kernel)
     solo = [[torch.nn.Parameter(p.detach()[k:k + 1].clone()) for p in _params()] for k in range(3)]
-    solo_opt = [torch.optim.Adam(ps, lr=1e-2, eps=1e-5, foreach=True) for ps in solo]
+    solo_opt = [torch.optim.Adam(ps, lr=1e-2, eps=1e-5, **{kernel: True}) for ps in solo]
     for step in range(8):
         grads = _grads(step)
         active = torch.tensor([True, step not in (3, 4, 5), True])
@@ -78,6 +80,31 @@ def test_seed_adam_loads_a_torch_adam_state():
     assert ours.seed_steps.tolist() == [1, 1, 1]
     with pytest.raises(ValueError, match="leading seed axis"):
         SeedAdam([torch.nn.Parameter(torch.zeros(2, 3))], 3)
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        SeedAdam(b, 3, kernel="loop")
+
+
+def test_fused_and_foreach_kernels_agree_to_float_rounding():
+    a, b = _params(), _params()
+    fused = SeedAdam(a, 3, lr=3e-4, eps=1e-5, kernel="fused")
+    foreach = SeedAdam(b, 3, lr=3e-4, eps=1e-5, kernel="foreach")
+    for step in range(20):
+        for pa, pb, g in zip(a, b, _grads(step), strict=True):
+            pa.grad, pb.grad = g.clone(), g.clone()
+        fused.step()
+        foreach.step()
+    for pa, pb in zip(a, b, strict=True):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=1e-6)
+
+
+def test_a_recorded_config_without_adam_kernel_is_a_foreach_run(tmp_path):
+    cfg = _cfg(tmp_path, "old")
+    d = cfg.to_dict()
+    d.pop("adam_kernel")
+    (tmp_path / "config.json").write_text(json.dumps(d))
+    assert cfg.adam_kernel == "fused"
+    assert TrainConfig.load(tmp_path / "config.json").adam_kernel == "foreach"
+    assert TrainConfig.from_dict(d).adam_kernel == "fused"  # a new config (spec, flags) takes the default
 
 
 def _cfg(tmp_path, name, **kw):

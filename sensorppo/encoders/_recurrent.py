@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, zeros_state
+from sensorppo.encoders.base import CommonConfig, Encoder, State, default, zeros_state
 from sensorppo.nn.ensemble import InitFn, SeedInit, constant, orthogonal
 
 # ---- argument checks ----
@@ -130,7 +130,7 @@ class StackedCellEncoder(Encoder):
     state_keys: tuple[str, ...] = ("h",)
     needs_burn_in = True
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: CommonConfig):
         super().__init__()
         self.k = seed_init.k
         self.in_dim = in_dim
@@ -151,7 +151,7 @@ class StackedCellEncoder(Encoder):
         )
         self.out_dim = self.hidden_size
 
-    def _bias_ih_init(self, cfg: EncoderConfig) -> InitFn:
+    def _bias_ih_init(self, cfg: CommonConfig) -> InitFn:
         """Init of ``bias_ih`` (``bias_hh`` always starts at zero)."""
         return constant(0.0)
 

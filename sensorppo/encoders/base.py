@@ -22,8 +22,10 @@ Class attributes that the trainer reads:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -33,57 +35,69 @@ from sensorppo.nn.ensemble import SeedInit
 State = dict[str, Tensor]
 
 
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
 @dataclass(frozen=True)
-class EncoderConfig:
-    """Architecture settings shared by all encoders; ``None`` means the encoder's paper default."""
+class CommonConfig:
+    """Settings every encoder reads; ``None`` means the encoder's paper default.
+
+    Each encoder registers its own config class (this one or a subclass with its knobs); the flat
+    :data:`sensorppo.encoders.EncoderConfig` that ``TrainConfig.arch``, the flags and ``config.json`` use is
+    composed from all of them, and each encoder receives only its own fields (:func:`encoder_config`).
+    """
 
     hidden_size: int = 128
     """Width of the encoder (d_model for attention models)."""
     num_layers: int | None = None
     """Layers / blocks; default per encoder (MLP 2, GRU/LSTM/LRU 4, attention models 2, Mamba/LinOSS 2)."""
+    dropout: float | None = None
+    """Encoder dropout in PPO updates; default per encoder (Transformer/UniTS 0.1, others 0). Rollouts never use it."""
+
+    def check(self) -> None:
+        """Raise ValueError naming a setting out of range (subclasses extend it for their knobs)."""
+        _require(self.hidden_size >= 1, f"hidden_size must be >= 1, got {self.hidden_size}")
+        _require(self.num_layers is None or self.num_layers >= 1, f"num_layers must be >= 1, got {self.num_layers}")
+        _require(self.dropout is None or 0.0 <= self.dropout < 1.0, f"dropout must be in [0, 1), got {self.dropout}")
+
+
+@dataclass(frozen=True)
+class AttentionConfig(CommonConfig):
+    """Knobs of the attention encoders (Transformer, GTrXL, UniTS)."""
+
     num_heads: int = 2
     """Attention heads (Transformer, GTrXL, UniTS)."""
     ff_size: int | None = None
     """Feed-forward width of attention blocks; default 4 x hidden_size (PyTorch's layer default is 2048;
     UniTS: 8 x hidden_size)."""
-    dropout: float | None = None
-    """Encoder dropout in PPO updates; default per encoder (Transformer/UniTS 0.1, others 0). Rollouts never use it."""
-    activation: str = "tanh"
-    """Activation of the MLP encoder."""
+
+    def check(self) -> None:
+        super().check()
+        _require(self.num_heads >= 1 and self.hidden_size % self.num_heads == 0,
+                 f"num_heads ({self.num_heads}) must be >= 1 and divide hidden_size ({self.hidden_size})")
+
+
+@dataclass(frozen=True)
+class WindowConfig(AttentionConfig):
+    """Knobs of the windowed attention encoders (Transformer, UniTS)."""
+
     window: int = 16
     """History length L of the windowed encoders (Transformer, UniTS). The paper gives none: 16 (one training
     segment) is this project's choice."""
-    memory_len: int = 8
-    """GTrXL memory length (detached per-layer hidden states)."""
-    gate_bias: float = 2.0
-    """GTrXL GRU-gate bias b_g (2.0 as in the GTrXL paper; 0 as in some PPO references)."""
-    prompt_tokens: int = 6
-    """UniTS learnable prompt tokens per variable."""
-    units_instance_norm: str = "none"
-    """UniTS per-window instance norm: none | masked | detached (see docs/encoders/units.md)."""
-    units_has_mask: bool = True
-    """UniTS: the input is [features; mask] (set from the run's append_mask); False: no mask half."""
-    units_mask_as_channel: bool = True
-    """UniTS: one variable per sensor with a (value, mask) 2-channel patch; False: every input column is a variable."""
-    units_pool: str = "flatten"
-    """UniTS output: flatten (learned projection of the V*D per-variable features) | mean."""
-    units_checkpoint_windows: int = 0
-    """UniTS: if > 0, training passes recompute activations in backward, this many windows per seed at a time
-    (memory ~ K*c windows, about +30% time); 0 = keep them."""
-    transformer_align: str = "right"
-    """Transformer window slot alignment: right ("now" is slot L-1) | left (valid tokens first, the paper's
-    rolled buffer)."""
-    lru_r_min: float = 0.9
-    lru_r_max: float = 0.999
-    lru_max_phase: float = 6.28
+
+    def check(self) -> None:
+        super().check()
+        _require(self.window >= 1, f"window must be >= 1, got {self.window}")
+
+
+@dataclass(frozen=True)
+class StateSpaceConfig(CommonConfig):
+    """Knobs of the state-space encoders (LRU, Mamba, LinOSS)."""
+
     state_size: int | None = None
     """State size of SSMs (LRU N defaults to hidden; Mamba d_state 16; LinOSS P defaults to hidden)."""
-    lstm_forget_bias: float = 1.0
-    """Initial LSTM forget-gate bias (b_if + b_hf), 1.0 as in Jozefowicz et al. 2015."""
-    mamba_expand: int = 2
-    mamba_d_conv: int = 4
-    linoss_discretization: str = "im"
-    """LinOSS discretization: im (implicit, default, dissipative) | imex (symplectic)."""
 
 
 class Encoder(nn.Module):
@@ -104,17 +118,32 @@ class Encoder(nn.Module):
         raise NotImplementedError
 
 
-EncoderFactory = Callable[[SeedInit, int, EncoderConfig], Encoder]
-_REGISTRY: dict[str, EncoderFactory] = {}
+EncoderFactory = Callable[[SeedInit, int, Any], Encoder]
 
 
-def register_encoder(name: str) -> Callable[[EncoderFactory], EncoderFactory]:
-    """Class decorator: make an encoder constructible by ``--encoder NAME``."""
+@dataclass(frozen=True)
+class _Registered:
+    factory: EncoderFactory
+    config: type[CommonConfig]
+
+
+_REGISTRY: dict[str, _Registered] = {}
+
+
+def register_encoder(name: str, config: type[CommonConfig] = CommonConfig
+                     ) -> Callable[[EncoderFactory], EncoderFactory]:
+    """Class decorator: make an encoder constructible by ``--encoder NAME``, configured by ``config``.
+
+    ``config`` is :class:`CommonConfig` or a frozen dataclass subclass holding the encoder's own knobs; the
+    factory is called as ``factory(seed_init, in_dim, config_instance)``.
+    """
+    if not (isinstance(config, type) and issubclass(config, CommonConfig) and dataclasses.is_dataclass(config)):
+        raise TypeError(f"encoder {name!r}: config must be a dataclass subclass of CommonConfig, got {config!r}")
 
     def deco(factory: EncoderFactory) -> EncoderFactory:
         if name in _REGISTRY:
             raise ValueError(f"encoder {name!r} registered twice")
-        _REGISTRY[name] = factory
+        _REGISTRY[name] = _Registered(factory, config)
         return factory
 
     return deco
@@ -125,12 +154,59 @@ def known_encoders() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def build_encoder(name: str, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig) -> Encoder:
-    """Construct encoder ``name`` for ``in_dim`` input features; unknown names list the known ones."""
+def _registered(name: str) -> _Registered:
     _import_all()
     if name not in _REGISTRY:
         raise ValueError(f"unknown encoder {name!r}; known encoders: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](seed_init, in_dim, cfg)
+    return _REGISTRY[name]
+
+
+def encoder_config_class(name: str) -> type[CommonConfig]:
+    """The config class encoder ``name`` registered."""
+    return _registered(name).config
+
+
+def encoder_config(name: str, cfg: CommonConfig) -> CommonConfig:
+    """Encoder ``name``'s own config, taken from ``cfg`` (the composed config or one holding its fields)."""
+    cls = encoder_config_class(name)
+    if type(cfg) is cls:
+        return cfg
+    try:
+        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)})
+    except AttributeError as err:
+        raise TypeError(f"encoder {name!r} needs a {cls.__name__}; {type(cfg).__name__} lacks {err.name!r}") from None
+
+
+def build_encoder(name: str, seed_init: SeedInit, in_dim: int, cfg: CommonConfig) -> Encoder:
+    """Construct encoder ``name`` for ``in_dim`` input features; unknown names list the known ones."""
+    return _registered(name).factory(seed_init, in_dim, encoder_config(name, cfg))
+
+
+def compose_encoder_config() -> type[CommonConfig]:
+    """One flat frozen dataclass holding every registered encoder's fields (the ``arch`` of a run).
+
+    It subclasses every registered config class, so field docs (and flags) come from where each field is
+    declared. A field name two unrelated configs declare with different types or defaults is an error.
+    """
+    classes = list(dict.fromkeys(r.config for _, r in sorted(_REGISTRY.items())))
+    seen: dict[str, tuple[type, dataclasses.Field]] = {}
+    for cls in classes:
+        for f in dataclasses.fields(cls):
+            if f.name in seen:
+                other_cls, other = seen[f.name]
+                if other is not f and (other.type, other.default, other.default_factory) != (
+                        f.type, f.default, f.default_factory):
+                    raise TypeError(f"encoder configs {other_cls.__name__} and {cls.__name__} both declare "
+                                    f"{f.name!r} differently; give one of them another name")
+            else:
+                seen[f.name] = (cls, f)
+    # Most specific first so the MRO is consistent (a subclass before its bases).
+    bases = tuple(c for c in classes if not any(o is not c and issubclass(o, c) for o in classes)) or (CommonConfig,)
+    composed = dataclasses.make_dataclass("EncoderConfig", [], bases=bases, frozen=True)
+    composed.__module__ = "sensorppo.encoders"
+    composed.__doc__ = ("Architecture settings of every encoder in one flat config; None means the encoder's paper "
+                        "default. Composed from the encoders' registered configs.")
+    return composed
 
 
 def _import_all() -> None:

@@ -10,12 +10,13 @@ docs/encoders/gtrxl.md.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.base import AttentionConfig, Encoder, State, default, register_encoder
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
     EnsembleLinear,
@@ -144,6 +145,21 @@ class GTrXLLayer(nn.Module):
         return F.dropout(t, self.dropout, self.training) if self.dropout > 0 else t
 
 
+@dataclass(frozen=True)
+class GTrXLConfig(AttentionConfig):
+    """The GTrXL encoder's knobs."""
+
+    memory_len: int = 8
+    """GTrXL memory length (detached per-layer hidden states)."""
+    gate_bias: float = 2.0
+    """GTrXL GRU-gate bias b_g (2.0 as in the GTrXL paper; 0 as in some PPO references)."""
+
+    def check(self) -> None:
+        super().check()
+        if self.memory_len < 1:
+            raise ValueError(f"memory_len must be >= 1, got {self.memory_len}")
+
+
 class GTrXLEncoder(Encoder):
     """Embedding (Linear + ReLU) then ``num_layers`` GTrXL layers; features = top-layer output (H).
 
@@ -158,7 +174,7 @@ class GTrXLEncoder(Encoder):
     stateless = False
     needs_burn_in = True
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: GTrXLConfig):
         super().__init__()
         hidden, heads = cfg.hidden_size, cfg.num_heads
         layers = default(cfg.num_layers, 2)
@@ -262,4 +278,4 @@ def _check_config(in_dim: int, hidden: int, heads: int, layers: int, ff: int, me
         raise ValueError("gtrxl: " + "; ".join(problems))
 
 
-register_encoder("gtrxl")(GTrXLEncoder)
+register_encoder("gtrxl", config=GTrXLConfig)(GTrXLEncoder)

@@ -10,12 +10,13 @@ channels: every per-state quantity below is laid out as ``2P`` = [real part (P);
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder
 from sensorppo.encoders.mamba import check_inputs
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
@@ -117,6 +118,14 @@ class LinOSSBlock(nn.Module):
         return x + self.drop(g1 * torch.sigmoid(g2)), w
 
 
+@dataclass(frozen=True)
+class LinOSSConfig(StateSpaceConfig):
+    """The LinOSS encoder's knobs."""
+
+    linoss_discretization: str = "im"
+    """LinOSS discretization: im (implicit, default, dissipative) | imex (symplectic)."""
+
+
 class LinOSSEncoder(Encoder):
     """Linear(in -> H) then ``num_layers`` LinOSS blocks; ``out_dim = H``.
 
@@ -126,7 +135,7 @@ class LinOSSEncoder(Encoder):
     stateless = False
     needs_burn_in = True
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: LinOSSConfig):
         super().__init__()
         h = cfg.hidden_size
         layers = default(cfg.num_layers, 2)
@@ -163,4 +172,4 @@ class LinOSSEncoder(Encoder):
         return hid.transpose(0, 1), {"w": torch.stack(ws, 2)}
 
 
-register_encoder("linoss")(LinOSSEncoder)
+register_encoder("linoss", config=LinOSSConfig)(LinOSSEncoder)

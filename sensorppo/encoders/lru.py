@@ -16,6 +16,7 @@ carried state layout and every choice made.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -27,7 +28,7 @@ from sensorppo.encoders._recurrent import (
     check_state,
     reset_plan,
 )
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder, zeros_state
+from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder, zeros_state
 from sensorppo.nn.ensemble import EnsembleLayerNorm, EnsembleLinear, InitFn, SeedInit, normal, seed_view
 
 # flax's lecun_normal: truncated normal on [-2, 2] std, rescaled so the variance is 1 / fan_in.
@@ -188,6 +189,18 @@ def _as_complex(pairs: Tensor) -> Tensor:
     return torch.view_as_complex(pairs)
 
 
+@dataclass(frozen=True)
+class LRUConfig(StateSpaceConfig):
+    """The LRU encoder's knobs (ring of eigenvalue radii and phases at init)."""
+
+    lru_r_min: float = 0.9
+    """Smallest initial eigenvalue radius."""
+    lru_r_max: float = 0.999
+    """Largest initial eigenvalue radius."""
+    lru_max_phase: float = 6.28
+    """Largest initial eigenvalue phase (radians)."""
+
+
 class LRUEncoder(Encoder):
     """Dense(in -> H) then ``num_layers`` LRU blocks; features = the last block's output ``[.., H]``.
 
@@ -198,7 +211,7 @@ class LRUEncoder(Encoder):
     stateless = False
     needs_burn_in = True
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: LRUConfig):
         super().__init__()
         self.k = seed_init.k
         self.in_dim = in_dim
@@ -234,4 +247,4 @@ class LRUEncoder(Encoder):
         return z.transpose(0, 1), {"h": torch.stack(finals, dim=2)}
 
 
-register_encoder("lru")(LRUEncoder)
+register_encoder("lru", config=LRUConfig)(LRUEncoder)

@@ -13,12 +13,14 @@ See docs/encoders/lstm.md for the init (forget-gate bias 1.0) and the choices ma
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from sensorppo.encoders._recurrent import GateWeights, StackedCellEncoder, needs_grad, previous_states
-from sensorppo.encoders.base import EncoderConfig, register_encoder
+from sensorppo.encoders.base import CommonConfig, register_encoder
 from sensorppo.nn.ensemble import InitFn
 
 FORGET_BIAS = 1.0
@@ -120,6 +122,14 @@ class LSTMScan(torch.autograd.Function):
         return d_pre, carry_h, carry_c, d_w, None, None
 
 
+@dataclass(frozen=True)
+class LSTMConfig(CommonConfig):
+    """The LSTM encoder's knobs."""
+
+    lstm_forget_bias: float = FORGET_BIAS
+    """Initial LSTM forget-gate bias (b_if + b_hf), 1.0 as in Jozefowicz et al. 2015."""
+
+
 class LSTMEncoder(StackedCellEncoder):
     """``num_layers`` (default 4) LSTM layers of width ``hidden_size``; features = top layer's ``h_t``.
 
@@ -130,8 +140,9 @@ class LSTMEncoder(StackedCellEncoder):
     gates = 4
     state_keys = ("h", "c")
 
-    def _bias_ih_init(self, cfg: EncoderConfig) -> InitFn:
-        return _forget_bias_init(float(getattr(cfg, "lstm_forget_bias", FORGET_BIAS)))
+    def _bias_ih_init(self, cfg: CommonConfig) -> InitFn:
+        assert isinstance(cfg, LSTMConfig)
+        return _forget_bias_init(float(cfg.lstm_forget_bias))
 
     def _input_bias(self, cell: GateWeights) -> Tensor:
         # Every LSTM gate is a plain sum, so both biases fold into the batched input projection.
@@ -148,4 +159,4 @@ class LSTMEncoder(StackedCellEncoder):
         return hs, (hs[:, -1], cs[:, -1])
 
 
-register_encoder("lstm")(LSTMEncoder)
+register_encoder("lstm", config=LSTMConfig)(LSTMEncoder)

@@ -10,12 +10,13 @@ matmul over all T steps; only the SSM recurrence loops over time.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
     EnsembleLinear,
@@ -221,6 +222,16 @@ class MambaMixer(nn.Module):
         return out, xp[:, t_len:] * export, h
 
 
+@dataclass(frozen=True)
+class MambaConfig(StateSpaceConfig):
+    """The Mamba encoder's knobs."""
+
+    mamba_expand: int = 2
+    """Inner width = mamba_expand x hidden_size."""
+    mamba_d_conv: int = 4
+    """Taps of the causal depthwise convolution."""
+
+
 class MambaEncoder(Encoder):
     """Linear(in -> H), ``num_layers`` x [x <- x + Mixer(LayerNorm(x))], final LayerNorm; ``out_dim = H``.
 
@@ -232,7 +243,7 @@ class MambaEncoder(Encoder):
     stateless = False
     needs_burn_in = True
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: MambaConfig):
         super().__init__()
         h = cfg.hidden_size
         layers = default(cfg.num_layers, 2)
@@ -285,4 +296,4 @@ class MambaEncoder(Encoder):
         return self.norm_f(hid).transpose(0, 1), new_state
 
 
-register_encoder("mamba")(MambaEncoder)
+register_encoder("mamba", config=MambaConfig)(MambaEncoder)

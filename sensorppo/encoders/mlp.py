@@ -2,10 +2,20 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from torch import Tensor, nn
 
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.base import CommonConfig, Encoder, State, default, register_encoder
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, activation
+
+
+@dataclass(frozen=True)
+class MLPConfig(CommonConfig):
+    """The MLP encoder's knobs."""
+
+    activation: str = "tanh"
+    """Activation of the MLP encoder."""
 
 
 class MLPEncoder(Encoder):
@@ -14,7 +24,7 @@ class MLPEncoder(Encoder):
     stateless = True
     needs_burn_in = False
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: MLPConfig):
         super().__init__()
         self.k = seed_init.k
         layers: list[nn.Module] = []
@@ -34,4 +44,4 @@ class MLPEncoder(Encoder):
         return y, state
 
 
-register_encoder("mlp")(MLPEncoder)
+register_encoder("mlp", config=MLPConfig)(MLPEncoder)

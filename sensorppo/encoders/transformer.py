@@ -15,6 +15,8 @@ See docs/encoders/transformer.md for every choice.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
@@ -26,11 +28,20 @@ from sensorppo.encoders._window import (
     window_sequence,
     window_views,
 )
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.base import Encoder, State, WindowConfig, default, register_encoder
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, torch_default_linear
 
 ALIGNMENTS = ("right", "left")
 _NEG = -1e9  # finite fill for masked pooling scores (never -inf: no NaN even if misused)
+
+
+@dataclass(frozen=True)
+class TransformerConfig(WindowConfig):
+    """The Transformer encoder's knobs."""
+
+    transformer_align: str = "right"
+    """Transformer window slot alignment: right ("now" is slot L-1) | left (valid tokens first, the paper's
+    rolled buffer)."""
 
 
 class TransformerEncoder(Encoder):
@@ -44,13 +55,13 @@ class TransformerEncoder(Encoder):
     stateless = False
     needs_burn_in = False
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: TransformerConfig):
         super().__init__()
         hidden = cfg.hidden_size
         self.k = seed_init.k
         self.in_dim = in_dim
         self.window = cfg.window
-        self.align = getattr(cfg, "transformer_align", "right")
+        self.align = cfg.transformer_align
         dropout = default(cfg.dropout, 0.1)
         layers = default(cfg.num_layers, 2)
         _validate(in_dim, cfg.window, hidden, cfg.num_heads, layers, dropout, self.align)
@@ -166,4 +177,4 @@ def _validate(
         raise ValueError(f"transformer_align must be one of {ALIGNMENTS}, got {align!r}")
 
 
-register_encoder("transformer")(TransformerEncoder)
+register_encoder("transformer", config=TransformerConfig)(TransformerEncoder)

@@ -8,13 +8,15 @@ See docs/encoders/units.md for the equations, the masking and every choice.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from sensorppo.encoders._window import fold_mask, sinusoid_table, unfold_windows, window_initial_state
-from sensorppo.encoders.base import Encoder, EncoderConfig, State, default, register_encoder
+from sensorppo.encoders.base import Encoder, State, WindowConfig, default, register_encoder
 from sensorppo.nn.ensemble import (
     Dropout,
     EnsembleLayerNorm,
@@ -223,6 +225,25 @@ class _ClsHead(nn.Module):
         return c + self.gate(mlp)
 
 
+@dataclass(frozen=True)
+class UnitsConfig(WindowConfig):
+    """The UniTS encoder's knobs."""
+
+    prompt_tokens: int = 6
+    """UniTS learnable prompt tokens per variable."""
+    units_instance_norm: str = "none"
+    """UniTS per-window instance norm: none | masked | detached (see docs/encoders/units.md)."""
+    units_has_mask: bool = True
+    """UniTS: the input is [features; mask] (set from the run's append_mask); False: no mask half."""
+    units_mask_as_channel: bool = True
+    """UniTS: one variable per sensor with a (value, mask) 2-channel patch; False: every input column is a variable."""
+    units_pool: str = "flatten"
+    """UniTS output: flatten (learned projection of the V*D per-variable features) | mean."""
+    units_checkpoint_windows: int = 0
+    """UniTS: if > 0, training passes recompute activations in backward, this many windows per seed at a time
+    (memory ~ K*c windows, about +30% time); 0 = keep them."""
+
+
 class UnitsEncoder(Encoder):
     """UniTS over the window of the last ``L`` observations; ``out_dim = hidden_size``.
 
@@ -238,14 +259,14 @@ class UnitsEncoder(Encoder):
     stateless = False
     needs_burn_in = False
 
-    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: EncoderConfig):
+    def __init__(self, seed_init: SeedInit, in_dim: int, cfg: UnitsConfig):
         super().__init__()
         dim = cfg.hidden_size
         self.k, self.in_dim, self.window, self.prompts = seed_init.k, in_dim, cfg.window, cfg.prompt_tokens
-        self.has_mask = bool(getattr(cfg, "units_has_mask", True))
-        self.mask_as_channel = bool(getattr(cfg, "units_mask_as_channel", True)) and self.has_mask
-        self.pool = getattr(cfg, "units_pool", "flatten")
-        self.checkpoint_windows = int(getattr(cfg, "units_checkpoint_windows", 0))
+        self.has_mask = bool(cfg.units_has_mask)
+        self.mask_as_channel = bool(cfg.units_mask_as_channel) and self.has_mask
+        self.pool = cfg.units_pool
+        self.checkpoint_windows = int(cfg.units_checkpoint_windows)
         self.norm_mode = cfg.units_instance_norm
         ff = default(cfg.ff_size, 8 * dim)
         dropout = default(cfg.dropout, 0.1)
@@ -354,7 +375,7 @@ def _sinusoid_init(t: Tensor, g: torch.Generator) -> None:
     t.copy_(sinusoid_table(t.shape[0], t.shape[1]))
 
 
-def _validate(in_dim: int, cfg: EncoderConfig, dim: int, ff: int, dropout: float, layers: int, has_mask: bool,
+def _validate(in_dim: int, cfg: UnitsConfig, dim: int, ff: int, dropout: float, layers: int, has_mask: bool,
               pool: str, checkpoint_windows: int) -> None:
     if in_dim < 1:
         raise ValueError(f"units in_dim must be >= 1, got {in_dim}")
@@ -387,4 +408,4 @@ def _validate(in_dim: int, cfg: EncoderConfig, dim: int, ff: int, dropout: float
         raise ValueError(f"units_checkpoint_windows must be >= 0 (0 = off), got {checkpoint_windows}")
 
 
-register_encoder("units")(UnitsEncoder)
+register_encoder("units", config=UnitsConfig)(UnitsEncoder)

@@ -28,6 +28,7 @@ from sensorppo.grid.spec import (
     expand_jobs,
     load_spec,
     seed_chunks,
+    seeds_per_job,
     with_overrides,
 )
 
@@ -223,9 +224,10 @@ def run_grid(args: GridArgs) -> int:
         return 2
     workers = args.workers or os.cpu_count() or 1
     plan = plan_jobs(jobs, retry_failed=args.retry_failed)
-    groups = len(seed_chunks(spec.seeds, spec.seeds_per_job))
+    groups = sorted({len(seed_chunks(spec.seeds, seeds_per_job(spec, e))) for e in spec.encoders})
     print(f"[grid] spec {spec.name}: {len(jobs)} jobs = {len(spec.envs)} envs x "
-          f"{len(spec.encoders)} encoders x {len(spec.failures)} failures x {groups} seed group(s); "
+          f"{len(spec.encoders)} encoders x {len(spec.failures)} failures x "
+          f"{' or '.join(map(str, groups))} seed group(s); "
           f"{len(spec.seeds)} seeds x {spec.total_steps:,} steps; grid dir {out}")
     gpu_line = describe_gpus(args, spec, jobs)
     if gpu_line:

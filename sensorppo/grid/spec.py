@@ -25,7 +25,7 @@ from sensorppo.grid.gpus import GpuError, check_gpu_count
 from sensorppo.grid.jobs import Job
 
 SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "seed_start", "seeds_per_job",
-             "total_steps", "train", "eval", "resources")
+             "seeds_per_job_by_encoder", "total_steps", "train", "eval", "resources")
 EVAL_KEYS = ("episodes", "failures", "seed")
 RESOURCE_KEYS = ("cpus_per_job", "gpus_per_job")
 # TrainConfig fields the grid itself sets for every job.
@@ -57,6 +57,8 @@ class GridSpec:
     seeds: tuple[int, ...]
     seeds_per_job: int = 1
     total_steps: int = 1_000_000
+    seeds_per_job_by_encoder: dict[str, int] = field(default_factory=dict)
+    """Per-encoder replacements of ``seeds_per_job`` (a slow encoder in smaller jobs that fit a time slot)."""
     train: dict[str, Any] = field(default_factory=dict)
     eval_episodes: int = 100
     eval_failures: tuple[str, ...] = ("none", "paper")
@@ -113,6 +115,13 @@ def _int(value: Any, key: str, source: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise SpecError(f"{source}: {key} must be an integer >= {minimum}, got {value!r}")
     return value
+
+
+def _per_encoder_ints(value: Any, key: str, source: str) -> dict[str, int]:
+    if not isinstance(value, dict):
+        raise SpecError(f"{source}: {key} must be a table of encoder = integer (e.g. {{ transformer = 1 }}), "
+                        f"got {value!r}")
+    return {str(name): _int(n, f"{key}.{name}", source, 1) for name, n in value.items()}
 
 
 def _gpus(value: Any, key: str, source: str) -> float:
@@ -184,6 +193,8 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
         seeds=parse_seeds(data["seeds"], _int(data.get("seed_start", 1), "seed_start", source, 0), source),
         seeds_per_job=_int(data.get("seeds_per_job", 1), "seeds_per_job", source, 1),
         total_steps=_int(data.get("total_steps", 1_000_000), "total_steps", source, 1),
+        seeds_per_job_by_encoder=_per_encoder_ints(data.get("seeds_per_job_by_encoder", {}),
+                                                   "seeds_per_job_by_encoder", source),
         train=_check_train_table(train, source),
         eval_episodes=_int(ev.get("episodes", 100), "eval.episodes", source, 0),
         eval_failures=_str_list(ev.get("failures", ["none", "paper"]), "eval.failures", source),
@@ -199,7 +210,7 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
 def _train_fields() -> tuple[dict[str, Any], dict[str, Any]]:
     """Resolved type hints of TrainConfig and EncoderConfig fields."""
     from sensorppo.config import TrainConfig
-    from sensorppo.encoders.base import EncoderConfig
+    from sensorppo.encoders import EncoderConfig
 
     hints = typing.get_type_hints(TrainConfig)
     arch_hints = typing.get_type_hints(EncoderConfig)
@@ -323,8 +334,9 @@ def with_overrides(
     if seeds is not None:
         start = spec.seeds[0] if spec.seeds else 1
         changes["seeds"] = parse_seeds(seeds, start, src)
-    if seeds_per_job is not None:
+    if seeds_per_job is not None:  # one size for every encoder
         changes["seeds_per_job"] = _int(seeds_per_job, "--seeds-per-job", src, 1)
+        changes["seeds_per_job_by_encoder"] = {}
     if total_steps is not None:
         changes["total_steps"] = _int(total_steps, "--total-steps", src, 1)
     if cpus_per_job is not None:
@@ -379,7 +391,7 @@ def check_names(spec: GridSpec) -> None:
             raise SpecError(f"unknown env {env!r}{_close(env, envs)}; it must be a gymnasium registered id "
                             "(e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4)")
     encoders = known_encoders()
-    for enc in spec.encoders:
+    for enc in (*spec.encoders, *spec.seeds_per_job_by_encoder):
         if enc not in encoders:
             raise SpecError(f"unknown encoder {enc!r}; known encoders: {', '.join(encoders)}")
     from sensorppo.failure.settings import FailureSettings
@@ -394,6 +406,11 @@ def check_names(spec: GridSpec) -> None:
                     FailureSettings(preset=name, env=env)
                 except ValueError as err:
                     raise SpecError(f"{what} condition {name!r}: {err}") from None
+
+
+def seeds_per_job(spec: GridSpec, encoder: str) -> int:
+    """How many seeds one job of ``encoder`` trains (``seeds_per_job_by_encoder``, else ``seeds_per_job``)."""
+    return spec.seeds_per_job_by_encoder.get(encoder, spec.seeds_per_job)
 
 
 def seed_chunks(seeds: Sequence[int], per_job: int) -> list[tuple[int, int]]:
@@ -419,7 +436,7 @@ def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job
         env_dir = env.replace("/", "_").replace(":", "_")
         for encoder in spec.encoders:
             for failure in spec.failures:
-                for first, count in seed_chunks(spec.seeds, spec.seeds_per_job):
+                for first, count in seed_chunks(spec.seeds, seeds_per_job(spec, encoder)):
                     name = f"{env_dir}/{encoder}/{failure}/seeds-{first}-{first + count - 1}"
                     values = {**spec.train, "env": env, "encoder": encoder, "failure": failure,
                               "seed": first, "num_seeds": count, "total_steps": spec.total_steps,

@@ -44,6 +44,11 @@ class PPOConfig:
     """Per-seed global gradient norm clip."""
     adam_eps: float = 1e-5
     """Adam epsilon."""
+    adam_kernel: Literal["fused", "foreach"] = "fused"
+    """Adam's arithmetic: fused (torch's one-pass fused kernel, ~5x faster on CPU; equal to foreach up to float
+    rounding, ~1e-7 per step) or foreach (torch.optim.Adam(foreach=True) op for op, bitwise as runs made before
+    the fused kernel existed; config.json files without this key are such runs). Like the device, not part of
+    a run's identity: a resumed run uses the kernel it is given."""
     target_kl: float | None = None
     """CleanRL's early stop: a seed stops this iteration's epochs once the approx KL of an epoch's last
     minibatch exceeds this (per seed, with its own Adam step count; None = off, the paper's setting)."""
@@ -83,4 +88,6 @@ def validate_ppo(cfg: PPOConfig) -> None:
            f"burn_in must be an integer >= 0 or 'exact', got {cfg.burn_in!r}")
     _check(cfg.clip_coef > 0, f"clip_coef must be > 0, got {cfg.clip_coef}")
     _check(cfg.target_kl is None or cfg.target_kl > 0, f"target_kl must be > 0 or None, got {cfg.target_kl}")
+    _check(cfg.adam_kernel in ("fused", "foreach"),
+           f"adam_kernel must be fused or foreach, got {cfg.adam_kernel!r}")
     _check(cfg.max_grad_norm > 0, f"max_grad_norm must be > 0, got {cfg.max_grad_norm}")

@@ -5,11 +5,14 @@ single step count per tensor, so a seed that skips steps (CleanRL's ``target_kl`
 frozen after a non-finite loss) would get the other seeds' bias correction and stop matching the same seed
 trained alone. :class:`SeedAdam` keeps ``step`` as a ``[K]`` tensor and takes an ``active`` mask:
 
-- every step runs the multi-tensor arithmetic of ``torch.optim.Adam(foreach=True)``, op for op, over
-  whole tensors, once per distinct step count among the active seeds (once, unless an early stop made
-  the counts differ), with that count's bias correction;
-- the slices of seeds outside the group being updated (inactive seeds, or seeds with another count) are
-  restored afterwards, so their parameters, moments and step counts are exactly as they were.
+- every step runs Adam's arithmetic over whole tensors, once per distinct step count among the active
+  seeds (once, unless an early stop made the counts differ), with that count's bias correction: either
+  torch's fused Adam kernel (``kernel="fused"``, what ``torch.optim.Adam(fused=True)`` runs: one pass over
+  memory, ~5x faster on CPU) or the multi-tensor arithmetic of ``torch.optim.Adam(foreach=True)``, op for
+  op (``kernel="foreach"``); the two agree up to float rounding (~1e-7 per step);
+- seeds outside the group being updated (inactive seeds, or seeds with another count) are left exactly as
+  they were: the fused kernel is given only the group's per-seed slices; the foreach path updates whole
+  tensors and restores the other seeds' slices afterwards.
 
 Only what PPO uses is supported: no weight decay, no amsgrad, no maximize.
 """
@@ -21,12 +24,16 @@ from collections.abc import Iterable
 import torch
 from torch import Tensor
 
+KERNELS = ("fused", "foreach")
+
 
 class SeedAdam(torch.optim.Optimizer):
     """Adam over ensemble parameters ``[K, ...]`` with per-seed step counts and an ``active`` mask."""
 
     def __init__(self, params: Iterable[Tensor], num_seeds: int, lr: float = 1e-3,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, kernel: str = "fused"):
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
         if lr <= 0 or eps < 0 or not (0.0 <= betas[0] < 1.0 and 0.0 <= betas[1] < 1.0):
             raise ValueError(f"invalid Adam settings lr={lr}, betas={betas}, eps={eps}")
         super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
@@ -37,6 +44,7 @@ class SeedAdam(torch.optim.Optimizer):
                     raise ValueError(f"every parameter needs a leading seed axis of {self.num_seeds}, "
                                      f"got shape {tuple(p.shape)}")
         self.seed_steps = torch.zeros(self.num_seeds, dtype=torch.int64)
+        self.kernel = kernel
 
     def _init_state(self, p: Tensor) -> dict:
         state = self.state[p]
@@ -65,6 +73,13 @@ class SeedAdam(torch.optim.Optimizer):
             m = [s["exp_avg"] for s in states]
             v = [s["exp_avg_sq"] for s in states]
             for count, seeds in groups.items():
+                if self.kernel == "fused":
+                    # One seed's slice at a time: the kernel then sees exactly the tensors a solo run of that
+                    # seed would (its vectorized body and scalar tail split each tensor by its length), and
+                    # the other seeds' slices are simply not passed.
+                    ks = seeds.tolist()
+                    _adam_fused(*([x[k] for x in xs for k in ks] for xs in (params, grads, m, v)), count, group)
+                    continue
                 keep = torch.nonzero(~torch.isin(torch.arange(self.num_seeds), seeds)).flatten()
                 # Whole-tensor arithmetic is elementwise, so each updated slice is exactly what it would be
                 # alone; the slices of the other seeds are put back afterwards.
@@ -110,3 +125,13 @@ def _adam_foreach(params: list[Tensor], grads: list[Tensor], m: list[Tensor], v:
     torch._foreach_div_(denom, bias_correction2**0.5)
     torch._foreach_add_(denom, eps)
     torch._foreach_addcdiv_(params, m, denom, -step_size)
+
+
+def _adam_fused(params: list[Tensor], grads: list[Tensor], m: list[Tensor], v: list[Tensor], step: int,
+                group: dict) -> None:
+    """``torch.optim.Adam(fused=True)``'s update (no weight decay, no amsgrad), in place, at step ``step``."""
+    beta1, beta2 = group["betas"]
+    # The kernel reads each tensor's step count from a tensor; every tensor here is at the same count.
+    steps = [torch.tensor(float(step), device=p.device) for p in params]
+    torch._fused_adam_(params, grads, m, v, [], steps, lr=group["lr"], beta1=beta1, beta2=beta2,
+                       weight_decay=0.0, eps=group["eps"], amsgrad=False, maximize=False)
