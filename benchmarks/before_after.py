@@ -25,24 +25,23 @@ SIDES = ("before", "after")
 MINIBATCH_SEGMENTS = 4  # segments of 16 steps per seed in a minibatch: the paper's 64-step minibatch
 
 
-def measure_minibatch(c: dict[str, Any]) -> dict[str, Any]:
-    """Seconds of one training minibatch of encoder ``c["encoder"]`` with ``c["seeds"]`` seeds (child side).
+def make_minibatch(encoder: str, k: int) -> tuple[Any, int]:
+    """One training minibatch of ``encoder`` with ``k`` seeds as a callable, and the parameters per seed.
 
     The update's work for one minibatch, on synthetic inputs of Hopper-v4's size (11 features + 11 mask
     bits, 3 actions): the burn-in pass without gradient for encoders that need one (8 steps, eval mode),
     the forward pass over 4 segments of 16 steps per seed in train mode, a quadratic loss on the action mean
     and value, backward, per-seed gradient clipping and an Adam step (``SeedAdam`` where the checkout has
-    it). Median wall and CPU seconds of ``c["minibatch_reps"]`` timed minibatches after one untimed one.
+    it). Runs in whichever checkout ``import sensorppo`` finds.
     """
     import torch
 
     from sensorppo.agent import Agent
     from sensorppo.nn.ensemble import per_seed_grad_clip_
 
-    torch.set_num_threads(1)
-    k, seq, burn_in = c["seeds"], 16, 8
+    seq, burn_in = 16, 8
     torch.manual_seed(0)
-    agent = Agent(list(range(1, k + 1)), 22, 3, encoder=c["encoder"]).train()
+    agent = Agent(list(range(1, k + 1)), 22, 3, encoder=encoder).train()
     params = [p for p in agent.parameters() if p.requires_grad]
     try:
         from sensorppo.ppo.optim import SeedAdam
@@ -70,15 +69,30 @@ def measure_minibatch(c: dict[str, Any]) -> dict[str, Any]:
         per_seed_grad_clip_(params, 0.5, k)
         optimizer.step()
 
-    minibatch()
+    return minibatch, sum(p.numel() for p in params) // k
+
+
+def time_calls(fn: Any, reps: int) -> tuple[float, float]:
+    """Median wall and CPU seconds of ``reps`` calls of ``fn`` after one untimed call."""
+    fn()
     walls, cpus = [], []
-    for _ in range(c["minibatch_reps"]):
+    for _ in range(reps):
         w0, c0 = time.perf_counter(), time.process_time()
-        minibatch()
+        fn()
         walls.append(time.perf_counter() - w0)
         cpus.append(time.process_time() - c0)
-    return {"minibatch_s": statistics.median(walls), "minibatch_cpu_s": statistics.median(cpus),
-            "params_per_seed": sum(p.numel() for p in params) // k}
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def measure_minibatch(c: dict[str, Any]) -> dict[str, Any]:
+    """Seconds of one training minibatch of encoder ``c["encoder"]`` with ``c["seeds"]`` seeds (child side):
+    median wall and CPU seconds of ``c["minibatch_reps"]`` timed minibatches (:func:`make_minibatch`)."""
+    import torch
+
+    torch.set_num_threads(1)
+    minibatch, params_per_seed = make_minibatch(c["encoder"], c["seeds"])
+    wall, cpu = time_calls(minibatch, c["minibatch_reps"])
+    return {"minibatch_s": wall, "minibatch_cpu_s": cpu, "params_per_seed": params_per_seed}
 
 
 def plan(args: Any, settings: dict[str, Any]) -> list[dict[str, Any]]:

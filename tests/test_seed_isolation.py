@@ -27,16 +27,20 @@ def _grads(step: int) -> list[torch.Tensor]:
     return [torch.randn(*s, generator=g) for s in SHAPES]
 
 
+def _step_side_by_side(a, b, opt_a, opt_b, steps: int = 20) -> None:
+    """Give both parameter lists the same gradients and step both optimizers ``steps`` times."""
+    for step in range(steps):
+        for pa, pb, g in zip(a, b, _grads(step), strict=True):
+            pa.grad, pb.grad = g.clone(), g.clone()
+        opt_a.step()
+        opt_b.step()
+
+
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_seed_adam_matches_torch_adam_bitwise(kernel):
     a, b = _params(), _params()
-    ours = SeedAdam(a, 3, lr=3e-4, eps=1e-5, kernel=kernel)
-    ref = torch.optim.Adam(b, lr=3e-4, eps=1e-5, **{kernel: True})
-    for step in range(20):
-        for pa, pb, g in zip(a, b, _grads(step), strict=True):
-            pa.grad, pb.grad = g.clone(), g.clone()
-        ours.step()
-        ref.step()
+    _step_side_by_side(a, b, SeedAdam(a, 3, lr=3e-4, eps=1e-5, kernel=kernel),
+                       torch.optim.Adam(b, lr=3e-4, eps=1e-5, **{kernel: True}))
     for pa, pb in zip(a, b, strict=True):
         assert torch.equal(pa, pb)
 
@@ -86,13 +90,8 @@ def test_seed_adam_loads_a_torch_adam_state():
 
 def test_fused_and_foreach_kernels_agree_to_float_rounding():
     a, b = _params(), _params()
-    fused = SeedAdam(a, 3, lr=3e-4, eps=1e-5, kernel="fused")
-    foreach = SeedAdam(b, 3, lr=3e-4, eps=1e-5, kernel="foreach")
-    for step in range(20):
-        for pa, pb, g in zip(a, b, _grads(step), strict=True):
-            pa.grad, pb.grad = g.clone(), g.clone()
-        fused.step()
-        foreach.step()
+    _step_side_by_side(a, b, SeedAdam(a, 3, lr=3e-4, eps=1e-5, kernel="fused"),
+                       SeedAdam(b, 3, lr=3e-4, eps=1e-5, kernel="foreach"))
     for pa, pb in zip(a, b, strict=True):
         torch.testing.assert_close(pa, pb, rtol=0, atol=1e-6)
 
