@@ -25,14 +25,15 @@ SIDES = ("before", "after")
 MINIBATCH_SEGMENTS = 4  # segments of 16 steps per seed in a minibatch: the paper's 64-step minibatch
 
 
-def make_minibatch(encoder: str, k: int) -> tuple[Any, int]:
+def make_minibatch(encoder: str, k: int, precision: str = "fp32") -> tuple[Any, int]:
     """One training minibatch of ``encoder`` with ``k`` seeds as a callable, and the parameters per seed.
 
     The update's work for one minibatch, on synthetic inputs of Hopper-v4's size (11 features + 11 mask
     bits, 3 actions): the burn-in pass without gradient for encoders that need one (8 steps, eval mode),
     the forward pass over 4 segments of 16 steps per seed in train mode, a quadratic loss on the action mean
     and value, backward, per-seed gradient clipping and an Adam step (``SeedAdam`` where the checkout has
-    it). Runs in whichever checkout ``import sensorppo`` finds.
+    it). Runs in whichever checkout ``import sensorppo`` finds; ``precision`` other than fp32 needs a checkout
+    whose ``Agent`` takes it.
     """
     import torch
 
@@ -41,7 +42,8 @@ def make_minibatch(encoder: str, k: int) -> tuple[Any, int]:
 
     seq, burn_in = 16, 8
     torch.manual_seed(0)
-    agent = Agent(list(range(1, k + 1)), 22, 3, encoder=encoder).train()
+    extra = {} if precision == "fp32" else {"precision": precision}
+    agent = Agent(list(range(1, k + 1)), 22, 3, encoder=encoder, **extra).train()
     params = [p for p in agent.parameters() if p.requires_grad]
     try:
         from sensorppo.ppo.optim import SeedAdam

@@ -8,6 +8,7 @@ rate of a plain fp32 matmul of the encoders' typical shape measured in the same 
 that rate is bound by arithmetic: only fewer FLOPs (or more threads, or another device) make it faster.
 
     python benchmarks/flop_rate.py --encoders transformer units gru --seeds 1 8 --reps 3
+    python benchmarks/flop_rate.py --precisions fp32 bf16     # also the bf16 autocast speed ratio per row
 """
 
 from __future__ import annotations
@@ -47,23 +48,33 @@ def main() -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 8])
     p.add_argument("--reps", type=int, default=3, help="timed minibatches per configuration")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--precisions", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
+                   help="encoder arithmetic; with several, a speed ratio against the first")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     peak = matmul_rate()
     print(f"CPU: {cpu_model()}; torch {torch.__version__}, {args.threads} thread(s); "
           f"fp32 matmul 8192x128 @ 128x512: {peak:.1f} GFLOP/s")
-    print("| encoder | K | GFLOP per minibatch | CPU s | achieved GFLOP/s | share of the matmul rate |")
-    print("|---|---:|---:|---:|---:|---:|")
+    first = args.precisions[0]
+    ratio_head = "".join(f" {first} / {p} |" for p in args.precisions[1:])
+    print(f"| encoder | K | precision | GFLOP per minibatch | CPU s | achieved GFLOP/s | share of the matmul rate |"
+          f"{ratio_head}")
+    print("|---|---:|---|---:|---:|---:|---:|" + "---:|" * (len(args.precisions) - 1))
     for encoder in args.encoders:
         for k in args.seeds:
-            minibatch, _ = make_minibatch(encoder, k)
-            minibatch()  # warm-up outside the counter
-            with FlopCounterMode(display=False) as counter:
-                minibatch()
-            gflop = counter.get_total_flops() / 1e9
-            _, cpu = time_calls(minibatch, args.reps)
-            rate = gflop / cpu
-            print(f"| {encoder} | {k} | {gflop:.2f} | {cpu:.4f} | {rate:.1f} | {rate / peak:.0%} |", flush=True)
+            seconds: dict[str, float] = {}
+            for precision in args.precisions:
+                minibatch, _ = make_minibatch(encoder, k, precision)
+                minibatch()  # warm-up outside the counter
+                with FlopCounterMode(display=False) as counter:
+                    minibatch()
+                gflop = counter.get_total_flops() / 1e9
+                _, seconds[precision] = time_calls(minibatch, args.reps)
+                rate = gflop / seconds[precision]
+                ratios = "".join(f" {seconds[first] / seconds[p]:.2f} |" if p in seconds and p != first else ""
+                                 for p in args.precisions[1:]) if precision == args.precisions[-1] else ""
+                print(f"| {encoder} | {k} | {precision} | {gflop:.2f} | {seconds[precision]:.4f} | {rate:.1f} | "
+                      f"{rate / peak:.0%} |{ratios}", flush=True)
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ class SeedAdam(torch.optim.Optimizer):
                                      f"got shape {tuple(p.shape)}")
         self.seed_steps = torch.zeros(self.num_seeds, dtype=torch.int64)
         self.kernel = kernel
+        self._views: dict[tuple[int, ...], tuple[list[list[Tensor]], ...]] = {}
 
     def _init_state(self, p: Tensor) -> dict:
         state = self.state[p]
@@ -78,7 +79,9 @@ class SeedAdam(torch.optim.Optimizer):
                     # seed would (its vectorized body and scalar tail split each tensor by its length), and
                     # the other seeds' slices are simply not passed.
                     ks = seeds.tolist()
-                    _adam_fused(*([x[k] for x in xs for k in ks] for xs in (params, grads, m, v)), count, group)
+                    p_k, m_k, v_k = self._seed_views(params, m, v)
+                    _adam_fused([x for k in ks for x in p_k[k]], [g[k] for k in ks for g in grads],
+                                [x for k in ks for x in m_k[k]], [x for k in ks for x in v_k[k]], count, group)
                     continue
                 keep = torch.nonzero(~torch.isin(torch.arange(self.num_seeds), seeds)).flatten()
                 # Whole-tensor arithmetic is elementwise, so each updated slice is exactly what it would be
@@ -89,6 +92,17 @@ class SeedAdam(torch.optim.Optimizer):
                     x[keep] = old
         self.seed_steps = steps
         return None
+
+    def _seed_views(self, params: list[Tensor], m: list[Tensor], v: list[Tensor]
+                    ) -> tuple[list[list[Tensor]], ...]:
+        """Per-seed views ``[k][i]`` of the parameters and moments, kept while those tensors stay the same
+        (building them every step costs more than the fused update itself for small models)."""
+        key = tuple(map(id, (*params, *m, *v)))
+        cached = self._views.get(key)
+        if cached is None:
+            cached = tuple([[x[k] for x in xs] for k in range(self.num_seeds)] for xs in (params, m, v))
+            self._views = {key: cached}  # only the current tensors: a loaded state replaces the moments
+        return cached
 
     def state_dict(self) -> dict:
         out = super().state_dict()
@@ -132,6 +146,7 @@ def _adam_fused(params: list[Tensor], grads: list[Tensor], m: list[Tensor], v: l
     """``torch.optim.Adam(fused=True)``'s update (no weight decay, no amsgrad), in place, at step ``step``."""
     beta1, beta2 = group["betas"]
     # The kernel reads each tensor's step count from a tensor; every tensor here is at the same count.
-    steps = [torch.tensor(float(step), device=p.device) for p in params]
+    count = torch.tensor(float(step), device=params[0].device)
+    steps = [count] * len(params)  # read, never written, by the kernel
     torch._fused_adam_(params, grads, m, v, [], steps, lr=group["lr"], beta1=beta1, beta2=beta2,
                        weight_decay=0.0, eps=group["eps"], amsgrad=False, maximize=False)
