@@ -153,6 +153,23 @@ def _verdicts(eval_df):
     return {c.title.split(" (partial")[0]: c.verdict for c in claims}
 
 
+def test_runs_table_sums_each_iteration_once(tmp_path):
+    rng = np.random.default_rng(0)
+    run = tmp_path / "runs" / "mlp-none"
+    _write_run(run, "Hopper-v4", "mlp", "none", rng, iterations=3)
+    # Two seeds share an iteration's time; iteration 2 logged again by a resumed attempt counts once (its
+    # last time, 30 s): 60 + 90 + 30 = 180 s.
+    rows = [{"iteration": it, "seed": s, "global_step": 64 * it, "episodic_return": 1.0, "wall_time": t}
+            for it, t in ((0, 60.0), (1, 90.0), (2, 45.0), (2, 30.0)) for s in (1, 2)]
+    pd.DataFrame(rows).to_csv(run / "metrics.csv", index=False)
+    records = report.collect_runs(tmp_path / "runs")
+    assert report.training_seconds(records[0].metrics) == pytest.approx(180.0)
+    assert report.runs_table(records).loc[0, "training time"] == "3m00s"
+    # A metrics.csv without times (older runs) leaves the cell empty instead of guessing.
+    pd.DataFrame(rows).drop(columns="wall_time").to_csv(run / "metrics.csv", index=False)
+    assert report.runs_table(report.collect_runs(tmp_path / "runs")).loc[0, "training time"] == ""
+
+
 def test_claims_known_to_hold_and_to_fail():
     means = {}
     for env in ENVS:

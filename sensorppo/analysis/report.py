@@ -33,7 +33,7 @@ from sensorppo.analysis.claims import (
 )
 from sensorppo.analysis.names import FULL
 from sensorppo.failure.settings import OVERRIDE_NAMES
-from sensorppo.util import utc_timestamp
+from sensorppo.util import fmt_duration, utc_timestamp
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
 FAILURE_OVERRIDES = OVERRIDE_NAMES
@@ -183,8 +183,19 @@ def _read_table(rec: RunRecord, filename: str, required: Sequence[str]) -> pd.Da
 # -------------------------------------------------------------------------------------------- tables
 
 
+def training_seconds(metrics: pd.DataFrame | None) -> float | None:
+    """Wall-clock seconds of the training iterations logged in metrics.csv (all seeds of an iteration
+    share one row time; an iteration logged twice, by a run resumed behind its last log line, counts
+    once). Time lost to a killed attempt and evaluation time are not in it. None without the column."""
+    if metrics is None or "wall_time" not in metrics.columns or "iteration" not in metrics.columns:
+        return None
+    per_iteration = metrics.drop_duplicates("iteration", keep="last")["wall_time"]
+    return float(pd.to_numeric(per_iteration, errors="coerce").sum())
+
+
 def runs_table(records: Sequence[RunRecord]) -> pd.DataFrame:
-    """One row per run directory: what it trains, how far it got, its state and error."""
+    """One row per run directory: what it trains, how far it got, how long its training took (one
+    process: K seeds share it), its state and error."""
     rows = []
     for r in records:
         seeds = f"{r.seeds[0]}-{r.seeds[-1]} ({len(r.seeds)})" if r.seeds else ""
@@ -193,7 +204,9 @@ def runs_table(records: Sequence[RunRecord]) -> pd.DataFrame:
         steps = f"{r.global_step if r.global_step is not None else '?'} / {r.total_steps or '?'}"
         error = (r.error or "").strip().splitlines()
         rows.append({"run": r.name, "env": r.env, "encoder": r.encoder, "train failure": r.failure,
-                     "seeds": seeds, "steps": steps, "state": r.state,
+                     "seeds": seeds, "steps": steps,
+                     "training time": "" if (t := training_seconds(r.metrics)) is None else fmt_duration(t),
+                     "state": r.state,
                      "error": error[-1][:160] if error else "", "notes": "; ".join(r.notes)})
     return pd.DataFrame(rows)
 
