@@ -249,7 +249,7 @@ class UnitsEncoder(Encoder):
 
     Settings: hidden_size (d_model), num_layers (default 2), num_heads, ff_size (DynamicLinear-MLP width,
     default 8 x hidden as in UniTS), dropout (default 0.1), window, prompt_tokens, units_instance_norm,
-    and (read with getattr) ``units_has_mask`` (True: the input is [features; mask]),
+    ``units_has_mask`` (True: the input is [features; mask]),
     ``units_mask_as_channel`` (True: one variable per sensor with a 2-channel (value, mask) embedding),
     ``units_pool`` ("flatten": learned projection of the V x D features; "mean": mean over variables),
     ``units_checkpoint_windows`` (0: keep activations for backward; n > 0: recompute them in backward,
