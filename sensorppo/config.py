@@ -218,8 +218,7 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.rollout_device in ("auto", "cpu", "device"),
            f"rollout_device must be auto, cpu or device, got {cfg.rollout_device!r}")
     _check(cfg.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {cfg.checkpoint_every}")
-    # Only the chosen encoder's knobs are checked (its config's own check); the encoder checks the rest
-    # (sizes that depend on the input) when it is built.
-    # An unknown encoder name is reported where the encoder is built, with the known names.
+    # Only the chosen encoder's knobs are checked (its config's own check); the encoder checks what depends
+    # on the input size, and reports an unknown name with the known ones, when it is built.
     if cfg.encoder in known_encoders():
         encoder_config(cfg.encoder, cfg.arch).check()

@@ -10,6 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+ADAM_KERNELS = ("fused", "foreach")
+"""The values of ``PPOConfig.adam_kernel`` (see there)."""
+
 
 @dataclass(frozen=True)
 class PPOConfig:
@@ -88,6 +91,6 @@ def validate_ppo(cfg: PPOConfig) -> None:
            f"burn_in must be an integer >= 0 or 'exact', got {cfg.burn_in!r}")
     _check(cfg.clip_coef > 0, f"clip_coef must be > 0, got {cfg.clip_coef}")
     _check(cfg.target_kl is None or cfg.target_kl > 0, f"target_kl must be > 0 or None, got {cfg.target_kl}")
-    _check(cfg.adam_kernel in ("fused", "foreach"),
-           f"adam_kernel must be fused or foreach, got {cfg.adam_kernel!r}")
+    _check(cfg.adam_kernel in ADAM_KERNELS,
+           f"adam_kernel must be one of {', '.join(ADAM_KERNELS)}, got {cfg.adam_kernel!r}")
     _check(cfg.max_grad_norm > 0, f"max_grad_norm must be > 0, got {cfg.max_grad_norm}")

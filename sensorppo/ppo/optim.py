@@ -24,7 +24,7 @@ from collections.abc import Iterable
 import torch
 from torch import Tensor
 
-KERNELS = ("fused", "foreach")
+from sensorppo.ppo.config import ADAM_KERNELS as KERNELS
 
 
 class SeedAdam(torch.optim.Optimizer):
@@ -73,13 +73,14 @@ class SeedAdam(torch.optim.Optimizer):
             states = [self._init_state(p) for p in params]
             m = [s["exp_avg"] for s in states]
             v = [s["exp_avg_sq"] for s in states]
+            # Fused: one seed's slice at a time, so the kernel sees exactly the tensors a solo run of that
+            # seed would (its vectorized body and scalar tail split each tensor by its length), and the other
+            # seeds' slices are simply not passed.
+            views = self._seed_views(params, m, v) if self.kernel == "fused" else None
             for count, seeds in groups.items():
-                if self.kernel == "fused":
-                    # One seed's slice at a time: the kernel then sees exactly the tensors a solo run of that
-                    # seed would (its vectorized body and scalar tail split each tensor by its length), and
-                    # the other seeds' slices are simply not passed.
+                if views is not None:
                     ks = seeds.tolist()
-                    p_k, m_k, v_k = self._seed_views(params, m, v)
+                    p_k, m_k, v_k = views
                     _adam_fused([x for k in ks for x in p_k[k]], [g[k] for k in ks for g in grads],
                                 [x for k in ks for x in m_k[k]], [x for k in ks for x in v_k[k]], count, group)
                     continue
