@@ -43,6 +43,7 @@ class Agent(nn.Module):
         arch = arch or EncoderConfig()
         if preset not in ("paper", "cleanrl"):
             raise ValueError(f"unknown preset {preset!r}; known: cleanrl, paper")
+        self.seeds = [int(s) for s in seeds]
         self.k = len(seeds)
         self.act_dim = act_dim
         self.shared = preset == "paper"

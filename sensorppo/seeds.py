@@ -17,7 +17,7 @@ Streams of training seed ``s`` (``e``: the evaluation seed, default 1,000,000; `
 | evaluation env    | ``reset(seed=eval_env_seed(e, s))`` = ``e + s``                 | ``make_eval_pipeline``   |
 | eval failures     | ``episode_failure_rng(e, s, k)``: entropy ``[e, 0xE7A1, s, k]`` | eval episode ``k``       |
 | bound episodes    | env seed ``e + i`` of start ``i``, masks ``failure_rng(e + i)`` | ``sensorppo.bound``      |
-| dropout           | torch's global generator                                        | attention updates        |
+| dropout           | ``manual_seed(dropout_seed(s, i))`` in update ``i``             | ``ppo_update``           |
 | bootstraps        | ``default_rng(seed)`` (report seed 0)                           | ``analysis.stats``       |
 
 ``init_seed(s, salt) = (1_000_003 s + 7919 salt + 12345) mod (2**63 - 1)`` is the formula of
@@ -41,6 +41,8 @@ if TYPE_CHECKING:
     import torch
 
 NOISE_STREAM = 1
+# Domain tag of the dropout streams (one per training seed and update).
+DROPOUT_DOMAIN = 0xD409
 MINIBATCH_STREAM = 2
 # Domain tag mixed into the seed so failure streams never coincide with ``default_rng(seed)`` streams
 # (which gymnasium uses to seed environments).
@@ -65,6 +67,19 @@ def noise_generator(seed: int) -> torch.Generator:
     import torch
 
     return torch.Generator().manual_seed(noise_seed(seed))
+
+
+def dropout_seed(seed: int, update: int) -> int:
+    """The ``torch.Generator`` seed of seed ``seed``'s dropout masks in PPO update ``update`` (1-based).
+
+    A fresh stream per update, derived from ``SeedSequence([seed, DROPOUT_DOMAIN, update])``: a resumed run
+    draws what the uninterrupted run drew with no generator state to save, and a seed that stopped its
+    epochs early (``target_kl``) draws the same later masks alone or inside an ensemble.
+    """
+    if seed < 0 or update < 0:
+        raise ValueError(f"seed and update must be >= 0, got seed={seed}, update={update}")
+    words = np.random.SeedSequence([int(seed), DROPOUT_DOMAIN, int(update)]).generate_state(2, np.uint64)
+    return int((int(words[0]) << 1 ^ int(words[1])) % (2**63 - 1))
 
 
 def minibatch_rng(seed: int) -> np.random.Generator:

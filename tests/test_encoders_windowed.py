@@ -15,7 +15,8 @@ import sensorppo.encoders.units as units_mod
 from sensorppo.encoders import EncoderConfig, build_encoder
 from sensorppo.encoders._window import sinusoid_table, unfold_windows
 from sensorppo.encoders.units import _VarAttention
-from sensorppo.nn.ensemble import DROPPED, Dropout, SeedInit, dropout_mask, dropout_shift
+from sensorppo.nn.dropout import DROPPED, Dropout, dropout_mask, dropout_shift
+from sensorppo.nn.ensemble import SeedInit
 
 D_IN = 6  # 3 features + 3 mask bits
 L = 5

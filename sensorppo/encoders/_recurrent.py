@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torch.nn import functional as F
 
 from sensorppo.encoders.base import CommonConfig, Encoder, State, default, zeros_state
+from sensorppo.nn.dropout import Dropout
 from sensorppo.nn.ensemble import InitFn, SeedInit, constant, orthogonal
 
 # ---- argument checks ----
@@ -138,6 +138,7 @@ class StackedCellEncoder(Encoder):
         self.num_layers = default(cfg.num_layers, 4)
         self.dropout = float(default(cfg.dropout, 0.0))
         check_sizes(self.name, in_dim, self.hidden_size, self.num_layers, self.dropout)
+        self.drop = Dropout(self.dropout)  # between layers, from the per-seed dropout streams
         self.cells = nn.ModuleList(
             GateWeights(
                 seed_init,
@@ -177,8 +178,8 @@ class StackedCellEncoder(Encoder):
         inp = x.transpose(0, 1)  # [K, T, B, D]: the seed axis leads for the batched matmuls
         finals: list[tuple[Tensor, ...]] = []
         for layer, cell in enumerate(self.cells):
-            if layer > 0 and self.dropout > 0.0:
-                inp = F.dropout(inp, self.dropout, self.training)
+            if layer > 0:
+                inp = self.drop(inp)
             gi = cell.project_inputs(inp, self._input_bias(cell))
             carried = tuple(state[key][:, :, layer] for key in self.state_keys)
             inp, last = self._scan(cell, gi, keep, resets, carried)

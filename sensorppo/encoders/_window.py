@@ -26,13 +26,12 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 from sensorppo.encoders.base import State
+from sensorppo.nn.dropout import Dropout, dropout_mask
 from sensorppo.nn.ensemble import (
-    Dropout,
     EnsembleLayerNorm,
     EnsembleLinear,
     SeedInit,
     constant,
-    dropout_mask,
     torch_default_linear,
     xavier_uniform,
 )

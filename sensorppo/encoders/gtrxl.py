@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sensorppo.encoders.base import AttentionConfig, Encoder, State, default, register_encoder
+from sensorppo.nn.dropout import Dropout
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
     EnsembleLinear,
@@ -122,7 +123,7 @@ class GTrXLLayer(nn.Module):
 
     def __init__(self, seed_init: SeedInit, dim: int, heads: int, ff: int, gate_bias: float, dropout: float):
         super().__init__()
-        self.dropout = dropout
+        self.drop = Dropout(dropout)
         self.norm1 = EnsembleLayerNorm(seed_init, dim)
         self.attn = RelativeAttention(seed_init, dim, heads)
         self.gate1 = GRUGate(seed_init, dim, gate_bias)
@@ -137,12 +138,9 @@ class GTrXLLayer(nn.Module):
         """``full`` = ``[sg(memory); E]`` [K, B, M+T, D] -> ``E'`` [K, B, T, D]."""
         e = full[:, :, full.shape[2] - n_query :]
         y_bar = self.attn(self.norm1(full), n_query, table, dist, mask)
-        y = self.gate1(e, F.relu(self._drop(y_bar)))
+        y = self.gate1(e, F.relu(self.drop(y_bar)))
         e_bar = self.ff2(F.relu(self.ff1(self.norm2(y))))
-        return self.gate2(y, F.relu(self._drop(e_bar)))
-
-    def _drop(self, t: Tensor) -> Tensor:
-        return F.dropout(t, self.dropout, self.training) if self.dropout > 0 else t
+        return self.gate2(y, F.relu(self.drop(e_bar)))
 
 
 @dataclass(frozen=True)

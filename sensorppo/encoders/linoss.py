@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder
 from sensorppo.encoders.mamba import check_inputs
+from sensorppo.nn.dropout import Dropout
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
     EnsembleLinear,
@@ -109,7 +110,7 @@ class LinOSSBlock(nn.Module):
         self.ssm = LinOSSLayer(seed_init, width, state, discretization)
         lin = torch_default_linear(width)
         self.glu = EnsembleLinear(seed_init, width, 2 * width, weight_init=lin, bias_init=lin)
-        self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.drop = Dropout(dropout)
 
     def forward(self, x: Tensor, w: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
         v, w = self.ssm(self.norm(x), w, keep, resets)

@@ -29,6 +29,7 @@ from sensorppo.encoders._recurrent import (
     reset_plan,
 )
 from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder, zeros_state
+from sensorppo.nn.dropout import Dropout
 from sensorppo.nn.ensemble import EnsembleLayerNorm, EnsembleLinear, InitFn, SeedInit, normal, seed_view
 
 # flax's lecun_normal: truncated normal on [-2, 2] std, rescaled so the variance is 1 / fan_in.
@@ -165,7 +166,7 @@ class LRUBlock(nn.Module):
                  r_max: float, max_phase: float):
         super().__init__()
         self.width = width
-        self.dropout = dropout
+        self.drop = Dropout(dropout)
         self.norm = EnsembleLayerNorm(seed_init, width)
         self.lru = EnsembleLRU(seed_init, width, state_size, r_min, r_max, max_phase)
         # W1 and W2 side by side as one H x 2H layer: columns [:H] are W1, [H:] are W2.
@@ -173,13 +174,10 @@ class LRUBlock(nn.Module):
 
     def forward(self, x: Tensor, h: Tensor, keep: Tensor, resets: list[bool]) -> tuple[Tensor, Tensor]:
         v, h = self.lru(self.norm(x), h, keep, resets)
-        v = self._drop(F.gelu(v))
+        v = self.drop(F.gelu(v))
         w = self.glu(v)
         v = w[..., : self.width] * torch.sigmoid(w[..., self.width :])
-        return x + self._drop(v), h
-
-    def _drop(self, v: Tensor) -> Tensor:
-        return F.dropout(v, self.dropout, self.training) if self.dropout > 0.0 else v
+        return x + self.drop(v), h
 
 
 def _as_complex(pairs: Tensor) -> Tensor:

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder
+from sensorppo.nn.dropout import Dropout
 from sensorppo.nn.ensemble import (
     EnsembleLayerNorm,
     EnsembleLinear,
@@ -265,7 +266,7 @@ class MambaEncoder(Encoder):
             MambaMixer(seed_init, h, n, d_conv, expand, layers) for _ in range(layers)
         )
         self.norm_f = EnsembleLayerNorm(seed_init, h)
-        self.drop = nn.Dropout(p) if p > 0 else nn.Identity()
+        self.drop = Dropout(p)
         self.out_dim = h
 
     def initial_state(self, batch: int) -> State:

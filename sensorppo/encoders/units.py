@@ -13,16 +13,14 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
 
 from sensorppo.encoders._window import fold_mask, sinusoid_table, unfold_windows, window_initial_state
 from sensorppo.encoders.base import Encoder, State, WindowConfig, default, register_encoder
+from sensorppo.nn.dropout import Dropout, dropout_shift, replayable_checkpoint
 from sensorppo.nn.ensemble import (
-    Dropout,
     EnsembleLayerNorm,
     EnsembleLinear,
     SeedInit,
-    dropout_shift,
     normal,
     seed_view,
     torch_default_linear,
@@ -309,16 +307,16 @@ class UnitsEncoder(Encoder):
         chunk's working set near the cache sizes (a K = 8 training minibatch in one piece took 1.4-1.7x the
         CPU time of chunks of 8 windows per seed; its peak resident memory was about a fifth lower, the
         allocator's share). With ``units_checkpoint_windows = c > 0`` and gradients enabled, chunks of ``c``
-        windows per seed do not keep their activations but recompute them in backward (the RNG state is
-        restored, so dropout masks match).
+        windows per seed do not keep their activations but recompute them in backward (the dropout streams
+        are replayed, so the masks match).
         """
         k, n = tokens.shape[:2]
         if self.checkpoint_windows > 0 and torch.is_grad_enabled():
             chunk = self.checkpoint_windows
             if chunk >= n:
                 return self._encode(tokens, valid)
-            parts = [checkpoint(self._encode, tokens[:, i : i + chunk], valid[:, i : i + chunk],
-                                use_reentrant=False) for i in range(0, n, chunk)]
+            parts = [replayable_checkpoint(self._encode, tokens[:, i : i + chunk], valid[:, i : i + chunk])
+                     for i in range(0, n, chunk)]
             return torch.cat(parts, 1)
         chunk = max(1, CHUNK_TOKENS // (k * self.n_vars * (self.prompts + self.window + 1)))
         if chunk >= n:

@@ -13,7 +13,6 @@ fills slice ``k`` from generator ``k``. Module construction order is the same wh
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Callable, Sequence
 
 import torch
@@ -155,93 +154,6 @@ class EnsembleLayerNorm(nn.Module):
         shape = (x.shape[0],) + (1,) * (x.dim() - 2) + (self.dim,)
         # One pass (b + y * w) instead of a product and a sum.
         return torch.addcmul(self.bias.view(shape), y, self.weight.view(shape))
-
-
-# ---- dropout ----
-
-
-def dropout_mask(
-    shape: Sequence[int], p: float, device: torch.device | str | None = None, keep_value: float | None = None
-) -> Tensor:
-    """Inverted-dropout multiplier of ``shape``: 0 with probability ``p``, else ``keep_value`` (float32; by
-    default ``1 / (1 - p)``; 1.0 gives a 0/1 mask for callers that scale elsewhere).
-
-    Every element is an independent draw from torch's default generator (so ``torch.manual_seed`` and
-    activation checkpointing replay it) with 32 random bits: ``p`` is exact to 2^-32. On CPU this costs
-    about a third of ``bernoulli_``: one 64-bit draw serves two elements, and the float mask is built in
-    place in the random words' own storage (a 0/1 int32 comparison times the bit pattern of the kept
-    value, read back as float32) instead of through a slow bool-to-float copy. A float mask then applies as
-    a plain multiply, several times faster than ``where`` on a bool mask.
-    """
-    value = 1.0 / (1.0 - p) if keep_value is None else keep_value
-    bits = _random_bits(shape, device)
-    bits.ge_(_threshold(p)).mul_(_float_bits(value))  # 1 -> the kept value's bit pattern
-    return bits.view(torch.float32)
-
-
-DROPPED = -1e30
-"""Pre-activation of a dropped unit in :func:`dropout_shift`: GELU and ReLU give exactly 0 there, with slope 0."""
-
-
-def dropout_shift(shape: Sequence[int], p: float, device: torch.device | str | None = None) -> Tensor:
-    """Dropout as an additive shift of a pre-activation: 0 where kept, :data:`DROPPED` with probability ``p``.
-
-    ``act(a + shift)`` for an activation that is 0 with zero slope far left (GELU, ReLU) equals
-    ``act(a) * keep`` in value and gradient (``a + shift`` rounds to ``shift`` for ``|a| < 3e22``), and
-    autograd then keeps only the shifted pre-activation, no mask. The kept units still need the
-    ``1 / (1 - p)`` scale. Draws as :func:`dropout_mask` does.
-    """
-    bits = _random_bits(shape, device)
-    bits.lt_(_threshold(p)).mul_(_float_bits(DROPPED))
-    return bits.view(torch.float32)
-
-
-def _random_bits(shape: Sequence[int], device: torch.device | str | None) -> Tensor:
-    """Uniform int32 over [-2^31, 2^31) of ``shape``: the two halves of 64-bit draws."""
-    n = math.prod(shape)
-    words = torch.empty((n + 1) // 2, dtype=torch.int64, device=device).random_(-(2**63), None)
-    return words.view(torch.int32)[:n].view(*shape)
-
-
-def _threshold(p: float) -> int:
-    """``P(bits < threshold) = p`` to 2^-32 for :func:`_random_bits`."""
-    return round(p * 2**32) - 2**31
-
-
-def _float_bits(value: float) -> int:
-    """The float32 bit pattern of ``value`` as a (signed) int32."""
-    return struct.unpack("<i", struct.pack("<f", value))[0]
-
-
-class Dropout(nn.Module):
-    """Inverted dropout (train mode only): ``x * mask`` with ``mask`` from :func:`dropout_mask`.
-
-    Same distribution as ``nn.Dropout(p)``, a different draw pattern; the elements, and so the seeds of an
-    ensemble tensor, are dropped independently. Layers that fuse the mask into a neighbouring op use
-    :attr:`active` and :meth:`mask` directly.
-    """
-
-    def __init__(self, p: float):
-        super().__init__()
-        self.p = float(p)
-
-    @property
-    def active(self) -> bool:
-        """Whether a call drops anything (train mode and ``p > 0``)."""
-        return self.training and self.p > 0.0
-
-    def mask(self, like: Tensor) -> Tensor:
-        """A fresh mask (0 or ``1 / (1 - p)``) shaped like ``like``, in its dtype (bf16 under autocast)."""
-        mask = dropout_mask(like.shape, self.p, like.device)
-        return mask if like.dtype == mask.dtype else mask.to(like.dtype)
-
-    def forward(self, x: Tensor) -> Tensor:
-        if not self.active:
-            return x
-        return x * self.mask(x)
-
-    def extra_repr(self) -> str:
-        return f"p={self.p}"
 
 
 def seed_view(p: Tensor, x: Tensor) -> Tensor:

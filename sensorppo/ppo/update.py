@@ -16,11 +16,13 @@ import torch
 
 from sensorppo.agent import Agent
 from sensorppo.encoders import State
+from sensorppo.nn.dropout import DropoutStreams, dropout_streams
 from sensorppo.nn.ensemble import per_seed_grad_clip_
 from sensorppo.ppo.buffer import RolloutBuffer, segment_minibatches, step_minibatches
 from sensorppo.ppo.config import PPOConfig
 from sensorppo.ppo.loss import LossTerms, ppo_loss
 from sensorppo.ppo.optim import SeedAdam
+from sensorppo.seeds import dropout_seed
 
 
 class NonFiniteLossError(RuntimeError):
@@ -128,8 +130,23 @@ def ppo_update(
     A seed whose loss turns non-finite is frozen at once (no optimizer step touches it again) and
     reported in :attr:`UpdateStats.failed`; the other seeds go on. With ``target_kl`` set, a seed stops its
     epochs once the approx KL of an epoch's last minibatch exceeds it (CleanRL's early stop, per seed).
-    Raises :class:`NonFiniteLossError` only when no seed is left.
+    Raises :class:`NonFiniteLossError` only when no seed is left. Dropout masks come from each seed's own
+    stream for update ``iteration`` (:func:`sensorppo.seeds.dropout_seed`).
     """
+    streams = DropoutStreams([dropout_seed(s, iteration) for s in agent.seeds])
+    with dropout_streams(streams):
+        return _update(agent, optimizer, buf, cfg, mb_rngs, iteration, active)
+
+
+def _update(
+    agent: Agent,
+    optimizer: SeedAdam,
+    buf: RolloutBuffer,
+    cfg: PPOConfig,
+    mb_rngs: list[np.random.Generator],
+    iteration: int,
+    active: torch.Tensor | None,
+) -> UpdateStats:
     agent.train()
     k = buf.k
     params = [p for p in agent.parameters() if p.requires_grad]
