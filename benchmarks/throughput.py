@@ -116,7 +116,11 @@ def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
         t0 = time.perf_counter()
         trainer.rollout()  # includes GAE, like SB3's collect_rollouts
         t1 = time.perf_counter()
-        ppo_update(trainer.agent, trainer.optimizer, trainer.buffer, cfg, trainer.mb_rngs, i)
+        if hasattr(trainer, "update"):  # what training runs: the buffer moved to the update's device first
+            trainer.iteration = i
+            trainer.update()
+        else:  # an older checkout (--before), CPU only
+            ppo_update(trainer.agent, trainer.optimizer, trainer.buffer, cfg, trainer.mb_rngs, i)
         return t1 - t0, time.perf_counter() - t1
 
     if c["warmup"]:

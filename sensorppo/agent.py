@@ -73,10 +73,11 @@ class Agent(nn.Module):
         return self.actor_encoder.needs_burn_in
 
     def initial_state(self, batch: int) -> State:
-        """Zero encoder state on the agent's device."""
-        state = {f"a/{k}": v for k, v in self.actor_encoder.initial_state(batch).items()}
-        if self.critic_encoder is not None:
-            state.update({f"c/{k}": v for k, v in self.critic_encoder.initial_state(batch).items()})
+        """Zero encoder state on the agent's device (made there: encoders create it with the default device)."""
+        with torch.device(self.device):
+            state = {f"a/{k}": v for k, v in self.actor_encoder.initial_state(batch).items()}
+            if self.critic_encoder is not None:
+                state.update({f"c/{k}": v for k, v in self.critic_encoder.initial_state(batch).items()})
         return to_device(state, self.device)
 
     def _encode(self, encoder: nn.Module, x: Tensor, state: State, episode_start: Tensor) -> tuple[Tensor, State]:

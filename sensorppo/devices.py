@@ -36,13 +36,20 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
-def resolve_rollout_device(choice: str, encoder: str, device: torch.device) -> torch.device:
-    """The rollout policy's device: ``cpu``, ``device`` (the update's), or ``auto`` (by encoder)."""
+def resolve_rollout_device(choice: str, encoder: str, device: torch.device,
+                           precision: str = "fp32") -> torch.device:
+    """The rollout policy's device: ``cpu``, ``device`` (the update's), or ``auto``.
+
+    ``auto``: by encoder in fp32 (:data:`ROLLOUT_ON_DEVICE`); in bf16 always the update's device, because
+    CPU and CUDA autocast cast different op lists (the rollout and the update would compute different
+    functions, and the first minibatch's PPO ratio would not start at 1), and CPU bf16 is slow without
+    AMX or AVX512-BF16.
+    """
     if choice not in ("auto", "cpu", "device"):
         raise ValueError(f"rollout_device must be auto, cpu or device, got {choice!r}")
     if device.type == "cpu" or choice == "cpu":
         return torch.device("cpu")
-    if choice == "device" or encoder in ROLLOUT_ON_DEVICE:
+    if choice == "device" or encoder in ROLLOUT_ON_DEVICE or precision != "fp32":
         return device
     return torch.device("cpu")
 
@@ -57,6 +64,14 @@ def encoder_autocast(precision: str, device: torch.device) -> Iterator[None]:
             yield
     else:
         raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
+
+
+def autocast_off(device_type: str) -> contextlib.AbstractContextManager:
+    """A region computed in the tensors' own dtypes whatever autocast is active around it (the fp32
+    recurrences); a no-op on device types without autocast (``meta`` in the device tests)."""
+    if torch.amp.is_autocast_available(device_type):
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def to_cpu(obj: Any) -> Any:

@@ -58,6 +58,10 @@ def test_rollout_device_choice():
         assert resolve_rollout_device("auto", name, gpu) == expected, name
     assert resolve_rollout_device("cpu", "transformer", gpu) == cpu
     assert resolve_rollout_device("device", "mlp", gpu) == gpu
+    # bf16: one autocast op list for rollout and update, so auto keeps every encoder on the update's device
+    for name in ("mlp", "gru", "lstm", "lru", "mamba", "linoss", "transformer"):
+        assert resolve_rollout_device("auto", name, gpu, "bf16") == gpu, name
+    assert resolve_rollout_device("auto", "transformer", cpu, "bf16") == cpu
     with pytest.raises(ValueError, match="rollout_device"):
         resolve_rollout_device("fast", "mlp", gpu)
 
@@ -165,3 +169,38 @@ def test_bf16_on_cuda_keeps_the_first_minibatch_ratio_near_one(tmp_path):
     run = train(_cuda_cfg(tmp_path, "bf16", encoder="transformer", arch=TINY, precision="bf16",
                           rollout_device="device", update_epochs=1))
     assert (pd.read_csv(run / "metrics.csv").first_approx_kl.abs() < 1e-3).all()
+
+
+def test_lstm_and_lru_recurrences_run_in_fp32_under_bf16_autocast(monkeypatch):
+    """The recurrences see fp32 inputs with autocast off (CUDA's view_as_complex rejects bf16 outright)."""
+    import dataclasses
+
+    from sensorppo.encoders import EncoderConfig, build_encoder, lstm
+    from sensorppo.nn.ensemble import SeedInit
+
+    seen: list[tuple[str, torch.dtype, bool]] = []
+    view_as_complex, scan = torch.view_as_complex, lstm.lstm_scan_forward
+
+    def strict_view_as_complex(t):
+        if t.dtype not in (torch.float32, torch.float64):
+            raise RuntimeError(f"view_as_complex got {t.dtype}")
+        seen.append(("lru", t.dtype, torch.is_autocast_enabled("cpu")))
+        return view_as_complex(t)
+
+    def watched_scan(gi, h0, c0, *args, **kwargs):
+        seen.append(("lstm", gi.dtype, torch.is_autocast_enabled("cpu")))
+        return scan(gi, h0, c0, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "view_as_complex", strict_view_as_complex)
+    monkeypatch.setattr(lstm, "lstm_scan_forward", watched_scan)
+    arch = dataclasses.replace(EncoderConfig(), hidden_size=8, num_layers=2)
+    x = torch.randn(5, 2, 3, 4)
+    starts = torch.zeros(5, 2, 3, dtype=torch.bool)
+    for name in ("lstm", "lru"):
+        enc = build_encoder(name, SeedInit([1, 2]), 4, arch)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            feat, _ = enc(x, enc.initial_state(3), starts)
+        feat.float().sum().backward()
+    assert {s[0] for s in seen} == {"lstm", "lru"}
+    assert all(dtype == torch.float32 for _, dtype, _ in seen), seen
+    assert not any(autocast for name, _, autocast in seen if name == "lstm"), seen

@@ -160,7 +160,7 @@ def mamba_mixer_step(mixer: MambaMixer, u: Tensor, conv_state: Tensor, h: Tensor
     x, z = mixer.in_proj(u).split(e, dim=-1)
     xp = torch.cat([conv_state, x], 1) if mixer.d_conv > 1 else x
     # No episode start inside the step: every conv tap is valid (weight 1).
-    xc = F.silu(mixer._conv(xp, [torch.ones((), dtype=xp.dtype)] * (mixer.d_conv - 1)))
+    xc = F.silu(mixer._conv(xp, [torch.ones((), dtype=xp.dtype, device=xp.device)] * (mixer.d_conv - 1)))
     dt_in, b_sel, c_sel = mixer.x_proj(xc).split([mixer.dt_rank, n, n], dim=-1)
     delta = F.softplus(mixer.dt_proj(dt_in).float())[:, 0]  # [K, B, E]
     a = -torch.exp(mixer.A_log.float()).unsqueeze(1)  # [K, 1, E, N]

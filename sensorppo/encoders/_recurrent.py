@@ -58,7 +58,18 @@ def reset_plan(episode_start: Tensor) -> tuple[Tensor, list[bool]]:
     The per-step flags let the time loops skip the multiply on steps without any reset (most of them).
     """
     keep = (~episode_start).transpose(0, 1).unsqueeze(-1).float()
-    return keep, episode_start.flatten(1).any(dim=1).tolist()
+    return keep, reset_flags(episode_start.flatten(1).any(dim=1))
+
+
+def reset_flags(any_start: Tensor) -> list[bool]:
+    """Per-step "some stream resets here" flags ``[T]`` as Python bools, read on the CPU only.
+
+    Reading them from a GPU would wait for the device on every forward; there every step is flagged, and
+    the multiply by ``keep`` (exactly 1.0 where nothing resets) runs on each step instead: the same numbers.
+    """
+    if any_start.device.type == "cpu":
+        return any_start.tolist()
+    return [True] * any_start.shape[0]
 
 
 def needs_grad(*tensors: Tensor) -> bool:

@@ -18,6 +18,7 @@ it is written out (:func:`attention_with_dropout`) and the feed-forward keeps on
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -126,8 +127,12 @@ def window_views(seq_features: Tensor, window: int) -> Tensor:
 
 
 def fold_mask(key_valid: Tensor | None) -> Tensor | None:
-    """Key validity ``[K, N, L]`` -> SDPA bool mask ``[K*N, 1, 1, L]`` (True = attend); None if all valid."""
-    if key_valid is None or bool(key_valid.all()):
+    """Key validity ``[K, N, L]`` -> SDPA bool mask ``[K*N, 1, 1, L]`` (True = attend); None if all valid.
+
+    Whether all are valid is read on the CPU only: on a GPU the read would wait for the device every
+    forward, and an all-True mask gives the same attention.
+    """
+    if key_valid is None or (key_valid.device.type == "cpu" and bool(key_valid.all())):
         return None
     return key_valid.reshape(-1, 1, 1, key_valid.shape[-1])
 
@@ -184,15 +189,16 @@ class _FeedForward(torch.autograd.Function):
         ctx.scale = scale
         # Under autocast (bf16) the matmuls above ran in the autocast dtype; the backward's do too.
         device = x.device.type
-        ctx.autocast = (device, torch.get_autocast_dtype(device), torch.is_autocast_enabled(device))
+        ctx.autocast = ((device, torch.get_autocast_dtype(device), torch.is_autocast_enabled(device))
+                        if torch.amp.is_autocast_available(device) else None)
         return torch.baddbmm(b2.unsqueeze(1), y, w2, alpha=scale)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:  # noqa: D102
         x, w1, y, w2 = ctx.saved_tensors
-        device, dtype, enabled = ctx.autocast
-        with torch.autocast(device, dtype=dtype, enabled=enabled):
+        with (contextlib.nullcontext() if ctx.autocast is None
+              else torch.autocast(ctx.autocast[0], dtype=ctx.autocast[1], enabled=ctx.autocast[2])):
             scaled = grad * ctx.scale if ctx.scale != 1.0 else grad
             d_a = torch.ops.aten.threshold_backward(torch.bmm(scaled, w2.transpose(1, 2)).to(y.dtype), y, 0)
             needs = ctx.needs_input_grad

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from sensorppo.devices import autocast_off
 from sensorppo.encoders._recurrent import GateWeights, StackedCellEncoder, needs_grad, previous_states
 from sensorppo.encoders.base import register_encoder
 
@@ -120,7 +121,7 @@ class GRUEncoder(StackedCellEncoder):
         (h0,) = carried
         # The recurrence (and its hand-written backward) is fp32 in rollout and update alike: under bf16
         # autocast only the input projections run in bf16, so both paths stay the same function.
-        with torch.autocast(device_type=gi.device.type, enabled=False):
+        with autocast_off(gi.device.type):
             gi, h0 = gi.float(), h0.float()
             if needs_grad(gi, h0, cell.weight_hh, cell.bias_hh):
                 hs = GRUScan.apply(gi, h0, cell.weight_hh, cell.bias_hh, keep, resets)

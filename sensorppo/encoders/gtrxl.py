@@ -249,11 +249,12 @@ def _attention_masks(valid: Tensor, starts: Tensor, m: int) -> tuple[Tensor, Ten
     # Episode id per step: 0 = the episode the memory belongs to, +1 at every start.
     ep = starts.cumsum(-1)
     key_ep = torch.cat([torch.where(valid, 0, -1), ep], dim=-1)  # invalid slots match no query
-    q_pos = torch.arange(t_len).unsqueeze(1) + m  # query t sits at key position M + t
-    distance = q_pos - torch.arange(m + t_len).unsqueeze(0)  # [T, S]
+    dev = starts.device  # every mask lives where the activations do (a CPU index into CUDA scores fails)
+    q_pos = torch.arange(t_len, device=dev).unsqueeze(1) + m  # query t sits at key position M + t
+    distance = q_pos - torch.arange(m + t_len, device=dev).unsqueeze(0)  # [T, S]
     band = (distance >= 0) & (distance <= m)
     allowed = (key_ep.unsqueeze(-2) == ep.unsqueeze(-1)) & band
-    mask = torch.zeros(allowed.shape).masked_fill_(~allowed, float("-inf")).unsqueeze(2)
+    mask = torch.zeros(allowed.shape, device=dev).masked_fill_(~allowed, float("-inf")).unsqueeze(2)
     new_valid = key_ep[..., -m:] == ep[..., -1:]
     return mask, distance.clamp(0, m), new_valid
 

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sensorppo.encoders._recurrent import reset_flags
 from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder
 from sensorppo.encoders.mamba import check_inputs
 from sensorppo.nn.dropout import Dropout
@@ -164,7 +165,7 @@ class LinOSSEncoder(Encoder):
         check_inputs("linoss", x, state, episode_start, self.in_dim, self.initial_state(0))
         starts = episode_start.transpose(0, 1)  # [K, T, B]
         keep = (~starts).float().unsqueeze(-1)
-        resets = starts.any(2).any(0).tolist()
+        resets = reset_flags(starts.any(2).any(0))
         hid = self.embed(x.transpose(0, 1))
         ws = []
         for i, block in enumerate(self.blocks):

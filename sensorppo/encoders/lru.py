@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from sensorppo.devices import autocast_off
 from sensorppo.encoders._recurrent import (
     check_inputs,
     check_sizes,
@@ -149,13 +150,19 @@ class EnsembleLRU(nn.Module):
         k, t_len, b, _ = u.shape
         n = self.state_size
         flat = u.reshape(k, t_len * b, self.width)
-        bu = torch.view_as_complex(torch.bmm(flat, self.B.view(k, self.width, 2 * n)).view(k, t_len, b, n, 2))
-        # diag(gamma) B u == gamma * (B u): scale the products, not the matrices.
-        bu = bu * torch.exp(self.gamma_log).view(k, 1, 1, n)
-        # Autograd through this short loop is as fast as a hand-written reverse scan (measured).
-        hs = linear_scan_forward(bu, h, self.diag_lambda(), keep, resets)
-        pairs = (torch.view_as_real(hs) * self._re_minus_im).view(k, t_len * b, 2 * n)
-        y = torch.baddbmm(flat * seed_view(self.D, flat), pairs, self.C.view(k, 2 * n, self.width))
+        proj = torch.bmm(flat, self.B.view(k, self.width, 2 * n))  # bf16 under autocast: the matmul pays
+        # The complex recurrence and its output projection run in fp32 whatever the autocast: complex views
+        # take no bf16 (CUDA's view_as_complex rejects it), and the eigenvalues sit within 1e-3 of the unit
+        # circle, where bf16's 8-bit mantissa would round the decay away.
+        with autocast_off(u.device.type):
+            flat, h = flat.float(), h if h.dtype == torch.complex64 else h.to(torch.complex64)
+            bu = torch.view_as_complex(proj.float().view(k, t_len, b, n, 2))
+            # diag(gamma) B u == gamma * (B u): scale the products, not the matrices.
+            bu = bu * torch.exp(self.gamma_log).view(k, 1, 1, n)
+            # Autograd through this short loop is as fast as a hand-written reverse scan (measured).
+            hs = linear_scan_forward(bu, h, self.diag_lambda(), keep, resets)
+            pairs = (torch.view_as_real(hs) * self._re_minus_im).view(k, t_len * b, 2 * n)
+            y = torch.baddbmm(flat * seed_view(self.D, flat), pairs, self.C.view(k, 2 * n, self.width))
         return y.view(k, t_len, b, self.width), hs[:, -1]
 
 

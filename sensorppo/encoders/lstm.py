@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from sensorppo.devices import autocast_off
 from sensorppo.encoders._recurrent import GateWeights, StackedCellEncoder, needs_grad, previous_states
 from sensorppo.encoders.base import CommonConfig, register_encoder
 from sensorppo.nn.ensemble import InitFn
@@ -152,10 +153,14 @@ class LSTMEncoder(StackedCellEncoder):
         self, cell: GateWeights, gi: Tensor, keep: Tensor, resets: list[bool], carried: tuple[Tensor, ...]
     ) -> tuple[Tensor, tuple[Tensor, ...]]:
         h0, c0 = carried
-        if needs_grad(gi, h0, c0, cell.weight_hh):
-            hs, cs = LSTMScan.apply(gi, h0, c0, cell.weight_hh, keep, resets)
-        else:
-            hs, cs, _ = lstm_scan_forward(gi, h0, c0, cell.weight_hh, keep, resets)
+        # As the GRU: the recurrence (and its hand-written backward) is fp32 in rollout and update alike;
+        # under bf16 autocast only the input projections run in bf16.
+        with autocast_off(gi.device.type):
+            gi, h0, c0 = gi.float(), h0.float(), c0.float()
+            if needs_grad(gi, h0, c0, cell.weight_hh):
+                hs, cs = LSTMScan.apply(gi, h0, c0, cell.weight_hh, keep, resets)
+            else:
+                hs, cs, _ = lstm_scan_forward(gi, h0, c0, cell.weight_hh, keep, resets)
         return hs, (hs[:, -1], cs[:, -1])
 
 

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sensorppo.devices import autocast_off
+from sensorppo.encoders._recurrent import reset_flags
 from sensorppo.encoders.base import Encoder, State, StateSpaceConfig, default, register_encoder
 from sensorppo.nn.dropout import Dropout
 from sensorppo.nn.ensemble import (
@@ -104,7 +106,7 @@ class _SelectiveScan(torch.autograd.Function):
         hs[0] = h0
         decays = torch.empty_like(hs[1:])
         y = delta.new_empty((t_len, kb, 1, e))
-        resets = (keep.reshape(t_len, -1) < 1).any(1).tolist()  # steps with an episode start somewhere
+        resets = reset_flags((keep.reshape(t_len, -1) < 1).any(1))  # steps with an episode start somewhere
         h_t, dec_t = hs.unbind(0), decays.unbind(0)
         steps = zip(
             delta.unsqueeze(-1).unbind(0), dx.unsqueeze(-1).unbind(0), b_sel.unsqueeze(-2).unbind(0),
@@ -160,7 +162,7 @@ def selective_scan(
     Shapes and layout as in :class:`_SelectiveScan` (time-major); returns ``(y, h_T)``.
     """
     # The hand-written scan is fp32 throughout: under bf16 autocast its inputs arrive in bf16 and are cast up.
-    with torch.autocast(device_type=delta.device.type, enabled=False):
+    with autocast_off(delta.device.type):
         low = (torch.bfloat16, torch.float16)  # only half precision is cast up: float64 (gradcheck) stays
         args = (delta, dx, a, b_sel, c_sel, keep, h0)
         return _SelectiveScan.apply(*(v.float() if v.dtype in low else v for v in args))

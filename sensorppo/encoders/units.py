@@ -319,7 +319,7 @@ class UnitsEncoder(Encoder):
                      for i in range(0, n, chunk)]
             return torch.cat(parts, 1)
         chunk = max(1, CHUNK_TOKENS // (k * self.n_vars * (self.prompts + self.window + 1)))
-        if chunk >= n:
+        if chunk >= n or tokens.device.type != "cpu":  # the chunks fit CPU caches; a GPU wants one launch
             return self._encode(tokens, valid)
         return torch.cat([self._encode(tokens[:, i : i + chunk], valid[:, i : i + chunk])
                           for i in range(0, n, chunk)], 1)

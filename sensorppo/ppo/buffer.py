@@ -111,7 +111,7 @@ def step_minibatches(rng: list[np.random.Generator], num_steps: int, num_minibat
     """CleanRL's shuffled single steps: ``[M, K, num_steps // M]`` time indices, one permutation per seed."""
     perms = _permutations(rng, num_steps, draw)  # [K, T]
     size = num_steps // num_minibatches
-    return torch.as_tensor(perms.reshape(len(rng), num_minibatches, size).transpose(1, 0, 2).copy())
+    return torch.from_numpy(perms.reshape(len(rng), num_minibatches, size).transpose(1, 0, 2).copy())
 
 
 def segment_minibatches(
@@ -122,4 +122,4 @@ def segment_minibatches(
     n_seg = num_steps // seq_len
     perms = _permutations(rng, n_seg, draw) * seq_len  # [K, n_seg]
     per_mb = n_seg // num_minibatches
-    return torch.as_tensor(perms.reshape(len(rng), num_minibatches, per_mb).transpose(1, 0, 2).copy())
+    return torch.from_numpy(perms.reshape(len(rng), num_minibatches, per_mb).transpose(1, 0, 2).copy())

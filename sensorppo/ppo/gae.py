@@ -22,6 +22,12 @@ def compute_gae(
     ``next_episode_start`` for the last step). No value is bootstrapped across that boundary: time-limit
     truncations that should bootstrap are handled by adding ``gamma * V(final obs)`` to the reward.
     """
+    if rewards.device.type != "cpu":
+        # 2048 steps of a few tiny ops are ~10^4 kernel launches on a GPU: the CPU does them faster, and
+        # elementwise float arithmetic gives the same numbers there.
+        adv, ret = compute_gae(rewards.cpu(), values.cpu(), episode_starts.cpu(), next_value.cpu(),
+                               next_episode_start.cpu(), gamma, gae_lambda)
+        return adv.to(rewards.device), ret.to(rewards.device)
     num_steps = rewards.shape[0]
     advantages = torch.zeros_like(rewards)
     last = torch.zeros_like(rewards[0])

@@ -19,12 +19,14 @@ Only what PPO uses is supported: no weight decay, no amsgrad, no maximize.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable
 
 import torch
 from torch import Tensor
 
 from sensorppo.ppo.config import ADAM_KERNELS as KERNELS
+from sensorppo.torch_support import fused_adam_available
 
 
 class SeedAdam(torch.optim.Optimizer):
@@ -43,7 +45,11 @@ class SeedAdam(torch.optim.Optimizer):
                 if p.dim() == 0 or p.shape[0] != self.num_seeds:
                     raise ValueError(f"every parameter needs a leading seed axis of {self.num_seeds}, "
                                      f"got shape {tuple(p.shape)}")
-        self.seed_steps = torch.zeros(self.num_seeds, dtype=torch.int64)
+        self.seed_steps = torch.zeros(self.num_seeds, dtype=torch.int64, device="cpu")
+        if kernel == "fused" and not fused_adam_available():
+            warnings.warn(f"torch {torch.__version__} has no torch._fused_adam_; Adam runs the foreach "
+                          f"arithmetic instead (equal up to float rounding)", RuntimeWarning, stacklevel=2)
+            kernel = "foreach"
         self.kernel = kernel
         self._views: dict[tuple[int, ...], tuple[list[list[Tensor]], ...]] = {}
 

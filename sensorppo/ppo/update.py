@@ -150,7 +150,7 @@ def _update(
     agent.train()
     k = buf.k
     params = [p for p in agent.parameters() if p.requires_grad]
-    active = torch.ones(k, dtype=torch.bool) if active is None else active.clone()
+    active = torch.ones(k, dtype=torch.bool, device="cpu") if active is None else active.clone()
     failed: dict[int, str] = {}
     epochs_run = np.zeros(k, dtype=np.int64)
     first: LossTerms | None = None
