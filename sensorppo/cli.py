@@ -156,6 +156,9 @@ def _report(args: list[str]) -> int:
 
     a = tyro.cli(ReportArgs, args=args, prog="sensorppo report")
     path = write_report(Path(a.dir), n_resamples=a.n_resamples)
+    from sensorppo.analysis.report_claims import verdict_lines
+
+    print("\n".join(verdict_lines(Path(path).parent)))  # the scale first: verdicts describe these runs
     print(f"report: {Path(path).resolve()}")
     return 0
 

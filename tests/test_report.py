@@ -11,23 +11,19 @@ from sensorppo import cli
 from sensorppo.analysis import report
 from sensorppo.analysis import stats as S
 from sensorppo.analysis.claims import (
-    BELOW_BEST,
-    BEST,
-    FAILS,
-    HOLDS,
-    NO_DATA,
-    TIED_BEST,
+    TITLE_ALL_LOSE,
     TITLE_ANT,
     TITLE_CHEETAH,
+    TITLE_MLP_DROP,
     TITLE_MLP_FULL,
-    TITLE_TAILS,
+    TITLE_TAILS_P10,
+    TITLE_TAILS_RATIO,
     TITLE_TRANSFORMER,
-    VERDICTS,
-    beats,
+    TITLE_UNITS,
     check_claims,
-    compare,
-    place,
 )
+from sensorppo.analysis.report_claims import scale_line
+from sensorppo.analysis.verdicts import CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED, VERDICTS
 from sensorppo.config import TrainConfig
 
 ENVS = ("Hopper-v4", "HalfCheetah-v4")
@@ -116,41 +112,54 @@ def test_write_report_writes_everything(tree):
     md = (tree / "report.md").read_text()
     failed_row = next(line for line in md.splitlines() if line.startswith("| Hopper-v4/lstm-paper"))
     assert "| failed |" in failed_row and "boom" in failed_row
-    # Each claim appears as a heading with one of the three verdicts.
-    headings = [line for line in md.splitlines() if line.startswith("### ")]
+    lines = md.splitlines()
+    assert lines[2].startswith("Scale: 0.077% of the paper's training length (768 of 1,000,000 steps), 2 of its 8 "
+                               "seeds, 2 of its 4 envs")
+    # Each claim appears as a heading ending in one verdict of the vocabulary (with its lean if inconclusive).
+    headings = [line for line in lines if line.startswith("### ")]
+    pattern = f": ({'|'.join(VERDICTS)})( \\(leans (toward|against) the claim\\))?$"
     for title in ("Transformer scores the highest median", "MLP frequently achieves", "Every encoder loses return",
                   "UniTS underperforms", "heavier low-return tails", "Ant is the hardest", "strongest on HalfCheetah"):
         hits = [h for h in headings if title in h]
         assert hits, title
-        assert all(re.search(f": ({'|'.join(VERDICTS)})$", h) for h in hits), hits
+        assert all(re.search(pattern, h) for h in hits), hits
     # Synthetic returns: transformer > gru > mlp in every cell, partial = 0.6 x full.
-    assert any("Transformer scores the highest median" in h and h.endswith(HOLDS) for h in headings)
-    assert any("UniTS underperforms" in h and h.endswith(NO_DATA) for h in headings)
+    assert any("Transformer scores the highest median" in h and h.endswith(SUPPORTED) for h in headings)
+    assert any("UniTS underperforms" in h and h.endswith(NOT_TESTABLE) for h in headings)
     assert md.count("Paper: \u201c") == len(headings)  # every claim quotes the paper
+    assert "holds" not in md and "tied for best" not in md
+    table = pd.read_csv(tree / "tables" / "claims.csv")
+    assert set(table["claim_verdict"]) <= set(VERDICTS) and set(table["verdict"].dropna()) <= set(VERDICTS)
     text = html.read_text()
     assert text.count("data:image/png;base64,") == len(FIGURES)
     assert "<table" in text and 'src="figures/' not in text
     assert "stratified bootstrap over seeds" in text and "pooled episodes, percentile bootstrap" in text
 
 
-def _eval_frame(means, seeds=4, episodes=30, sd=5.0, seed=0, tails=()):
+def _eval_frame(means, seeds=4, episodes=30, sd=5.0, seed=0, tails=(), seed_sd=0.0):
     """Tidy eval rows from {(env, encoder, condition): mean}; trained and evaluated under condition.
 
-    In the cells named in ``tails`` every fifth episode collapses to a tenth of the mean: a heavy
-    low-return tail (P10 / median about 0.1 instead of about 0.97).
+    Each seed's episodes centre on the mean plus a seed offset drawn with ``seed_sd`` (seeds differ as
+    trained policies do). In the cells named in ``tails`` every fifth episode collapses to a tenth of the
+    mean: a heavy low-return tail (P10 / median about 0.1 instead of about 0.97).
     """
     rng = np.random.default_rng(seed)
-    rows = [{"env": env, "encoder": enc, "train_failure": cond, "eval_failure": cond, "seed": s,
-             "episode": ep, "return": (0.1 * m if (env, enc, cond) in tails and ep % 5 == 0 else m)
-             + rng.normal(0, sd), "run": f"{env}/{enc}-{cond}"}
-            for (env, enc, cond), m in means.items() for s in range(seeds) for ep in range(episodes)]
+    rows = []
+    for (env, enc, cond), m in means.items():
+        for s in range(seeds):
+            centre = m + rng.normal(0, seed_sd)
+            rows += [{"env": env, "encoder": enc, "train_failure": cond, "eval_failure": cond, "seed": s,
+                      "episode": ep, "return": (0.1 * m if (env, enc, cond) in tails and ep % 5 == 0 else centre)
+                      + rng.normal(0, sd), "run": f"{env}/{enc}-{cond}"} for ep in range(episodes)]
     return pd.DataFrame(rows)
 
 
+def _claims(eval_df):
+    return {c.title.split(" (partial")[0]: c for c in check_claims(eval_df, n_resamples=300)}
+
+
 def _verdicts(eval_df):
-    summary = report.evaluation_summary(eval_df, n_resamples=300)
-    claims = check_claims(summary, report.retention_table(eval_df, n_resamples=300), eval_df, n_resamples=300)
-    return {c.title.split(" (partial")[0]: c.verdict for c in claims}
+    return {title: c.verdict for title, c in _claims(eval_df).items()}
 
 
 def test_runs_table_sums_each_iteration_once(tmp_path):
@@ -170,34 +179,89 @@ def test_runs_table_sums_each_iteration_once(tmp_path):
     assert report.runs_table(report.collect_runs(tmp_path / "runs")).loc[0, "training time"] == ""
 
 
-def test_claims_known_to_hold_and_to_fail():
+def test_claims_supported_and_contradicted():
     means = {}
     for env in ENVS:
-        # Full: the MLP is clearly worse than the GRU (CIs far apart) -> "best or tied" fails.
+        # Full: the MLP is clearly worse than the GRU -> "MLP frequently best" is contradicted.
         means.update({(env, "mlp", "none"): 100.0, (env, "gru", "none"): 300.0,
                       (env, "transformer", "none"): 250.0, (env, "units", "none"): 50.0})
         # Partial: the Transformer is best everywhere and every encoder loses.
         means.update({(env, "mlp", "paper"): 40.0, (env, "gru", "paper"): 120.0,
                       (env, "transformer", "paper"): 200.0, (env, "units", "paper"): 10.0})
     verdicts = _verdicts(_eval_frame(means))
-    assert verdicts[TITLE_TRANSFORMER] == HOLDS
-    assert verdicts[TITLE_MLP_FULL] == FAILS
-    assert verdicts["Every encoder loses return under partial observability"] == HOLDS
-    assert verdicts["UniTS underperforms across all settings"] == HOLDS
+    assert verdicts[TITLE_TRANSFORMER] == SUPPORTED
+    assert verdicts[TITLE_MLP_FULL] == CONTRADICTED
+    assert verdicts[TITLE_ALL_LOSE] == SUPPORTED
+    assert verdicts[TITLE_UNITS] == SUPPORTED
     # Retention: MLP 0.4, GRU 0.4, Transformer 0.8, UniTS 0.2 -> UniTS loses more than the MLP.
-    assert verdicts["MLP has the largest drop under partial observability on average"] == FAILS
+    assert verdicts[TITLE_MLP_DROP] == CONTRADICTED
 
-    # Flip one env: the GRU beats the Transformer under partial and gains from it; the MLP ties the best.
+    # Flip one env: the GRU beats the Transformer under partial and gains from it; the MLP leads on one env.
     means[("Hopper-v4", "gru", "paper")] = 400.0
-    means[("Hopper-v4", "mlp", "none")] = 299.0
-    means[("HalfCheetah-v4", "mlp", "none")] = 301.0
+    means[("HalfCheetah-v4", "mlp", "none")] = 350.0
     verdicts = _verdicts(_eval_frame(means))
-    assert verdicts[TITLE_TRANSFORMER] == FAILS
-    assert verdicts["Every encoder loses return under partial observability"] == FAILS
-    assert verdicts[TITLE_MLP_FULL] == HOLDS
+    assert verdicts[TITLE_TRANSFORMER] == CONTRADICTED  # one env against "every env" is enough
+    assert verdicts[TITLE_ALL_LOSE] == CONTRADICTED  # the GRU's retention 400 / 300 lies above 1
+    assert verdicts[TITLE_MLP_FULL] == SUPPORTED  # ahead on 1 of 2 envs: "frequently" needs 1
 
 
-def test_report_of_an_empty_tree_says_not_enough_data(tmp_path, capsys):
+def test_clear_positive_negative_and_null_effects():
+    # The Transformer's median minus the best other's: +100, -100, and 0 with seeds that differ.
+    def claim(transformer, seed_sd=0.0):
+        means = {("Hopper-v4", "transformer", "paper"): transformer, ("Hopper-v4", "gru", "paper"): 200.0,
+                 ("Hopper-v4", "mlp", "paper"): 150.0}
+        return _claims(_eval_frame(means, seed_sd=seed_sd))[TITLE_TRANSFORMER]
+
+    up, down, null = claim(300.0), claim(100.0), claim(200.0, seed_sd=60.0)
+    assert (up.verdict, down.verdict, null.verdict) == (SUPPORTED, CONTRADICTED, INCONCLUSIVE)
+    (case,) = null.cases
+    assert case.effect.low < 0 < case.effect.high and case.effect.detectable > abs(case.effect.estimate)
+    assert up.cases[0].effect.estimate == pytest.approx(100.0, abs=5)
+    assert down.cases[0].effect.estimate == pytest.approx(-100.0, abs=5)  # against the best other (GRU)
+    assert "3 Transformer" in down.cases[0].ranks  # lowest median, last rank
+
+
+def test_retention_excluding_one_supports_the_loss_though_the_intervals_overlap():
+    # The MLP's per-seed medians of the Hopper study at 4 seeds: full 1560, 820, 1630, 758; paper 777, 421,
+    # 685, 786. The one-sample intervals overlap (the old rule called it a tie), the ratio's lies below 1.
+    rows = []
+    for cond, centres in (("none", (1560.0, 820.0, 1630.0, 758.0)), ("paper", (777.0, 421.0, 685.0, 786.0))):
+        for s, c in enumerate(centres):
+            rows += [{"env": "Hopper-v4", "encoder": "mlp", "train_failure": cond, "eval_failure": cond,
+                      "seed": s, "episode": ep, "return": c + 5.0 * np.sin(ep), "run": f"mlp-{cond}"}
+                     for ep in range(100)]
+    eval_df = pd.DataFrame(rows)
+    groups = {c: [g["return"].to_numpy() for _, g in eval_df[eval_df["train_failure"] == c].groupby("seed")]
+              for c in ("none", "paper")}
+    full, part = (S.stratified_bootstrap_ci(groups[c], n_resamples=2000) for c in ("none", "paper"))
+    assert part.high >= full.low  # overlapping one-sample intervals
+    claim = {c.title.split(" (partial")[0]: c for c in check_claims(eval_df, n_resamples=2000)}[TITLE_ALL_LOSE]
+    (case,) = claim.cases
+    assert case.name == "Hopper-v4 MLP" and case.effect.verdict == SUPPORTED
+    assert case.effect.estimate == pytest.approx(0.606, abs=0.01)
+    assert 0.3 < case.effect.low < case.effect.high < 1.0 and claim.verdict == SUPPORTED
+
+
+def test_a_best_claim_needs_a_lead_not_only_no_defeat():
+    # Three encoders of one level, seeds differing: nobody is ahead, so no "best" claim is supported for
+    # anyone (the old rule called each of them "tied for best" and the MLP claim held).
+    means = {("Hopper-v4", enc, cond): 500.0 for enc in ("mlp", "gru", "transformer") for cond in ("none", "paper")}
+    claims = _claims(_eval_frame(means, seed_sd=100.0))
+    assert claims[TITLE_MLP_FULL].verdict == INCONCLUSIVE
+    assert claims[TITLE_TRANSFORMER].verdict == INCONCLUSIVE
+    ranks = claims[TITLE_MLP_FULL].cases[0].ranks
+    medians = [float(part.split()[2]) for part in ranks.split("; ")]
+    assert medians == sorted(medians, reverse=True)  # ranks follow the medians
+
+
+def test_one_seed_cells_are_not_testable():
+    means = {("Hopper-v4", "mlp", "none"): 300.0, ("Hopper-v4", "gru", "none"): 100.0}
+    claim = _claims(_eval_frame(means, seeds=1))[TITLE_MLP_FULL]
+    assert claim.verdict == NOT_TESTABLE and claim.cases[0].effect.thin_cells == ["MLP", "GRU"]
+    assert claim.cases[0].effect.pooled_verdict == SUPPORTED  # episodes as independent would say otherwise
+
+
+def test_report_of_an_empty_tree_says_not_testable(tmp_path, capsys):
     run = tmp_path / "broken"
     run.mkdir()
     (run / "config.json").write_text("{not json")
@@ -205,54 +269,45 @@ def test_report_of_an_empty_tree_says_not_enough_data(tmp_path, capsys):
     assert str(html) in capsys.readouterr().out
     md = (tmp_path / "report.md").read_text()
     assert html.exists() and "bad-config" in md
-    assert all(h.endswith(NO_DATA) for h in md.splitlines() if h.startswith("### "))
+    assert all(h.endswith(NOT_TESTABLE) for h in md.splitlines() if h.startswith("### "))
+    assert "Scale: no evaluated runs" in md and "Not testable: needs runs trained and evaluated under a partial" in md
     with pytest.raises(ValueError, match="not a directory"):
         report.collect_runs(tmp_path / "missing")
-
-
-def test_one_tie_rule_for_every_claim():
-    # The rule: A beats B only when A's CI lies entirely above B's; touching or overlapping is a tie.
-    assert beats((2.01, 3.0), (1.0, 2.0)) and not beats((2.0, 3.0), (1.0, 2.0))
-    assert not beats((float("nan"), 3.0), (1.0, 2.0))
-    assert [compare((5, 6), (1, 2)), compare((1, 3), (2, 4)), compare((1, 2), (5, 6))] == ["above", "tied", "below"]
-    assert place({"a": (5, 6), "b": (1, 2), "c": (3, 4)}, "a") == BEST
-    assert place({"a": (5, 6), "b": (5.5, 7), "c": (3, 4)}, "a") == TIED_BEST
-    assert place({"a": (1, 2), "b": (5, 6)}, "a") == BELOW_BEST
-    # The same pair of overlapping cells, applied by two claims: a higher median with overlapping CIs is a
-    # tie everywhere, so it is not "the highest" (Transformer, partial) yet "tied for best" (HalfCheetah).
-    means = {}
-    for cond in ("none", "paper"):
-        means.update({("HalfCheetah-v4", "transformer", cond): 202.0, ("HalfCheetah-v4", "gru", cond): 200.0})
-    verdicts = _verdicts(_eval_frame(means))
-    assert verdicts[TITLE_TRANSFORMER] == FAILS
-    assert verdicts[TITLE_CHEETAH] == HOLDS
 
 
 def test_mlp_frequently_best_means_at_least_half_the_envs():
     means = {("Hopper-v4", "mlp", "none"): 300.0, ("Hopper-v4", "gru", "none"): 100.0,
              ("HalfCheetah-v4", "mlp", "none"): 100.0, ("HalfCheetah-v4", "gru", "none"): 300.0}
-    assert _verdicts(_eval_frame(means))[TITLE_MLP_FULL] == HOLDS  # best on 1 of 2 envs
+    assert _verdicts(_eval_frame(means))[TITLE_MLP_FULL] == SUPPORTED  # ahead on 1 of 2 envs
     means[("Hopper-v4", "mlp", "none")] = 50.0
-    assert _verdicts(_eval_frame(means))[TITLE_MLP_FULL] == FAILS  # beaten on both
+    assert _verdicts(_eval_frame(means))[TITLE_MLP_FULL] == CONTRADICTED  # behind on both
 
 
 def test_transformer_strongest_on_halfcheetah():
     means = {("HalfCheetah-v4", "transformer", "none"): 300.0, ("HalfCheetah-v4", "mlp", "none"): 200.0,
              ("Hopper-v4", "transformer", "none"): 100.0, ("Hopper-v4", "mlp", "none"): 200.0}
-    assert _verdicts(_eval_frame(means))[TITLE_CHEETAH] == HOLDS  # Hopper does not count
+    assert _verdicts(_eval_frame(means))[TITLE_CHEETAH] == SUPPORTED  # Hopper does not count
     means[("HalfCheetah-v4", "mlp", "none")] = 400.0
-    assert _verdicts(_eval_frame(means))[TITLE_CHEETAH] == FAILS
-    assert _verdicts(_eval_frame({("Hopper-v4", "mlp", "none"): 1.0}))[TITLE_CHEETAH] == NO_DATA
+    assert _verdicts(_eval_frame(means))[TITLE_CHEETAH] == CONTRADICTED
+    claim = _claims(_eval_frame({("Hopper-v4", "mlp", "none"): 1.0}))[TITLE_CHEETAH]
+    assert claim.verdict == NOT_TESTABLE and "HalfCheetah" in claim.needs
 
 
-def test_latent_memory_models_have_heavier_tails():
+def test_latent_memory_models_have_heavier_tails_absolute_and_relative_apart():
     means = {(env, enc, "paper"): 200.0 for env in ENVS for enc in ("gru", "lru", "mlp", "transformer")}
     heavy = {key for key in means if key[1] in ("gru", "lru")}
-    assert _verdicts(_eval_frame(means, tails=heavy))[TITLE_TAILS] == HOLDS
+    verdicts = _verdicts(_eval_frame(means, tails=heavy))
+    assert verdicts[TITLE_TAILS_P10] == SUPPORTED and verdicts[TITLE_TAILS_RATIO] == SUPPORTED
     light = {key for key in means if key[1] in ("mlp", "transformer")}
-    assert _verdicts(_eval_frame(means, tails=light))[TITLE_TAILS] == FAILS
+    verdicts = _verdicts(_eval_frame(means, tails=light))
+    assert verdicts[TITLE_TAILS_P10] == CONTRADICTED and verdicts[TITLE_TAILS_RATIO] == CONTRADICTED
+    # Same shape, lower level: the latent models' P10 is lower (heavier in return units), their P10 / median
+    # the same. The two readings are judged separately.
+    lower = {key: (100.0 if key[1] in ("gru", "lru") else m) for key, m in means.items()}
+    verdicts = _verdicts(_eval_frame(lower, tails=set(lower)))
+    assert verdicts[TITLE_TAILS_P10] == SUPPORTED and verdicts[TITLE_TAILS_RATIO] != SUPPORTED
     no_latent = {key: m for key, m in means.items() if key[1] in ("mlp", "transformer")}
-    assert _verdicts(_eval_frame(no_latent))[TITLE_TAILS] == NO_DATA
+    assert _verdicts(_eval_frame(no_latent))[TITLE_TAILS_P10] == NOT_TESTABLE
 
 
 def test_ant_is_the_hardest_env():
@@ -260,15 +315,15 @@ def test_ant_is_the_hardest_env():
     for enc in ("mlp", "gru"):
         means.update({("Ant-v4", enc, "none"): 1000.0, ("Ant-v4", enc, "paper"): 300.0,  # retention 0.3
                       ("Hopper-v4", enc, "none"): 1000.0, ("Hopper-v4", enc, "paper"): 800.0})  # 0.8
-    assert _verdicts(_eval_frame(means))[TITLE_ANT] == HOLDS
+    assert _verdicts(_eval_frame(means))[TITLE_ANT] == SUPPORTED
     for enc in ("mlp", "gru"):
         means[("Ant-v4", enc, "paper")], means[("Hopper-v4", enc, "paper")] = 800.0, 300.0
-    assert _verdicts(_eval_frame(means))[TITLE_ANT] == FAILS
+    assert _verdicts(_eval_frame(means))[TITLE_ANT] == CONTRADICTED
     only_ant = {key: m for key, m in means.items() if key[0] == "Ant-v4"}
-    assert _verdicts(_eval_frame(only_ant))[TITLE_ANT] == NO_DATA
+    assert _verdicts(_eval_frame(only_ant))[TITLE_ANT] == NOT_TESTABLE
 
 
-def test_report_command_honours_n_resamples(tmp_path, monkeypatch):
+def test_report_command_honours_n_resamples_and_prints_the_verdicts(tmp_path, monkeypatch, capsys):
     rng = np.random.default_rng(2)
     for enc in ("mlp", "gru"):
         for cond in CONDITIONS:
@@ -283,6 +338,9 @@ def test_report_command_honours_n_resamples(tmp_path, monkeypatch):
     monkeypatch.setattr(S, "_check_common", spy)
     assert cli._report([str(tmp_path), "--n-resamples", "37"]) == 0
     assert seen and set(seen) == {37}
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("Scale: ") and printed[-1].startswith("report: ")
+    assert any(line.strip().startswith(tuple(VERDICTS)) and TITLE_MLP_FULL in line for line in printed)
     with pytest.raises(ValueError, match="n_resamples must be >= 1, got 0"):
         cli._report([str(tmp_path), "--n-resamples", "0"])
 
@@ -310,3 +368,36 @@ def test_failed_seeds_are_listed_and_left_out(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "| seed failed | FloatingPointError: NaN in the policy loss |" in md
     assert "failed: 2" in next(line for line in md.splitlines() if line.startswith("| mlp-paper"))
+
+
+def test_one_seed_in_two_run_directories_is_an_error_naming_both(tmp_path):
+    rng = np.random.default_rng(4)
+    _write_run(tmp_path / "a" / "mlp-none", "Hopper-v4", "mlp", "none", rng)
+    _write_run(tmp_path / "b" / "mlp-none", "Hopper-v4", "mlp", "none", rng)  # seeds 1, 2 again
+    with pytest.raises(ValueError, match=r"seed 1: in a/mlp-none and b/mlp-none"):
+        report.write_report(tmp_path, n_resamples=20)
+
+
+def test_one_seed_per_run_directory_pools_as_distinct_seeds(tmp_path):
+    # As grids run the Transformer: seeds-1-1, seeds-2-2, ... each hold one seed of the same agent.
+    rng = np.random.default_rng(5)
+    for seed in (1, 2, 3):
+        run = tmp_path / f"seeds-{seed}-{seed}"
+        _write_run(run, "Hopper-v4", "transformer", "none", rng)
+        cfg = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**cfg, "seed": seed, "num_seeds": 1}))
+        df = pd.read_csv(run / "eval.csv")
+        df[df["seed"] == 1].assign(seed=seed).to_csv(run / "eval.csv", index=False)
+    report.write_report(tmp_path, n_resamples=20)
+    summary = pd.read_csv(tmp_path / "tables" / "evaluation.csv")
+    assert set(summary["n_seeds"]) == {3}
+    assert "3 of its 8 seeds, 1 of its 4 envs" in (tmp_path / "report.md").read_text()
+
+
+def test_scale_line_against_the_papers_design():
+    assert scale_line([10_240] * 4, [2, 2, 2, 2], {"Hopper-v4"}) == (
+        "Scale: 1% of the paper's training length (10,240 of 1,000,000 steps), 2 of its 8 seeds, 1 of its 4 "
+        "envs — verdicts describe these runs.")
+    assert scale_line([100_000, 200_000], [1, 4], {"Hopper-v4", "Ant-v4"}).startswith(
+        "Scale: 10%–20% of the paper's training length (100,000–200,000 of 1,000,000 steps), 1–4 of its 8 seeds, "
+        "2 of its 4 envs")

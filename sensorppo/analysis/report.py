@@ -4,15 +4,15 @@
 reads what each holds (a failed, unfinished or empty run is listed with its state, never fatal; so is
 a seed that failed inside a finished run, whose rows are left out of the statistics),
 computes the tables with :mod:`sensorppo.analysis.stats`, draws the figures from those tables with
-:mod:`sensorppo.analysis.figures`, checks the paper's claims with :mod:`sensorppo.analysis.claims`, and
-writes report.md, a self-contained report.html, figures/ and tables/ (CSV) under ``root``.
+:mod:`sensorppo.analysis.figures`, checks the paper's claims with :mod:`sensorppo.analysis.claims`
+(rendered by :mod:`sensorppo.analysis.report_claims`, which also writes the opening ``Scale:`` line), and
+writes report.md, a self-contained report.html (:mod:`sensorppo.analysis.report_render`), figures/ and
+tables/ (CSV) under ``root``. One seed of one agent found in two run directories is an error.
 """
 
 from __future__ import annotations
 
 import argparse
-import base64
-import html as html_lib
 import json
 import os
 from collections.abc import Sequence
@@ -23,15 +23,18 @@ from typing import Any
 import pandas as pd
 
 from sensorppo.analysis import figures, robustness
-from sensorppo.analysis.claims import (
+from sensorppo.analysis.claims import check_claims
+from sensorppo.analysis.names import FULL
+from sensorppo.analysis.report_claims import claim_sections, claims_table, scale_of
+from sensorppo.analysis.report_render import Block, render_html, render_markdown
+from sensorppo.analysis.tables import (
     CELL,
-    TIE_RULE,
-    check_claims,
+    cell_resampler,
+    check_pooling,
     evaluation_summary,
     probability_of_improvement_table,
     retention_table,
 )
-from sensorppo.analysis.names import FULL
 from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.util import fmt_duration, utc_timestamp
 
@@ -250,18 +253,22 @@ def write_report(root: Path | str, out_dir: Path | str | None = None, n_resample
     evals = [r.eval for r in records if r.eval is not None]
     metrics = [r.metrics for r in records if r.metrics is not None]
     eval_df = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame(columns=[*EVAL_COLUMNS, "run"])
+    check_pooling(eval_df)  # one seed in two run directories would count twice
     eval_df, sweep_df = robustness.split_sweep(eval_df)  # sweep rows have their own curves and AUC
     summary = evaluation_summary(eval_df, n_resamples, seed)
-    retention = retention_table(eval_df, n_resamples, seed)
+    cells = cell_resampler(eval_df, n_resamples, seed)  # one bootstrap for retention and every claim
+    retention = retention_table(eval_df, resampler=cells)
     poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
-    claims = check_claims(summary, retention, eval_df, n_resamples, seed)
+    claims = check_claims(eval_df, resampler=cells)
     curves, auc = robustness.curve_table(sweep_df, n_resamples, seed), robustness.auc_table(sweep_df, n_resamples, seed)
     matrix = robustness.matrix_table(summary)
     for name, table in (("runs", runs), ("failed", failed), ("evaluation", summary), ("retention", retention),
-                        ("poi", poi), ("curves", curves), ("auc", auc), ("fault_matrix", matrix)):
+                        ("poi", poi), ("curves", curves), ("auc", auc), ("fault_matrix", matrix),
+                        ("claims", claims_table(claims))):
         table.to_csv(out / "tables" / f"{name}.csv", index=False)
     figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics, n_resamples, seed)
     blocks = _blocks(root, records, runs, failed, summary, retention, poi, claims, figs)
+    blocks.insert(1, Block("p", scale_of(records, eval_df)))  # the Scale line opens every report
     traces = robustness.collect_traces([(r.name, r.path) for r in records])
     blocks += [Block(*s) for s in robustness.sections(out / "figures", curves, auc, matrix, traces)]
     (out / "report.md").write_text(render_markdown(blocks, out))
@@ -370,17 +377,7 @@ def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) 
         b += [Block("p", f"best = highest pooled median. Method: {poi['method'].iloc[0]}."),
               Block("table", view)]
     b.append(Block("h2", "The paper's claims on these data"))
-    b.append(Block("p", f"One tie rule for every claim: {TIE_RULE} Medians are pooled-episode medians; "
-                        "'CI' is the stratified-over-seeds 95% interval."))
-    for c in claims:
-        b.append(Block("h3", f"{c.title}: {c.verdict}"))
-        if c.quote:
-            b.append(Block("p", f"Paper: \u201c{c.quote}\u201d"))
-        b.append(Block("p", f"Checked: {c.definition}"))
-        if c.detail:
-            b.append(Block("p", c.detail))
-        if c.evidence is not None and not c.evidence.empty:
-            b.append(Block("table", c.evidence))
+    b += [Block(*s) for s in claim_sections(claims)]
     b.append(Block("h2", "Figures"))
     captions = {
         "training_curves": "Training curves: median episodic return across seeds (line) and inter-quartile "
@@ -396,70 +393,6 @@ def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) 
         b.append(Block("img", value, captions[name]) if isinstance(value, Path)
                  else Block("p", f"{captions[name].split(':')[0]}: not drawn ({value})."))
     return b
-
-
-# ----------------------------------------------------------------------------------------- rendering
-
-
-@dataclass(frozen=True)
-class Block:
-    """One piece of the report: kind h1/h2/h3/p (text), table (a DataFrame) or img (a PNG path)."""
-
-    kind: str
-    content: Any
-    caption: str = ""
-
-
-def _md_table(df: pd.DataFrame) -> str:
-    def cell(v: Any) -> str:
-        return "" if v is None or (isinstance(v, float) and pd.isna(v)) else str(v).replace("|", "\\|")
-
-    lines = ["| " + " | ".join(map(str, df.columns)) + " |", "|" + "---|" * len(df.columns)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
-    return "\n".join(lines)
-
-
-def render_markdown(blocks: Sequence[Block], out_dir: Path) -> str:
-    """The report as Markdown; figures are linked relative to ``out_dir``."""
-    parts = []
-    for b in blocks:
-        if b.kind in ("h1", "h2", "h3"):
-            parts.append("#" * int(b.kind[1]) + " " + b.content)
-        elif b.kind == "p":
-            parts.append(b.content)
-        elif b.kind == "table":
-            parts.append(_md_table(b.content) if len(b.content) else "_(no rows)_")
-        elif b.kind == "img":
-            rel = Path(b.content).relative_to(out_dir).as_posix()
-            parts.append(f"![{b.caption}]({rel})\n\n{b.caption} ([PDF]({Path(rel).with_suffix('.pdf')}))")
-    return "\n\n".join(parts) + "\n"
-
-
-_CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;font-size:13px;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;
-padding:3px 6px;text-align:left}th{background:#f2f2f2}img{max-width:100%}figure{margin:1em 0 2em}
-figcaption{font-size:13px;color:#555}h3{margin-top:1.5em}"""
-
-
-def render_html(blocks: Sequence[Block], title: str) -> str:
-    """The report as one self-contained HTML page: figures embedded as base64 PNG, tables as HTML."""
-    esc = html_lib.escape
-    parts = []
-    for b in blocks:
-        if b.kind in ("h1", "h2", "h3"):
-            parts.append(f"<{b.kind}>{esc(b.content)}</{b.kind}>")
-        elif b.kind == "p":
-            parts.append(f"<p>{esc(b.content)}</p>")
-        elif b.kind == "table":
-            parts.append(b.content.to_html(index=False, na_rep="", border=0) if len(b.content)
-                         else "<p><em>(no rows)</em></p>")
-        elif b.kind == "img":
-            data = base64.b64encode(Path(b.content).read_bytes()).decode("ascii")
-            parts.append(f'<figure><img alt="{esc(b.caption)}" src="data:image/png;base64,{data}">'
-                         f"<figcaption>{esc(b.caption)}</figcaption></figure>")
-    body = "\n".join(parts)
-    return (f'<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>{esc(title)}</title>'
-            f"<style>{_CSS}</style></head><body>\n{body}\n</body></html>\n")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:

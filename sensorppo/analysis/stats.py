@@ -22,11 +22,13 @@ import numpy as np
 from scipy import stats as sps
 
 ReturnsBySeed = Sequence[Sequence[float]] | Mapping[object, Sequence[float]] | np.ndarray
-StatisticName = Literal["median", "iqm", "mean", "tail"]
-# The summary statistics of a cell; "tail" (below) is a shape statistic, computed on request only.
+StatisticName = Literal["median", "iqm", "mean", "p10", "tail"]
+# The summary statistics of a cell; "p10" and "tail" (below) describe the low-return tail, computed on
+# request only.
 STATISTICS: tuple[str, ...] = ("median", "iqm", "mean")
 TAIL_QUANTILE = 0.1
-_LABELS = {"median": "median", "iqm": "IQM", "mean": "mean", "tail": "tail ratio (P10 / median)"}
+_LABELS = {"median": "median", "iqm": "IQM", "mean": "mean", "p10": "P10 (10th percentile)",
+           "tail": "tail ratio (P10 / median)"}
 DEFAULT_RESAMPLES = 10_000
 # Bootstrap replicates are evaluated in batches so that memory stays bounded for large tables.
 _BATCH_ELEMENTS = 2_000_000
@@ -97,10 +99,13 @@ def _check_common(confidence: float, n_resamples: int) -> None:
 
 def _statistic_fn(statistic: str, nan_aware: bool = False) -> Callable[[np.ndarray], np.ndarray]:
     """The row-wise version of a named statistic; ``nan_aware`` ignores NaN (which marks padding)."""
-    if statistic not in (*STATISTICS, "tail"):
-        raise ValueError(f"unknown statistic {statistic!r}; allowed: {', '.join(STATISTICS)}, tail")
+    if statistic not in (*STATISTICS, "p10", "tail"):
+        raise ValueError(f"unknown statistic {statistic!r}; allowed: {', '.join(STATISTICS)}, p10, tail")
     if statistic == "tail":
         return lambda a: _tail_ratio_rows(a, nan_aware)
+    if statistic == "p10":
+        quantile = np.nanquantile if nan_aware else np.quantile
+        return lambda a: quantile(a, TAIL_QUANTILE, axis=-1)
     if statistic == "iqm":
         return _nan_iqm if nan_aware else _iqm_rows
     # The NaN-aware reductions are several times slower, so they are used only where padding exists.
@@ -199,6 +204,38 @@ def _stratified_replicates(
             values = data[seeds]
         out[start : start + b] = fn(values.reshape(b, n_seeds * width))
     return out
+
+
+def seed_draws(n_seeds: int, n_resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """[n_resamples, n_seeds] seed indices: each row draws ``n_seeds`` seeds with replacement."""
+    _check_common(0.95, n_resamples)
+    if n_seeds < 1:
+        raise ValueError(f"need at least one seed to draw from, got {n_seeds}")
+    return rng.integers(0, n_seeds, size=(n_resamples, n_seeds))
+
+
+def replicates_from_draws(arrays: list[np.ndarray], statistic: str, draws: np.ndarray) -> np.ndarray:
+    """One replicate of ``statistic`` per row of ``draws`` (from :func:`seed_draws`): the statistic over
+    the pooled episodes of that row's seeds. Giving two cells the same draws pairs them (same policies)."""
+    data = _pad(arrays)
+    n_resamples, n_seeds = draws.shape
+    if n_seeds != data.shape[0]:
+        raise ValueError(f"draws pick among {n_seeds} seeds but the cell has {data.shape[0]}")
+    fn = _statistic_fn(statistic, nan_aware=bool(np.isnan(data).any()))  # NaN only pads
+    batch = max(1, _BATCH_ELEMENTS // data.size)
+    out = np.empty(n_resamples)
+    for start in range(0, n_resamples, batch):
+        rows = draws[start : start + batch]
+        out[start : start + rows.shape[0]] = fn(data[rows].reshape(rows.shape[0], -1))
+    return out
+
+
+def pooled_replicates(arrays: list[np.ndarray], statistic: str, n_resamples: int,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Bootstrap replicates of ``statistic`` resampling pooled episodes as independent draws (the paper's
+    resampling; too narrow when seeds differ)."""
+    _check_common(0.95, n_resamples)
+    return _pooled_replicates(arrays, statistic, n_resamples, rng)
 
 
 def _pooled_replicates(
@@ -443,11 +480,6 @@ def probability_of_improvement(
         f"{100 * confidence:g}%",
         n_seeds=(xs.size, ys.size), n_episodes=(nx, ny), confidence=confidence,
     )
-
-
-def intervals_overlap(a: Estimate, b: Estimate) -> bool:
-    """True when the two confidence intervals share at least one point."""
-    return a.low <= b.high and b.low <= a.high
 
 
 # ------------------------------------------------------------------------------- robustness curves

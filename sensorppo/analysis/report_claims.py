@@ -1,0 +1,201 @@
+"""The report's claims section, its claims table (CSV and JSON), and the ``Scale:`` line that opens it.
+
+Every verdict printed here comes from :mod:`sensorppo.analysis.claims` in the one vocabulary of
+:mod:`sensorppo.analysis.verdicts`. Sections are ``(kind, content)`` pairs that the report turns into its
+blocks (kind h3/p/table, as :mod:`sensorppo.analysis.report` renders them).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection, Sequence
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sensorppo.analysis.claims import Claim
+from sensorppo.analysis.effects import DETECTABLE_METHOD, Effect
+from sensorppo.analysis.verdicts import ABOVE, CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED
+
+# The paper's design (Section 5): 1M steps per agent, 8 seeds, 4 MuJoCo envs.
+PAPER_STEPS, PAPER_SEEDS, PAPER_ENVS = 1_000_000, 8, 4
+
+INTRO = (
+    "Each claim is checked through its own effect (a difference or ratio of cell statistics), computed in "
+    "each resample of one stratified bootstrap over seeds (seeds are the unit of replication; each cell's "
+    "seeds drawn with replacement). Verdicts: supported = the effect's 95% interval lies on the claimed "
+    "side of the null (0 for a difference, 1 for a ratio); contradicted = on the other side; inconclusive "
+    "= it contains the null (the estimate and its lean are shown); not testable = the data cannot say "
+    "(which runs would is said). Detectable effect: " + DETECTABLE_METHOD + ". The pooled-episode interval "
+    "treats episodes as independent (the paper's statistic): shown beside, never judged. See "
+    "docs/statistics.md."
+)
+
+
+# ------------------------------------------------------------------------------------------ scale
+
+
+def _percent(share: float) -> str:
+    pct = 100.0 * share
+    return f"{pct:.0f}%" if pct >= 10 else f"{pct:.2g}%"
+
+
+def _span(values: Sequence[float], fmt) -> str:
+    low, high = min(values), max(values)
+    return fmt(low) if low == high else f"{fmt(low)}–{fmt(high)}"
+
+
+def scale_line(total_steps: Sequence[int], seeds_per_agent: Sequence[int], envs: Collection[str]) -> str:
+    """"Scale: ...": the runs' training length, seeds per agent and envs against the paper's design.
+
+    ``total_steps``: each run's configured steps per seed; ``seeds_per_agent``: the seeds of each env x
+    encoder x training condition; ``envs``: the envs. Ranges where runs differ."""
+    if not total_steps or not seeds_per_agent:
+        return (f"Scale: no evaluated runs to compare with the paper's {PAPER_STEPS:,} steps, {PAPER_SEEDS} seeds "
+                f"and {PAPER_ENVS} envs.")
+    length = _span([s / PAPER_STEPS for s in total_steps], _percent)
+    steps = _span(list(total_steps), lambda s: f"{s:,}")
+    seeds = _span(list(seeds_per_agent), lambda n: f"{n:d}")
+    return (f"Scale: {length} of the paper's training length ({steps} of {PAPER_STEPS:,} steps), {seeds} of its "
+            f"{PAPER_SEEDS} seeds, {len(set(envs))} of its {PAPER_ENVS} envs — verdicts describe these runs.")
+
+
+def scale_of(records: Sequence[Any], eval_df: pd.DataFrame) -> str:
+    """The Scale line of a report: from the evaluated runs (their config's total_steps, the seeds of each
+    agent in ``eval_df``, its envs); from every run's config when nothing is evaluated."""
+    evaluated = [r for r in records if r.eval is not None] or list(records)
+    steps = [int(r.total_steps) for r in evaluated if r.total_steps]
+    if eval_df.empty:
+        seeds = [len(r.seeds) for r in evaluated if r.seeds]
+        envs = {r.env for r in evaluated if r.env}
+    else:
+        matched = eval_df[eval_df["train_failure"] == eval_df["eval_failure"]]
+        per_agent = (matched if not matched.empty else eval_df).groupby(["env", "encoder", "train_failure"])
+        seeds = [len(g[["run", "seed"]].drop_duplicates()) for _, g in per_agent]
+        envs = set(eval_df["env"])
+    return scale_line(steps, seeds, envs)
+
+
+# ------------------------------------------------------------------------------------------ claims
+
+
+def _interval(e: Effect, low: float, high: float) -> str:
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return f"{e.estimate:.{e.digits}f} [undefined]"
+    return f"{e.estimate:.{e.digits}f} [{low:.{e.digits}f}, {high:.{e.digits}f}]"
+
+
+def _detectable(e: Effect) -> str:
+    if math.isinf(e.detectable):
+        return "none (one seed)"
+    return "undefined" if math.isnan(e.detectable) else f"±{e.detectable:.{e.digits}f}"
+
+
+def _cells(e: Effect) -> str:
+    """"MLP 4×100; GRU 4×100": seeds × episodes per seed of each cell (total episodes when uneven)."""
+    return "; ".join(f"{label} {n}×{m // n}" if n and m % n == 0 else f"{label} {n} seeds, {m} episodes"
+                     for label, n, m in e.cells)
+
+
+def reading(e: Effect) -> str:
+    """One sentence on an effect's verdict, naming the effect, its interval and what was detectable."""
+    side = f"{'above' if e.claimed == ABOVE else 'below'} {e.null:g}"
+    head = f"{e.what} = {_interval(e, e.low, e.high)}"
+    v = e.verdict
+    if v == SUPPORTED:
+        return f"Supported: {head}, the interval {side} as claimed."
+    if v == CONTRADICTED:
+        return f"Contradicted: {head}, the interval on the other side of {e.null:g} (claimed: {side})."
+    if v == NOT_TESTABLE:
+        thin = e.thin_cells
+        return (f"Not testable: {', '.join(thin)} {'has' if len(thin) == 1 else 'have'} one seed; a second seed "
+                "in each would make it testable." if thin else
+                f"Not testable: {e.what} is undefined (a median not positive).")
+    toward = (e.estimate > e.null) == (e.claimed == ABOVE)
+    size = abs(e.estimate - e.null)
+    why = (f"the estimate is within what these runs can detect ({_detectable(e)} at 80% power): they cannot "
+           f"tell it from {e.null:g}; more seeds would" if size < e.detectable else
+           f"the estimate exceeds the detectable effect ({_detectable(e)}) but the resamples are skewed")
+    return (f"Inconclusive, leans {'toward' if toward else 'against'} the claim: {head} contains {e.null:g} "
+            f"(claimed: {side}); {why}.")
+
+
+def evidence(claim: Claim) -> pd.DataFrame:
+    """One row per case: effect and interval, verdict, detectable effect, pooled-episode interval, ranks,
+    seeds × episodes per seed of each cell."""
+    return pd.DataFrame([{
+        "case": c.name, "effect [95% CI], seeds resampled": _interval(c.effect, c.effect.low, c.effect.high),
+        "verdict": c.effect.verdict, "detectable (80% power)": _detectable(c.effect),
+        "pooled episodes [95% CI], episodes as independent": _interval(c.effect, c.effect.pooled_low,
+                                                                       c.effect.pooled_high)
+        + f" ({c.effect.pooled_verdict})",
+        "ranks (P(first))": c.ranks, "seeds × episodes": _cells(c.effect)} for c in claim.cases])
+
+
+def claims_table(claims: Sequence[Claim]) -> pd.DataFrame:
+    """The claims as data: one row per case (one row for a claim without cases), with the claim's and
+    the case's verdicts, the effect, its intervals, the detectable effect and the cells."""
+    rows = []
+    for cl in claims:
+        base = {"claim": cl.title, "claim_verdict": cl.verdict, "lean": cl.lean if cl.verdict == INCONCLUSIVE
+                else "", "needs": cl.needs if cl.verdict == NOT_TESTABLE else ""}
+        if not cl.cases:
+            rows.append(base)
+        for c in cl.cases:
+            e = c.effect
+            rows.append({**base, "case": c.name, "verdict": e.verdict, "effect": e.what, "estimate": e.estimate,
+                         "low": e.low, "high": e.high, "null": e.null, "claimed": e.claimed,
+                         "detectable": e.detectable, "pooled_low": e.pooled_low, "pooled_high": e.pooled_high,
+                         "pooled_verdict": e.pooled_verdict, "cells": _cells(e), "ranks": c.ranks})
+    return pd.DataFrame(rows)
+
+
+def summary_view(claims: Sequence[Claim]) -> pd.DataFrame:
+    """The claims at a glance: one row per case."""
+    rows = []
+    for cl in claims:
+        for i, c in enumerate(cl.cases or [None]):
+            row = {"claim": cl.title if i == 0 else "", "verdict": cl.headline if i == 0 else ""}
+            if c is None:
+                row.update({"case": "", "effect [95% CI]": f"needs {cl.needs}", "detectable": "",
+                            "pooled episodes [95% CI]": ""})
+            else:
+                e = c.effect
+                row.update({"case": f"{c.name}: {e.verdict}", "effect [95% CI]": f"{e.what} = "
+                            + _interval(e, e.low, e.high), "detectable": _detectable(e),
+                            "pooled episodes [95% CI]": _interval(e, e.pooled_low, e.pooled_high)})
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def claim_sections(claims: Sequence[Claim]) -> list[tuple[str, Any]]:
+    """The claims section: the rules, the summary table, then each claim with its evidence."""
+    out: list[tuple[str, Any]] = [("p", INTRO), ("table", summary_view(claims))]
+    for cl in claims:
+        out.append(("h3", f"{cl.title}: {cl.headline}"))
+        if cl.quote:
+            out.append(("p", f"Paper: \u201c{cl.quote}\u201d"))
+        out.append(("p", f"Checked: {cl.definition}"))
+        if not cl.cases:
+            out.append(("p", f"Not testable: needs {cl.needs}."))
+        elif len(cl.cases) == 1:
+            out.append(("p", reading(cl.cases[0].effect)))
+        else:
+            out.append(("p", cl.count))
+        if cl.detail:
+            out.append(("p", cl.detail))
+        if cl.cases:
+            out.append(("table", evidence(cl)))
+    return out
+
+
+def verdict_lines(out_dir: Path | str) -> list[str]:
+    """What ``sensorppo report`` prints: the report's Scale line and one "verdict: claim" line per claim,
+    read back from report.md and tables/claims.csv under ``out_dir``."""
+    out = Path(out_dir)
+    lines = [ln for ln in (out / "report.md").read_text().splitlines() if ln.startswith("Scale:")][:1]
+    table = pd.read_csv(out / "tables" / "claims.csv", keep_default_na=False)
+    for (title, verdict, leaning), _ in table.groupby(["claim", "claim_verdict", "lean"], sort=False):
+        lines.append(f"  {verdict}{f' ({leaning})' if leaning else ''}: {title}")
+    return lines
