@@ -3,31 +3,51 @@
 # the benchmark's GPU rows for mlp, gru, transformer, gtrxl and units, and write the table to
 # docs/results/gpu-check.md (and to $OUT when that is set).
 #
-# The machine brings its own PyTorch. Missing packages (gymnasium, mujoco, tyro, submitit, ...) come from
-# .whl/ when it exists (fill it with scripts/gpu-wheels.sh on a machine with PyPI access); the project runs
-# from this source tree, so nothing is installed into the machine's Python.
+# The machine brings its own PyTorch. The script checks which of the packages the project needs the machine
+# lacks (scripts/gpu_needs.py), installs just those from wheels in .whl/ (fill it with scripts/gpu-wheels.sh
+# on a machine with PyPI access) into a temporary directory, and fails with one line naming whatever is
+# still missing; the project runs from this source tree, so nothing is installed into the machine's Python.
+# `bash scripts/gpu-check.sh --dry-run` lists what the machine has, what would be brought and what would run.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
-if [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
-    "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/sensorppo-site \
-        .whl/*.whl || exit 1
-    export PYTHONPATH=/tmp/sensorppo-site${PYTHONPATH:+:$PYTHONPATH}
+WHEELS=${WHEELS:-.whl}
+SITE=${SITE:-/tmp/sensorppo-site}
+TESTS="timeout 240 $PY -m pytest -q -p no:cacheprovider -o addopts= -m gpu tests/test_devices.py tests/test_explicit_devices.py"
+BENCH="timeout 300 $PY benchmarks/throughput.py --device cuda --encoders mlp gru transformer gtrxl units --seeds 1 8 --num-steps 512 --repeats 1 --no-peers --no-ceiling --out bench-gpu"
+if [ "${1:-}" = "--dry-run" ]; then
+    # What this machine has, what would be brought from $WHEELS, and what would run; nothing is installed.
+    "$PY" scripts/gpu_needs.py --report "$WHEELS"
+    "$PY" -c 'import torch; print(f"torch {torch.__version__}, CUDA available: {torch.cuda.is_available()}")' \
+        2>/dev/null || echo "torch: not importable"
+    echo "would run: $TESTS"
+    echo "would run: $BENCH"
+    echo "would write: ${OUT:-docs/results}/gpu-check.md"
+    exit 0
 fi
-export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+# Bring only what the machine lacks, from wheels carried in $WHEELS (scripts/gpu-wheels.sh fills it).
+mapfile -t bring < <("$PY" scripts/gpu_needs.py --plan "$WHEELS")
+if [ "${#bring[@]}" -gt 0 ]; then
+    "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" \
+        "${bring[@]}" || { echo "gpu-check: installing ${bring[*]} from $WHEELS failed" >&2; exit 1; }
+    export PYTHONPATH=$SITE${PYTHONPATH:+:$PYTHONPATH}
+fi
+"$PY" scripts/gpu_needs.py --check "$WHEELS" || exit 1
+# Nothing here renders, so MUJOCO_GL is left as the machine has it.
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 "$PY" - <<'PYEOF' || exit 1
+import sys
 import torch
-assert torch.cuda.is_available(), "no CUDA device: the GPU check needs one"
+if not torch.cuda.is_available():
+    sys.exit("gpu-check: no CUDA device: the GPU check needs one")
 print(f"torch {torch.__version__}, CUDA {torch.version.cuda}, {torch.cuda.get_device_name(0)}")
 PYEOF
 out=${OUT:-docs/results}
 mkdir -p "$out" bench-gpu
 status=0
 # -o addopts= drops the project's "not slow" default so -m selects exactly the gpu tests.
-timeout 240 "$PY" -m pytest -q -p no:cacheprovider -o addopts= -m gpu tests/test_devices.py 2>&1 | tee "$out/gpu-tests.log" \
-    || status=1
-timeout 300 "$PY" benchmarks/throughput.py --device cuda --encoders mlp gru transformer gtrxl units --seeds 1 8 \
-    --num-steps 512 --repeats 1 --no-peers --no-ceiling --out bench-gpu 2>&1 | tee "$out/gpu-bench.log" || status=1
+$TESTS 2>&1 | tee "$out/gpu-tests.log" || status=1
+$BENCH 2>&1 | tee "$out/gpu-bench.log" || status=1
 {
     echo "# GPU check"
     echo
