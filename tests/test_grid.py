@@ -581,3 +581,35 @@ def test_a_job_stays_done_when_its_weights_are_pruned(tmp_path, capsys):
     (job / "eval.csv").unlink()  # without its evaluation it is not done: it trains again
     assert run_grid(grid_args(spec, out)) == 0
     assert (job / "model.pt").exists() and (job / "eval.csv").exists()
+
+
+def test_gpu_ids_index_into_an_inherited_cuda_visible_devices():
+    from sensorppo.grid.gpus import GpuError, within_inherited_mask
+
+    assert within_inherited_mask(("0", "1"), None) == ("0", "1")
+    assert within_inherited_mask(("0", "1"), "4,5") == ("4", "5")  # a Slurm allocation of GPUs 4 and 5
+    assert within_inherited_mask(("1",), "GPU-aaa,GPU-bbb") == ("GPU-bbb",)
+    assert within_inherited_mask(("GPU-bbb",), "GPU-aaa,GPU-bbb") == ("GPU-bbb",)
+    with pytest.raises(GpuError, match=r"GPU 2 does not exist under the inherited CUDA_VISIBLE_DEVICES=4,5"):
+        within_inherited_mask(("2",), "4,5")
+    with pytest.raises(GpuError, match="sees no GPU"):
+        within_inherited_mask(("0",), "")
+
+
+def test_local_jobs_inside_an_allocation_get_the_allocated_gpus(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "6,7")
+    names = ["Pendulum-v1/mlp/none/seeds-1-1", "Pendulum-v1/mlp/paper/seeds-1-1"]
+    monkeypatch.setenv(FAIL_HOOK, ",".join(names))
+    out = tmp_path / "grid"
+    run_grid(grid_args(tiny_spec(tmp_path, failures=("none", "paper")), out, workers=2, gpus=("0,1",)))
+    assert [read_record(out / n)["cuda_visible_devices"] for n in names] == ["6", "7"]
+
+
+def test_a_ray_task_without_a_gpu_refuses_a_cuda_job():
+    from sensorppo.grid.gpus import GpuError, check_ray_task_gpus
+
+    with pytest.raises(GpuError, match="num_gpus=0"):
+        check_ray_task_gpus("cuda", {"CUDA_VISIBLE_DEVICES": ""})
+    check_ray_task_gpus("cpu", {"CUDA_VISIBLE_DEVICES": ""})
+    check_ray_task_gpus("cuda", {"CUDA_VISIBLE_DEVICES": "0"})
+    check_ray_task_gpus("auto", {"CUDA_VISIBLE_DEVICES": ""})  # auto trains on the CPU there

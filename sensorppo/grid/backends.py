@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sensorppo.grid.gpus import GpuSlots
+from sensorppo.grid.gpus import GpuSlots, check_ray_task_gpus, within_inherited_mask
 from sensorppo.grid.jobs import Job, run_job
 from sensorppo.util import thread_count
 
@@ -105,7 +105,9 @@ class LocalBackend(Backend):
         self.ctx = mp.get_context("spawn")
         self.queue: deque[Job] = deque()
         self.running: dict[int, tuple[Job, mp.process.BaseProcess, str | None]] = {}
-        self.slots = GpuSlots(gpus) if gpus else None
+        # Ids index into an inherited CUDA_VISIBLE_DEVICES (a Slurm allocation, a container), not past it.
+        self.slots = (GpuSlots(within_inherited_mask(gpus, os.environ.get("CUDA_VISIBLE_DEVICES")))
+                      if gpus else None)
 
     def submit(self, jobs: list[Job]) -> None:
         self.queue.extend(jobs)
@@ -156,6 +158,12 @@ class LocalBackend(Backend):
 # ---------------------------------------------------------------- ray
 
 
+def run_ray_job(job: Job, backend: str = "ray") -> dict:
+    """A Ray task: :func:`run_job`, after checking that a job asking for CUDA was given a GPU."""
+    check_ray_task_gpus(str(job.config.get("device", "cpu")), dict(os.environ))
+    return run_job(job, backend)
+
+
 class RayBackend(Backend):
     """Ray tasks over :func:`run_job`, each declaring ``cpus_per_job`` CPUs and ``gpus_per_job`` GPUs.
 
@@ -188,7 +196,7 @@ class RayBackend(Backend):
             self._check_gpus(gpus_per_job)
         # A task whose worker dies (node lost, OOM kill) is retried and resumes from the run's checkpoint;
         # an exception raised by the job is its result (recorded as failed), not retried.
-        self.remote = ray.remote(run_job).options(num_cpus=cpus_per_job, num_gpus=gpus_per_job,
+        self.remote = ray.remote(run_ray_job).options(num_cpus=cpus_per_job, num_gpus=gpus_per_job,
                                                   max_retries=int(retries), retry_exceptions=False)
         self.refs: dict[Any, Job] = {}
 

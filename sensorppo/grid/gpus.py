@@ -70,6 +70,43 @@ def gres_gpu_count(gres: str | None) -> int | None:
     return None
 
 
+def within_inherited_mask(gpus: Sequence[str], inherited: str | None, flag: str = "--gpus") -> tuple[str, ...]:
+    """``--gpus`` ids as ``CUDA_VISIBLE_DEVICES`` values under an inherited mask.
+
+    Inside a Slurm allocation or a container, ``CUDA_VISIBLE_DEVICES`` already names the GPUs this process
+    may use (e.g. ``4,5``); a job's index ``1`` then means the second of those (``5``), never physical GPU 1.
+    UUIDs pass through when the mask lists them. Without a mask (unset) the ids are used as they are; an
+    empty mask means no GPU is visible, so any ``--gpus`` is an error.
+    """
+    if inherited is None:
+        return tuple(gpus)
+    visible = [v.strip() for v in inherited.split(",") if v.strip()]
+    if not visible:
+        raise GpuError(f"{flag} {','.join(gpus)}: CUDA_VISIBLE_DEVICES is empty here, so this process sees no "
+                       f"GPU; unset it or run where GPUs are visible")
+    out = []
+    for gpu in gpus:
+        if gpu.isdigit():
+            if int(gpu) >= len(visible):
+                raise GpuError(f"{flag} {','.join(gpus)}: GPU {gpu} does not exist under the inherited "
+                               f"CUDA_VISIBLE_DEVICES={inherited} ({len(visible)} visible: indices 0.."
+                               f"{len(visible) - 1} into that list)")
+            out.append(visible[int(gpu)])
+        elif gpu in visible:
+            out.append(gpu)
+        else:
+            raise GpuError(f"{flag}: {gpu} is not among the inherited CUDA_VISIBLE_DEVICES={inherited}")
+    return tuple(out)
+
+
+def check_ray_task_gpus(device: str, environ: dict[str, str]) -> None:
+    """A Ray task given no GPU sees ``CUDA_VISIBLE_DEVICES=""`` (recent Ray): a job that asks for CUDA
+    there gets one clear error instead of CUDA's "no device" deep inside training."""
+    if device.startswith("cuda") and environ.get("CUDA_VISIBLE_DEVICES") == "":
+        raise GpuError(f"this Ray task was given no GPU (CUDA_VISIBLE_DEVICES is empty: the task declared "
+                       f"num_gpus=0) but its device is {device!r}: pass --gpus-per-job (e.g. 1 or 0.25)")
+
+
 class GpuSlots:
     """Assigns each starting job one GPU of a list: the one running the fewest jobs, ties in list order.
 
