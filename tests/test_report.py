@@ -258,6 +258,7 @@ def test_one_seed_cells_are_not_testable():
     means = {("Hopper-v4", "mlp", "none"): 300.0, ("Hopper-v4", "gru", "none"): 100.0}
     claim = _claims(_eval_frame(means, seeds=1))[TITLE_MLP_FULL]
     assert claim.verdict == NOT_TESTABLE and claim.cases[0].effect.thin_cells == ["MLP", "GRU"]
+    assert claim.missing == "a second seed of GRU, MLP"
     assert claim.cases[0].effect.pooled_verdict == SUPPORTED  # episodes as independent would say otherwise
 
 

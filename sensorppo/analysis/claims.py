@@ -108,6 +108,16 @@ class Claim:
         return f"{self.verdict} ({self.lean})" if self.verdict == INCONCLUSIVE else self.verdict
 
     @property
+    def missing(self) -> str:
+        """What would make a claim that is not testable testable: the runs it needs, a second seed of its
+        one-seed cells, or cells whose ratios are defined."""
+        if not self.cases:
+            return self.needs
+        thin = sorted({label for c in self.cases for label in c.effect.thin_cells})
+        return (f"a second seed of {', '.join(thin)}" if thin
+                else "positive medians under full observability (the ratios are undefined)")
+
+    @property
     def count(self) -> str:
         """'k of n cases supported, c contradicted; the claim needs m' (empty for a single case)."""
         n = len(self.tested)
@@ -182,7 +192,7 @@ def _best_cases(rs: effects.Resampler, target: str, cond: str, envs: list[str]) 
         others = [k for k in cells if k != t]
         strongest = max(others, key=lambda k: cells[k].point)
         eff = effects.effect(cells, lambda v, t=t, others=others: v[t] - best_of([v[k] for k in others]),
-                             f"{t} median − best other's (on the points: {strongest})", 0.0, ABOVE)
+                             f"{t} median − best other's median ({strongest} on the points)", 0.0, ABOVE)
         cases.append(Case(env, eff, _cell_ranks(cells)))
     return cases, skipped
 

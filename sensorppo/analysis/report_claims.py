@@ -139,7 +139,7 @@ def claims_table(claims: Sequence[Claim]) -> pd.DataFrame:
     rows = []
     for cl in claims:
         base = {"claim": cl.title, "claim_verdict": cl.verdict, "lean": cl.lean if cl.verdict == INCONCLUSIVE
-                else "", "needs": cl.needs if cl.verdict == NOT_TESTABLE else ""}
+                else "", "needs": cl.missing if cl.verdict == NOT_TESTABLE else ""}
         if not cl.cases:
             rows.append(base)
         for c in cl.cases:
