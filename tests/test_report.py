@@ -127,7 +127,7 @@ def test_write_report_writes_everything(tree):
     assert any("Transformer scores the highest median" in h and h.endswith(SUPPORTED) for h in headings)
     assert any("UniTS underperforms" in h and h.endswith(NOT_TESTABLE) for h in headings)
     assert md.count("Paper: \u201c") == len(headings)  # every claim quotes the paper
-    assert "holds" not in md and "tied for best" not in md
+    assert not re.search(r": (holds|does not hold|not enough data)$", md, re.M) and "tied for best" not in md
     table = pd.read_csv(tree / "tables" / "claims.csv")
     assert set(table["claim_verdict"]) <= set(VERDICTS) and set(table["verdict"].dropna()) <= set(VERDICTS)
     text = html.read_text()
