@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
@@ -82,12 +82,14 @@ def _bound_from_given(args: BoundArgs) -> dict[str, Any]:
     missing = [flag(n) for n in ("B", "h", "L_pi", "L_Q") if getattr(args, n) is None]
     if missing:
         raise ValueError(f"without --run, give the constants {', '.join(missing)}")
-    d = n_sensors(args)
     params = failure_params(args)
+    if params is not None and params.dim is not None and args.obs_dim is None:
+        args = replace(args, obs_dim=params.dim)  # a condition file knows its sensors
+    d = n_sensors(args)
     pi_x = per_sensor("pi_x", args.pi_x, d)
     if pi_x is None:
         assert params is not None
-        pi_x = np.full(d, params.pi_x)
+        pi_x = params.availability(d) if params.heterogeneous else np.full(d, params.pi_x)
     tau, tau_info = _tau(args, params, d)
     B, h = per_sensor("B", args.B, d), per_sensor("h", args.h, d)
     gamma = 0.99 if args.gamma is None else args.gamma

@@ -62,7 +62,10 @@ def sweep_severities(
         params = severity_for_pi_x(base, float(target))
         tau_info = tau_for_mask_chain(params, obs_dim)
         tau = float(tau_info[f"tau_{tau_source}"])
-        terms = compute_bound(gamma, delta, np.full(n, params.pi_x), B, h, L_pi, L_Q, tau, n_sensors=n)
+        # Each feature's own availability (equal with shared rates); mask bits share their feature's.
+        pi_x = np.tile(params.availability(obs_dim) if params.heterogeneous else np.full(obs_dim, params.pi_x),
+                       n // obs_dim)
+        terms = compute_bound(gamma, delta, pi_x, B, h, L_pi, L_Q, tau, n_sensors=n)
         row: dict[str, Any] = {
             "pi_x": params.pi_x, "p_fail": params.p_fail, "p_group_fail": params.p_group_fail,
             "p_recover": params.p_recover, "p_group_recover": params.p_group_recover,

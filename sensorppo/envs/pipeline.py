@@ -29,7 +29,8 @@ from sensorppo.envs.fast_mujoco import make_fast_stepper
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.envs.snapshot import restore_env, snapshot_env
 from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rng
-from sensorppo.failure.faults import FaultModel, derived_fault_rng, fault_rng
+from sensorppo.failure.faults import derived_fault_rng, fault_rng
+from sensorppo.failure.group_faults import make_fault_model
 
 
 class NonFiniteError(RuntimeError):
@@ -112,8 +113,7 @@ class EnvPipeline:
         fseeds = self.seeds if failure_seeds is None else list(failure_seeds)
         self.masks = [MaskProcess(self.failure, self.obs_dim, failure_rng(s), start=failure_start) for s in fseeds]
         # The paper's zeroing needs no fault state: None keeps that path exactly as it was.
-        self.faults = (None if failure.fault.is_zero else
-                       FaultModel(failure.fault, self.k, self.obs_dim, [fault_rng(s) for s in fseeds]))
+        self.faults = make_fault_model(failure, self.k, self.obs_dim, [fault_rng(s) for s in fseeds])
         self.episode_failure_rng = episode_failure_rng
         self.episode_index = np.zeros(self.k, dtype=np.int64)  # episodes started per env
         self.obs_rms = BatchedRunningMeanStd(self.k, (self.obs_dim,))
@@ -260,8 +260,9 @@ class EnvPipeline:
         self.episode_index = np.array(d.get("episode_index", np.zeros(self.k)), dtype=np.int64)
         if self.faults is not None:
             if "faults" not in d:
+                kinds = sorted({s.kind for s in getattr(self.faults, "specs", [self.faults.spec])})
                 raise ValueError(f"the checkpoint holds no fault state, but this pipeline uses fault "
-                                 f"{self.failure.fault.kind!r}; it was saved by a run with another fault mode")
+                                 f"{'/'.join(kinds)}; it was saved by a run with another fault mode")
             self.faults.load_state_dict(d["faults"])
 
     def close(self) -> None:

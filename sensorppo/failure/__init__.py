@@ -1,5 +1,6 @@
 """Two-layer Markov sensor-failure model, its simulation, fault modes and a gymnasium wrapper."""
 
+from sensorppo.failure.condition_file import ConditionFile, read_condition_file
 from sensorppo.failure.faults import FaultModel, FaultSpec
 from sensorppo.failure.model import FailureParams
 from sensorppo.failure.presets import BASELINES, PRESETS, get_preset, preset_names, resolve_failure
@@ -9,6 +10,7 @@ from sensorppo.failure.wrapper import SensorFailure
 
 __all__ = [
     "BASELINES",
+    "ConditionFile",
     "OVERRIDE_NAMES",
     "PRESETS",
     "FailureSettings",
@@ -22,5 +24,6 @@ __all__ = [
     "get_preset",
     "parse_condition",
     "preset_names",
+    "read_condition_file",
     "resolve_failure",
 ]

@@ -21,67 +21,18 @@ Conventions for degenerate layers:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.stats import binom
 
+from sensorppo.failure import features, mixing
 from sensorppo.failure.faults import FaultSpec
+from sensorppo.failure.mixing import two_state_pi as _two_state_pi
 
 GroupsSpec = int | tuple[tuple[int, ...], ...]
 
 _PROB_FIELDS = ("p_fail", "p_recover", "p_group_fail", "p_group_recover")
-
-
-def _two_state_pi(p_fail: float, p_recover: float) -> float:
-    """Stationary up-probability of a two-state chain (1 when it cannot fail)."""
-    if p_fail == 0.0:
-        return 1.0
-    return p_recover / (p_fail + p_recover)
-
-
-@dataclass(frozen=True)
-class _Layer:
-    """One block of identical two-state chains: its stationary law and its decay factor."""
-
-    pi: float
-    lam: float  # 1 - gap: P(up at t | start) - pi decays as lam**t
-    starts: str  # "both" | "up" | "down": start states inside the chain's recurrent part
-
-    @classmethod
-    def of(cls, p_fail: float, p_recover: float) -> _Layer:
-        gap = p_fail + p_recover
-        if gap == 0.0 or (p_fail > 0.0 and p_recover > 0.0):
-            starts = "both"
-        elif p_fail == 0.0:
-            starts = "up"  # down is transient and never used as a start
-        else:
-            starts = "down"  # p_recover == 0: down is absorbing
-        return cls(pi=_two_state_pi(p_fail, p_recover), lam=1.0 - gap, starts=starts)
-
-    def never_mixes(self) -> bool:
-        """True for a frozen (gap 0) or periodic (gap 2) layer that has both states as starts."""
-        return self.starts == "both" and abs(self.lam) >= 1.0
-
-    def up_counts(self, n: int) -> range:
-        """Numbers of chains that may start up, out of ``n``."""
-        if self.starts == "up":
-            return range(n, n + 1)
-        if self.starts == "down":
-            return range(0, 1)
-        return range(0, n + 1)
-
-    def block_pmfs(self, k: int, n: int, t: int) -> tuple[np.ndarray, np.ndarray]:
-        """Joint pmf of (up-count among the k started up, up-count among the n-k started down) at time t,
-        and the same under the stationary law; both shaped ``[k+1, n-k+1]``."""
-        decay = self.lam**t
-        p_up = min(max(self.pi + (1.0 - self.pi) * decay, 0.0), 1.0)
-        p_down = min(max(self.pi - self.pi * decay, 0.0), 1.0)
-        up_idx, down_idx = np.arange(k + 1), np.arange(n - k + 1)
-        law = np.outer(binom.pmf(up_idx, k, p_up), binom.pmf(down_idx, n - k, p_down))
-        stat = np.outer(binom.pmf(up_idx, k, self.pi), binom.pmf(down_idx, n - k, self.pi))
-        return law, stat
 
 
 @dataclass(frozen=True)
@@ -98,6 +49,14 @@ class FailureParams:
     (:mod:`sensorppo.failure.faults`); it changes no closed form. The scalar closed forms (``pi_x``, the
     effective rates, the outage means) are those of a feature that is not hidden; :meth:`availability`
     gives the per-feature ``pi_x`` (0 for hidden features).
+
+    Sensors and groups that fail at their own rates (:mod:`sensorppo.failure.features`): ``sensor_rates``
+    lists ``(feature, p_fail, p_recover)`` exceptions to the shared sensor pair, ``group_rates`` lists
+    ``(group, p_group_fail, p_group_recover)``, ``group_faults`` lists ``(group, FaultSpec)``. Such a model
+    needs its number of features (explicit groups or ``names``); its scalar closed forms are the means of
+    the per-feature ones over the observed features (:meth:`per_feature` lists them). ``names`` and
+    ``group_names`` label features and groups; ``label`` says where the model came from (a file), for
+    messages.
     """
 
     p_fail: float
@@ -107,9 +66,19 @@ class FailureParams:
     groups: GroupsSpec = 3
     hidden: tuple[int, ...] = ()
     fault: FaultSpec = FaultSpec()
+    sensor_rates: tuple[tuple[int, float, float], ...] = ()
+    group_rates: tuple[tuple[int, float, float], ...] = ()
+    group_faults: tuple[tuple[int, FaultSpec], ...] = ()
+    names: tuple[str, ...] = ()
+    group_names: tuple[str, ...] = ()
+    label: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
         self._check_hidden_and_fault()
+        self._check_groups_and_probs()
+        self._check_features()
+
+    def _check_groups_and_probs(self) -> None:
         for name in _PROB_FIELDS:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
@@ -144,6 +113,26 @@ class FailureParams:
                 seen.add(i)
         object.__setattr__(self, "groups", lists)
 
+    def _check_features(self) -> None:
+        """Names, per-feature and per-group exceptions: shapes, ranges and the known number of features."""
+        names, group_names = tuple(str(n) for n in self.names), tuple(str(n) for n in self.group_names)
+        object.__setattr__(self, "names", names)
+        object.__setattr__(self, "group_names", group_names)
+        dim = self.dim
+        if names and not isinstance(self.groups, int) and len(names) != sum(len(g) for g in self.groups):
+            raise ValueError(f"{len(names)} names for {sum(len(g) for g in self.groups)} grouped features")
+        if len(set(names)) != len(names):
+            raise ValueError(f"feature names must be distinct, got {list(names)}")
+        if group_names and len(group_names) != self.n_groups:
+            raise ValueError(f"{len(group_names)} group names for {self.n_groups} groups")
+        if (self.sensor_rates or self.group_rates) and dim is None:
+            raise ValueError("per-sensor or per-group rates need the number of features: give explicit groups "
+                             "or names")
+        object.__setattr__(self, "sensor_rates", features.normalise_rates(self.sensor_rates, dim, "sensor_rates"))
+        object.__setattr__(self, "group_rates",
+                           features.normalise_rates(self.group_rates, self.n_groups, "group_rates"))
+        object.__setattr__(self, "group_faults", features.normalise_faults(self.group_faults, self.n_groups))
+
     def _check_hidden_and_fault(self) -> None:
         try:
             hidden = tuple(sorted({int(i) for i in self.hidden}))
@@ -162,12 +151,46 @@ class FailureParams:
         """Number of groups G."""
         return self.groups if isinstance(self.groups, int) else len(self.groups)
 
+    @property
+    def dim(self) -> int | None:
+        """The number of features when the model fixes it (names or explicit groups), else None."""
+        if self.names:
+            return len(self.names)
+        return None if isinstance(self.groups, int) else sum(len(g) for g in self.groups)
+
+    @property
+    def heterogeneous(self) -> bool:
+        """Whether some sensor or group has rates of its own."""
+        return bool(self.sensor_rates or self.group_rates)
+
+    @property
+    def zeroes_faults(self) -> bool:
+        """Whether every failed feature reads 0 (the paper's model): the fault of every group is zero."""
+        return self.fault.is_zero and all(spec.is_zero for _, spec in self.group_faults)
+
+    def sensor_arrays(self, obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
+        """Each feature's sensor-chain (p_fail, p_recover), arrays of length ``obs_dim``."""
+        return features.sensor_arrays(self, obs_dim)
+
+    def group_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each group's (p_group_fail, p_group_recover), arrays of length G."""
+        return features.group_arrays(self)
+
+    def per_feature(self, obs_dim: int) -> list[dict[str, Any]]:
+        """Each feature's name, group, fault and closed forms (the paper's model with its own rates)."""
+        return features.per_feature(self, obs_dim)
+
     def group_index(self, obs_dim: int) -> np.ndarray:
         """Group of each feature: an int array of length ``obs_dim`` with values in ``0..G-1``.
 
         Also checks the hidden features against ``obs_dim``."""
         if obs_dim < 1:
             raise ValueError(f"obs_dim must be >= 1, got {obs_dim}")
+        if (self.names or self.label) and self.dim is not None and obs_dim != self.dim:
+            where = f"the failure condition {self.label}" if self.label else "this failure model"
+            listed = f" ({', '.join(self.names)})" if self.names else ""
+            raise ValueError(f"{where} describes {self.dim} sensors{listed}, but the observation has {obs_dim} "
+                             "features")
         if self.hidden and self.hidden[-1] >= obs_dim:
             raise ValueError(f"hidden feature {self.hidden[-1]} is out of range for an observation of "
                              f"{obs_dim} features (indices 0..{obs_dim - 1})")
@@ -204,31 +227,45 @@ class FailureParams:
 
     def availability(self, obs_dim: int) -> np.ndarray:
         """Per-feature stationary availability: ``pi_x`` for observed features, 0 for hidden ones."""
-        return np.where(self.observed(obs_dim), self.pi_x, 0.0)
+        if not self.heterogeneous:
+            return np.where(self.observed(obs_dim), self.pi_x, 0.0)
+        pi_z = features.stationary_up(*self.sensor_arrays(obs_dim))
+        pi_y = features.stationary_up(*self.group_arrays())[self.group_index(obs_dim)]
+        return np.where(self.observed(obs_dim), pi_z * pi_y, 0.0)
 
     @property
     def pi_z(self) -> float:
         """Stationary up-probability of one sensor, p_recover / (p_fail + p_recover)."""
+        if self.heterogeneous:
+            return features.feature_mean(self, "pi_z")
         return _two_state_pi(self.p_fail, self.p_recover)
 
     @property
     def pi_y(self) -> float:
         """Stationary up-probability of one group."""
+        if self.heterogeneous:
+            return features.feature_mean(self, "pi_y")
         return _two_state_pi(self.p_group_fail, self.p_group_recover)
 
     @property
     def pi_x(self) -> float:
         """Stationary availability of a feature, pi_z * pi_y (the layers are independent)."""
+        if self.heterogeneous:
+            return features.feature_mean(self, "pi_x")
         return self.pi_z * self.pi_y
 
     @property
     def p_fail_eff(self) -> float:
         """Paper eq. (1): 1 - (1 - p_fail)(1 - p_group_fail); exact P(x_{t+1}=0 | x_t=1)."""
+        if self.heterogeneous:
+            return features.feature_mean(self, "p_fail_eff")
         return 1.0 - (1.0 - self.p_fail) * (1.0 - self.p_group_fail)
 
     @property
     def p_recover_eff(self) -> float:
         """Paper eq. (2): p_recover * p_group_recover (an approximation; see ``p_recover_stationary``)."""
+        if self.heterogeneous:
+            return features.feature_mean(self, "p_recover_eff")
         return self.p_recover * self.p_group_recover
 
     @property
@@ -238,6 +275,8 @@ class FailureParams:
         The feature's down-runs are not geometric (x is not Markov), but by renewal-reward their mean
         length is exactly ``1 / p_recover_stationary``. Undefined (NaN) when features never fail.
         """
+        if self.heterogeneous:
+            return features.feature_mean(self, "p_recover_stationary")
         if self.pi_x >= 1.0:
             return math.nan
         return self.pi_x * self.p_fail_eff / (1.0 - self.pi_x)
@@ -245,19 +284,27 @@ class FailureParams:
     @property
     def mean_outage(self) -> float:
         """Mean length in steps of a feature's outage under the stationary law (NaN if none occur)."""
+        if self.heterogeneous:
+            return features.feature_mean(self, "mean_outage")
         rate = self.p_recover_stationary
         return math.nan if math.isnan(rate) else (math.inf if rate == 0.0 else 1.0 / rate)
 
     @property
     def gap_sensor(self) -> float:
         """Spectral gap of the sensor chain, p_fail + p_recover (1 minus its second eigenvalue 1 - gap); the
-        chain's distance from stationarity contracts by |1 - gap| per step."""
+        chain's distance from stationarity contracts by |1 - gap| per step. With per-sensor rates, the
+        smallest over the sensors."""
+        if self.sensor_rates:
+            return float(np.min(np.add(*self.sensor_arrays(self.dim))))
         return self.p_fail + self.p_recover
 
     @property
     def gap_group(self) -> float:
         """Spectral gap of the group chain, p_group_fail + p_group_recover (1 minus its second eigenvalue
-        1 - gap); the chain's distance from stationarity contracts by |1 - gap| per step."""
+        1 - gap); the chain's distance from stationarity contracts by |1 - gap| per step. With per-group
+        rates, the smallest over the groups."""
+        if self.group_rates:
+            return float(np.min(np.add(*self.group_arrays())))
         return self.p_group_fail + self.p_group_recover
 
     @property
@@ -273,59 +320,34 @@ class FailureParams:
 
     # ----- exact mixing ----------------------------------------------------------------------------------
 
-    def _layers(self, obs_dim: int) -> tuple[int, int, _Layer, _Layer]:
+    def _classes(self, obs_dim: int) -> mixing.Classes:
         self.group_index(obs_dim)  # validates obs_dim against the groups
-        return (obs_dim, self.n_groups, _Layer.of(self.p_fail, self.p_recover),
-                _Layer.of(self.p_group_fail, self.p_group_recover))
+        return mixing.classes_of(np.stack(self.sensor_arrays(obs_dim), axis=1),
+                                 np.stack(self.group_arrays(), axis=1))
+
+    def mixing_is_exact(self, obs_dim: int) -> bool:
+        """Whether the mixing numbers are exact (always with shared rates) rather than the union bound
+        (:mod:`sensorppo.failure.mixing`, many distinct per-sensor rates)."""
+        return mixing.is_exact(self._classes(obs_dim))
 
     def mask_chain_tv(self, obs_dim: int, t: int) -> float:
         """Worst-start total-variation distance of the chain (z, y) from its stationary law after t steps.
 
-        A start is summarised by (k sensors up, m groups up); the law at time t is then a product of four
-        i.i.d. Bernoulli blocks, and the likelihood ratio against the stationary product depends only on
-        the up-count in each block, so the TV equals that of the count vectors (sums over count tuples).
+        A start is summarised by (k sensors up, m groups up) per class of identical chains; the law at time
+        t is then a product of i.i.d. Bernoulli blocks, and the likelihood ratio against the stationary
+        product depends only on the up-count in each block, so the TV equals that of the count vectors
+        (sums over count tuples; :mod:`sensorppo.failure.mixing`).
         """
-        if t < 0:
-            raise ValueError(f"t must be >= 0, got {t}")
-        d, n_groups, sensors, groups = self._layers(obs_dim)
-        sensor_blocks = [sensors.block_pmfs(k, d, t) for k in sensors.up_counts(d)]
-        worst = 0.0
-        for m in groups.up_counts(n_groups):
-            g_law, g_stat = groups.block_pmfs(m, n_groups, t)
-            for s_law, s_stat in sensor_blocks:
-                diff = np.multiply.outer(s_law, g_law) - np.multiply.outer(s_stat, g_stat)
-                worst = max(worst, 0.5 * float(np.abs(diff).sum()))
-        return min(worst, 1.0)
+        return mixing.chain_tv(self._classes(obs_dim), t)
 
     def exact_mixing_time(self, obs_dim: int, eps: float = 1 / 8) -> int | float:
         """Exact t_mix(eps) = min t with worst-start TV <= eps of the chain generating the mask.
 
         Returns ``math.inf`` when a layer never mixes (gap 0 or gap 2) and 0 when no feature can ever
-        fail. The mask is a function of the chain, so this also bounds the mask's mixing time.
+        fail. The mask is a function of the chain, so this also bounds the mask's mixing time. With many
+        distinct per-sensor rates it is the union bound's (an upper bound; :meth:`mixing_is_exact`).
         """
-        if not 0.0 < eps < 1.0:
-            raise ValueError(f"eps must be in (0, 1), got {eps}")
-        d, n_groups, sensors, groups = self._layers(obs_dim)
-        if sensors.never_mixes() or groups.never_mixes():
-            return math.inf
-        # Union bound: TV(t) <= (d + G) * max|lam|**t, which brackets the answer for a bisection
-        # (the worst-start TV of any chain is non-increasing in t).
-        # Layers restricted to one state are already stationary and do not slow mixing.
-        lam = max((abs(layer.lam) for layer in (sensors, groups) if layer.starts == "both"), default=0.0)
-        if lam == 0.0:
-            hi = 1
-        else:
-            hi = max(1, math.ceil(math.log((d + n_groups) / eps) / -math.log(lam)))
-        if self.mask_chain_tv(obs_dim, 0) <= eps:
-            return 0
-        lo = 0  # invariant: tv(lo) > eps >= tv(hi)
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if self.mask_chain_tv(obs_dim, mid) <= eps:
-                hi = mid
-            else:
-                lo = mid
-        return hi
+        return mixing.mixing_time(self._classes(obs_dim), eps)
 
     # ----- summary ---------------------------------------------------------------------------------------
 
@@ -372,4 +394,4 @@ class FailureParams:
                 out["availability_mean"] = float(self.availability(obs_dim).mean())
             out["t_mix_1/4"] = self.exact_mixing_time(obs_dim, 0.25)
             out["t_mix_1/8"] = self.exact_mixing_time(obs_dim, 0.125)
-        return out
+        return {**out, **features.describe_features(self, obs_dim)}

@@ -12,8 +12,11 @@ layer never fails (``iid-dropout``, ``flicker``): then ``x`` itself is a two-sta
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
+from sensorppo.failure.features import feature_models
 from sensorppo.failure.model import FailureParams
 
 
@@ -25,10 +28,14 @@ def _two_state(p_fail: float, p_recover: float) -> np.ndarray:
 def outage_length_pmf(params: FailureParams, n_max: int) -> np.ndarray:
     """Exact ``P(L = n)`` for ``n = 1..n_max`` of an observed feature's outage (stationary regime).
 
-    All zeros when outages never start (``p_fail_eff = 0``); the tail beyond ``n_max`` is left out.
+    All zeros when outages never start (``p_fail_eff = 0``); the tail beyond ``n_max`` is left out. With
+    rates per sensor or group: the law of an outage drawn from all the observed features' outages, the
+    mixture of each feature's law weighted by how often its outages start (:func:`feature_mixture`).
     """
     if n_max < 1:
         raise ValueError(f"n_max must be >= 1, got {n_max}")
+    if params.heterogeneous:
+        return feature_mixture(params, lambda m: outage_length_pmf(m, n_max))
     if params.p_fail_eff == 0.0:
         return np.zeros(n_max)
     # Joint chain over (z, y) in the order (0,0), (0,1), (1,0), (1,1): kron of the two layers.
@@ -43,6 +50,18 @@ def outage_length_pmf(params: FailureParams, n_max: int) -> np.ndarray:
         out[n] = state @ exit_
         state = state @ q
     return out
+
+
+def feature_mixture(params: FailureParams, law: Callable[[FailureParams], np.ndarray]) -> np.ndarray:
+    """``sum_i w_i law(model_i)`` over the observed features, ``w_i`` proportional to the rate at which
+    feature ``i``'s outages start in the stationary regime, ``pi_x,i * p_fail_eff,i``."""
+    assert params.dim is not None  # a model with per-feature rates knows its features
+    keep = params.observed(params.dim)
+    models = [m for m, k in zip(feature_models(params, params.dim), keep, strict=True) if k]
+    weights = np.array([m.pi_x * m.p_fail_eff for m in models])
+    if not models or weights.sum() == 0.0:
+        return np.zeros_like(law(models[0] if models else params))
+    return np.einsum("i,in->n", weights / weights.sum(), np.stack([law(m) for m in models]))
 
 
 def geometric_pmf(p: float, n_max: int) -> np.ndarray:
@@ -68,4 +87,4 @@ def outage_lengths(masks: np.ndarray, features: np.ndarray | None = None) -> np.
     return np.concatenate(lengths) if lengths else np.zeros(0, dtype=np.int64)
 
 
-__all__ = ["geometric_pmf", "outage_length_pmf", "outage_lengths"]
+__all__ = ["feature_mixture", "geometric_pmf", "outage_length_pmf", "outage_lengths"]

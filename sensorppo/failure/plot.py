@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from sensorppo.failure.model import FailureParams
-from sensorppo.failure.outages import geometric_pmf, outage_length_pmf, outage_lengths
+from sensorppo.failure.outages import feature_mixture, geometric_pmf, outage_length_pmf, outage_lengths
 from sensorppo.failure.process import MaskProcess, failure_rng
 
 
@@ -39,13 +39,14 @@ def _heatmap(ax, params: FailureParams, masks: np.ndarray) -> None:
     ax.imshow(masks[:, order].T, aspect="auto", interpolation="nearest", vmin=0, vmax=1,
               cmap=ListedColormap(["#c0392b", "#eeeeee"]))
     hidden = set(params.hidden)
-    ax.set_yticks(range(d), [f"{i}{' (hidden)' if i in hidden else ''}" for i in order], fontsize=6)
+    label = [params.names[i] if params.names else str(i) for i in range(d)]
+    ax.set_yticks(range(d), [f"{label[i]}{' (hidden)' if i in hidden else ''}" for i in order], fontsize=6)
     for row in np.flatnonzero(np.diff(groups[order])) + 0.5:
         ax.axhline(row, color="black", lw=1.2)
     for j in range(params.n_groups):
         rows = np.flatnonzero(groups[order] == j)
-        ax.text(1.005, 1 - (rows.mean() + 0.5) / d, f"group {j}", transform=ax.transAxes, fontsize=7,
-                va="center")
+        name = params.group_names[j] if params.group_names else f"group {j}"
+        ax.text(1.005, 1 - (rows.mean() + 0.5) / d, name, transform=ax.transAxes, fontsize=7, va="center")
     ax.set_xlabel("step")
     ax.set_ylabel("feature (by group)")
     ax.set_title(f"one episode's mask ({masks.shape[0]} steps; red: down), availability "
@@ -67,7 +68,10 @@ def _histogram(ax, params: FailureParams, masks: np.ndarray) -> None:
     ax.plot(n, outage_length_pmf(params, n_max), "o-", color="#2c3e50", ms=3,
             label=f"exact (chain), mean {params.mean_outage:.2f}")
     p_eff = params.p_recover_eff
-    if p_eff > 0:
+    if params.heterogeneous:  # each feature's eq. 2 law, mixed as the exact laws are
+        ax.plot(n, feature_mixture(params, lambda m: geometric_pmf(m.p_recover_eff, n_max)), "--",
+                color="#e67e22", label="geometric, eq. 2 per feature, mixed")
+    elif p_eff > 0:
         ax.plot(n, geometric_pmf(p_eff, n_max), "--", color="#e67e22",
                 label=f"geometric, eq. 2 (p = {p_eff:.3f}), mean {1 / p_eff:.2f}")
     ax.set_yscale("log")

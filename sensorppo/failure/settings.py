@@ -10,6 +10,8 @@ A *failure condition* is ``PRESET[+MODIFIER...]`` (:func:`parse_condition`): a p
 fault modifier (``hold``, ``noise``, ``drift``) and the visibility modifier ``hidden`` (the 0/1 mask is not
 appended), e.g. ``paper``, ``paper+hold``, ``paper+drift+hidden``. Conditions are accepted wherever a preset
 name is: ``TrainConfig.failure``, ``sensorppo evaluate --failure``, grid specs, the wrapper's ``preset``.
+The preset may be a condition file, a path ending in ``.toml`` (:mod:`sensorppo.failure.condition_file`):
+its content is read once into :attr:`FailureSettings.file` and travels with the settings from then on.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple
+from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
+import tyro
 
+from sensorppo.failure.condition_file import ConditionFile, is_condition_file, read_condition_file
 from sensorppo.failure.faults import DRIFT_KINDS, FAULT_KINDS, FaultSpec
 from sensorppo.failure.layouts import STATIC_PRESETS, static_hidden
 from sensorppo.failure.model import FailureParams, GroupsSpec
@@ -51,7 +55,8 @@ def parse_condition(name: str) -> Condition:
         raise ValueError(f"a failure condition must be a non-empty string such as 'paper' or 'paper+hold', "
                          f"got {name!r}")
     preset, *modifiers = name.split("+")
-    check_preset_name(preset)
+    if not is_condition_file(preset):  # a file is read where the settings are built, not here
+        check_preset_name(preset)
     known = (*FAULT_MODIFIERS, HIDDEN_MODIFIER)
     for mod in modifiers:
         if mod == UNANNOUNCED_MODIFIER:
@@ -106,8 +111,9 @@ class FailureSettings:
     """Override the preset's group failure probability."""
     p_group_recover: float | None = None
     """Override the preset's group recovery probability."""
-    groups: int | None = None
-    """Override the number of sensor groups (contiguous split of the observation)."""
+    groups: int | str | None = None
+    """Override the sensor groups: a number (contiguous split of the observation) or explicit index lists,
+    groups separated by ';' (e.g. "0,1,2;3,4,5")."""
     start: Literal["stationary", "all_up"] = "stationary"
     """Failure-chain state at each episode start: a stationary draw, or every sensor up."""
     env: str | None = field(default=None, compare=False)
@@ -124,8 +130,27 @@ class FailureSettings:
     """drift: clear the bias when the sensor recovers (False: keep it for the next fault)."""
     mask_visible: bool = True
     """Append the 0/1 mask to the observation (False: the policy sees the features only)."""
+    file: Annotated[ConditionFile | None, tyro.conf.Suppress] = None
+    """A condition file's content (read from ``preset`` when that is a path ending in .toml and this is
+    not given; given, e.g. from a run's record, the file is not read)."""
 
     def __post_init__(self) -> None:
+        self._check_file()
+        self._check_fields()
+
+    def _check_file(self) -> None:
+        preset = self.preset.split("+")[0] if isinstance(self.preset, str) else self.preset
+        if not is_condition_file(preset):
+            object.__setattr__(self, "file", None)  # the content belongs to its file condition only
+            return
+        if self.file is None or self.file.source != preset:
+            object.__setattr__(self, "file", read_condition_file(preset))
+        given = [name for name in OVERRIDE_NAMES if getattr(self, name) is not None]
+        if given:
+            raise ValueError(f"failure condition {preset} is a file, which sets its own rates and groups; "
+                             f"edit the file instead of overriding {', '.join(given)}")
+
+    def _check_fields(self) -> None:
         cond = parse_condition(self.preset)  # unknown names are rejected with the list of known ones
         if cond.fault is not None:
             if self.fault not in ("zero", cond.fault):
@@ -139,8 +164,8 @@ class FailureSettings:
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [0, 1], got {v!r}")
-        if self.groups is not None and (not isinstance(self.groups, int) or self.groups < 1):
-            raise ValueError(f"groups must be an integer >= 1, got {self.groups!r}")
+        if self.groups is not None:
+            parse_groups(self.groups)
         if self.start not in START_MODES:
             raise ValueError(f"start must be one of {', '.join(START_MODES)}, got {self.start!r}")
         if not isinstance(self.mask_visible, bool | np.bool_):
@@ -162,8 +187,11 @@ class FailureSettings:
         return "+".join([self.preset, *mods])
 
     def overrides(self) -> dict[str, Any]:
-        """The overrides that are set, by name."""
-        return {name: getattr(self, name) for name in OVERRIDE_NAMES if getattr(self, name) is not None}
+        """The overrides that are set, by name (groups as a count or index lists)."""
+        out = {name: getattr(self, name) for name in OVERRIDE_NAMES if getattr(self, name) is not None}
+        if "groups" in out:
+            out["groups"] = parse_groups(out["groups"])
+        return out
 
     def resolve(self, obs_dim: int | None = None) -> FailureParams:
         """The preset's parameters with the overrides and the fault applied (and validated).
@@ -171,8 +199,12 @@ class FailureSettings:
         ``obs_dim`` matters only to the static presets, for an observation with extra features (Ant-v4
         with contact forces); by default they use the env's default observation.
         """
-        params = resolve_params(get_preset(self.preset, self.env, obs_dim), self.overrides())
         spec = self.fault_spec
+        if self.file is not None:
+            params = self.file.params()
+            # A fault asked for by name (+hold, --fault) replaces the file's modes in every group.
+            return params if spec.is_zero else dataclasses.replace(params, fault=spec, group_faults=())
+        params = resolve_params(get_preset(self.preset, self.env, obs_dim), self.overrides())
         return params if spec.is_zero else dataclasses.replace(params, fault=spec)
 
     def under(self, condition: str) -> FailureSettings:
@@ -186,10 +218,12 @@ class FailureSettings:
         if cond.mask_visible is False and self.mask_visible:
             raise ValueError(f"condition {condition!r} hides the mask, but this policy was trained with the mask "
                              "visible (its input has the mask bits); give a condition without +hidden")
-        return FailureSettings(preset=cond.preset, groups=self.groups, start=self.start, env=self.env,
+        file = self.file if cond.preset == self.preset else None  # the trained file's recorded content
+        groups = None if is_condition_file(cond.preset) else self.groups
+        return FailureSettings(preset=cond.preset, groups=groups, start=self.start, env=self.env,
                                fault=cond.fault or "zero", fault_scale=self.fault_scale,
                                drift_kind=self.drift_kind, drift_reset=self.drift_reset,
-                               mask_visible=self.mask_visible)
+                               mask_visible=self.mask_visible, file=file)
 
 
 FAULT_NAMES: tuple[str, ...] = ("fault", "fault_scale", "drift_kind", "drift_reset")
@@ -197,8 +231,37 @@ FAULT_NAMES: tuple[str, ...] = ("fault", "fault_scale", "drift_kind", "drift_res
 
 OVERRIDE_NAMES: tuple[str, ...] = tuple(
     f.name for f in dataclasses.fields(FailureSettings)
-    if f.name not in ("preset", "start", "env", *FAULT_NAMES, "mask_visible"))
+    if f.name not in ("preset", "start", "env", *FAULT_NAMES, "mask_visible", "file"))
 """The fields that override a preset's parameters, in order."""
+
+
+def parse_groups(value: int | str | GroupsSpec) -> GroupsSpec:
+    """Groups as a count or explicit index lists: ``3``, ``"3"``, ``"0,1,2;3,4,5"`` or lists of indices.
+
+    The lists must be disjoint; that they cover the observation is checked where its size is known.
+    """
+    how = "give a count (3) or index lists, groups separated by ';' (\"0,1,2;3,4,5\")"
+    if isinstance(value, bool):
+        raise ValueError(f"groups must be an integer >= 1 or index lists; {how}, got {value!r}")
+    if isinstance(value, int | np.integer):
+        if value < 1:
+            raise ValueError(f"groups must be an integer >= 1, got {value!r}")
+        return int(value)
+    if isinstance(value, str):
+        text = value.strip()
+        if text.isdigit():
+            return parse_groups(int(text))
+        try:
+            lists = tuple(tuple(int(i) for i in part.split(",")) for part in text.split(";"))
+        except ValueError:
+            raise ValueError(f"groups {value!r}: not a count or index lists; {how}") from None
+    else:
+        lists = value  # already lists (the Python API)
+    try:
+        checked = FailureParams(0.0, 1.0, 0.0, 1.0, groups=lists).groups  # disjoint, non-negative, non-empty
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"groups {value!r}: {err}; {how}") from None
+    return checked
 
 
 def resolve_params(base: FailureParams, overrides: dict[str, Any]) -> FailureParams:
@@ -207,6 +270,12 @@ def resolve_params(base: FailureParams, overrides: dict[str, Any]) -> FailurePar
     if unknown:
         raise ValueError(f"unknown failure overrides {sorted(unknown)}; known: {', '.join(OVERRIDE_NAMES)}")
     given = {k: v for k, v in overrides.items() if v is not None}
+    if "groups" in given:
+        given["groups"] = parse_groups(given["groups"])
+    if given and (base.heterogeneous or base.names):
+        where = f" of {base.label}" if base.label else ""
+        raise ValueError(f"the failure model{where} has named sensors or rates per sensor or group; overriding "
+                         f"{', '.join(sorted(given))} would not reach them: change the model itself")
     return dataclasses.replace(base, **given) if given else base
 
 
@@ -239,4 +308,4 @@ def describe_settings(settings: FailureSettings) -> str:
 __all__ = ["DRIFT_KINDS", "FAULT_KINDS", "FAULT_MODIFIERS", "FAULT_NAMES", "HIDDEN_MODIFIER", "OVERRIDE_NAMES",
            "UNANNOUNCED_MODIFIER",
            "Condition", "FailureSettings", "GroupsSpec", "apply_mask", "describe_settings", "parse_condition",
-           "resolve_mask_visible", "resolve_params"]
+           "parse_groups", "resolve_mask_visible", "resolve_params"]

@@ -4,20 +4,25 @@ evaluation's robustness curves.
 A severity scales both failure probabilities (``p_fail`` and ``p_group_fail``) of a base failure model
 by a factor s >= 0 (each capped at 1); the recovery probabilities, the groups, the hidden features and
 the fault mode stay fixed. s = 0 is the failure-free model (pi_x = 1). pi_x decreases in s, so the s of
-a requested pi_x is found by bisection (:func:`severity_for_pi_x`).
+a requested pi_x is found by bisection (:func:`severity_for_pi_x`). A model with rates per sensor or group
+scales every failure probability by s, and its pi_x is the mean availability of its observed features.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 
+from sensorppo.failure.features import failure_probabilities, scale_failures
 from sensorppo.failure.model import FailureParams
 
 
 def scaled_failure(base: FailureParams, scale: float) -> FailureParams:
-    """``base`` with p_fail and p_group_fail multiplied by ``scale`` (capped at 1)."""
+    """``base`` with p_fail and p_group_fail multiplied by ``scale`` (capped at 1); with rates per sensor or
+    group, every failure probability (:func:`sensorppo.failure.features.scale_failures`)."""
     if not scale >= 0.0:
         raise ValueError(f"scale must be >= 0, got {scale}")
+    if base.heterogeneous:
+        return scale_failures(base, scale)
     return replace(base, p_fail=min(1.0, base.p_fail * scale),
                    p_group_fail=min(1.0, base.p_group_fail * scale))
 
@@ -32,7 +37,7 @@ def severity_for_pi_x(base: FailureParams, target: float, tol: float = 1e-10) ->
         raise ValueError(f"target pi_x must be in (0, 1], got {target}")
     if target == 1.0:
         return scaled_failure(base, 0.0)
-    rates = [p for p in (base.p_fail, base.p_group_fail) if p > 0.0]
+    rates = [p for p in failure_probabilities(base) if p > 0.0]
     if not rates:
         raise ValueError("the base failure model never fails (p_fail = p_group_fail = 0); nothing to scale")
     hi = 1.0 / min(rates)  # every nonzero failure probability reaches 1 here

@@ -11,7 +11,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sensorppo.failure.faults import FaultModel, fault_rng
+from sensorppo.failure.faults import fault_rng
+from sensorppo.failure.group_faults import feature_faults, make_fault_model
 from sensorppo.failure.model import FailureParams, GroupsSpec
 from sensorppo.failure.process import MaskProcess, failure_rng
 from sensorppo.failure.settings import (
@@ -106,13 +107,13 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
         self.fill_value = float(fill_value)
         # Placeholder generators; replaced at the first reset (seeded or derived from the env).
         self.process = MaskProcess(self.params, self.obs_dim, failure_rng(0), start=start)
-        spec = self.params.fault
-        self.faults = None if spec.is_zero else FaultModel(spec, 1, self.obs_dim, [fault_rng(0)], self.fill_value)
+        self.faults = make_fault_model(self.params, 1, self.obs_dim, [fault_rng(0)], self.fill_value)
         self._rng_ready = False
 
         low = np.minimum(space.low.astype(np.float64), self.fill_value)
         high = np.maximum(space.high.astype(np.float64), self.fill_value)
-        if spec.kind in ("noise", "drift"):  # a reading plus noise or bias can leave the env's bounds
+        if any(s.kind in ("noise", "drift") for s in feature_faults(self.params, self.obs_dim)):
+            # a reading plus noise or bias can leave the env's bounds
             low, high = np.full(self.obs_dim, -np.inf), np.full(self.obs_dim, np.inf)
         if self.append_mask:
             low = np.concatenate([low, np.zeros(self.obs_dim)])
