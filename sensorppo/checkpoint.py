@@ -4,6 +4,13 @@ A checkpoint holds everything needed to continue exactly: parameters, optimizer 
 statistics, env simulator states, failure-chain states, every random generator, the iteration and step,
 the pending observation and the encoder's carried state. ``model.pt`` (the final model) has the same
 format, so evaluation can load either.
+
+Loading a file never runs code from it: every file is read with ``torch.load(weights_only=True)``, whose
+unpickler builds tensors and plain containers only. Files of this format hold nothing else (numpy values
+are stored as tensors); files of format 2 and 1 also hold numpy arrays, scalars and dtypes, which are
+allowed by exact name and nothing more. A file asking for any other type is refused with one line naming
+it; ``trust=True`` (``--trust-checkpoint``) loads it with the full unpickler, which runs whatever code the
+file holds: only for files whose origin you trust. docs/security.md.
 """
 
 from __future__ import annotations
@@ -12,7 +19,10 @@ import dataclasses
 import hashlib
 import io
 import os
+import pickle
+import re
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,19 +33,81 @@ import torch
 from sensorppo.agent import Agent
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, to_cpu
+from sensorppo.rundir import CHECKPOINTS, LAST, MODEL, PREVIOUS
 from sensorppo.util import atomic_write
 
-FORMAT_VERSION = 2
-"""2: a header with the payload's length and SHA-256 before the ``torch.save`` bytes. 1: bare ``torch.save``
-(still read, without an integrity check)."""
+FORMAT_VERSION = 3
+"""3: numpy values stored as tensors, so a file loads with torch's default weights-only allow-list.
+2: a header with the payload's length and SHA-256 before the ``torch.save`` bytes, numpy values pickled
+as numpy objects (still read, with the exact numpy types allowed). 1: bare ``torch.save`` (still read,
+without an integrity check)."""
+READS = (1, 2, 3)
 _MAGIC = b"SENSORPPO-CKPT\n"
 _HEADER = struct.Struct("<IQ32s")  # format version, payload length, SHA-256 of the payload
+TRUST_HINT = ("load it only if you trust where the file came from: --trust-checkpoint on the command line, "
+              "trust=True in Python (the full unpickler runs any code the file holds)")
 
-LAST, PREVIOUS = "last.pt", "prev.pt"
+RUN_KEYS = ("config", "in_dim", "act_dim", "agent", "global_step", "pipeline.obs_rms", "pipeline.ret_rms")
+"""What loading a run for evaluation needs from ``model.pt`` or a checkpoint."""
+RESUME_KEYS = (*RUN_KEYS, "iteration", "optimizer", "pipeline", "noise_gens", "mb_rngs", "next_obs",
+               "next_start", "state")
+"""What resuming a run needs from a checkpoint."""
 
 
 class CheckpointError(ValueError):
-    """A checkpoint file that cannot be used: missing, truncated, corrupt, or of an unknown format."""
+    """A checkpoint file that cannot be used: missing, truncated, corrupt, of an unknown format, asking
+    for a type a checkpoint never holds, or lacking a key."""
+
+
+# ---------------------------------------------------------------- numpy values as tensors
+
+_ARRAY, _SCALAR = "__ndarray__", "__numpy_scalar__"
+_NUMERIC_KINDS = "biufc"  # bool, signed, unsigned, float, complex: what a tensor holds exactly
+
+
+def _encode(obj: Any) -> Any:
+    """``obj`` with every numpy array and scalar replaced by ``{"__ndarray__": tensor}`` (or ``__numpy_scalar__``)."""
+    if isinstance(obj, np.ndarray | np.generic):
+        arr = np.asarray(obj)
+        if arr.dtype.kind not in _NUMERIC_KINDS:
+            raise TypeError(f"a checkpoint holds numeric numpy values only, got dtype {arr.dtype}")
+        return {_ARRAY if isinstance(obj, np.ndarray) else _SCALAR: torch.from_numpy(arr.copy())}
+    if isinstance(obj, dict):
+        return {k: _encode(v) for k, v in obj.items()}
+    if type(obj) in (list, tuple):
+        return type(obj)(_encode(v) for v in obj)
+    return obj
+
+
+def _decode(obj: Any) -> Any:
+    """The inverse of :func:`_encode`: the numpy arrays and scalars back (same dtype, same values)."""
+    if isinstance(obj, dict):
+        if len(obj) == 1 and isinstance(next(iter(obj.values())), torch.Tensor):
+            key, value = next(iter(obj.items()))
+            if key == _ARRAY:
+                return value.numpy()
+            if key == _SCALAR:
+                return value.numpy()[()]
+        return {k: _decode(v) for k, v in obj.items()}
+    if type(obj) in (list, tuple):
+        return type(obj)(_decode(v) for v in obj)
+    return obj
+
+
+def _numpy_globals() -> list[Any]:
+    """The numpy types a format-2 (or 1) file pickles, by exact name: arrays, scalars and numeric dtypes.
+
+    Object arrays are not among them (their dtype, ``ObjectDType``, is not allowed). Each is also
+    allowed under its numpy 1.x module name (``numpy.core.multiarray``)."""
+    from numpy import dtypes
+    from numpy._core import multiarray
+
+    kinds = ("Bool", "Int8", "Int16", "Int32", "Int64", "UInt8", "UInt16", "UInt32", "UInt64", "Float16",
+             "Float32", "Float64")
+    out: list[Any] = [np.ndarray, np.dtype, *(getattr(dtypes, f"{k}DType") for k in kinds)]
+    for fn in (multiarray._reconstruct, multiarray.scalar):
+        out += [fn, (fn, f"numpy.core.multiarray.{fn.__name__}")]
+    return out
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: bool = False) -> None:
@@ -46,7 +118,7 @@ def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: bool = F
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
-    torch.save({"format_version": FORMAT_VERSION, **to_cpu(payload)}, buffer)
+    torch.save(_encode({"format_version": FORMAT_VERSION, **to_cpu(payload)}), buffer)
     body = buffer.getbuffer()
 
     def write(tmp: Path) -> None:
@@ -69,42 +141,91 @@ def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: bool = F
         atomic_write(path, write)
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read a checkpoint, checking its length and checksum; :class:`CheckpointError` names what is wrong."""
+def _payload(path: Path, raw: bytes) -> tuple[int, bytes]:
+    """(format version, the torch.save bytes) of a file, its header checked."""
+    if not raw.startswith(_MAGIC):
+        return 1, raw  # format 1: a bare torch.save file
+    start = len(_MAGIC) + _HEADER.size
+    if len(raw) < start:
+        raise CheckpointError(f"{path} is truncated ({len(raw)} bytes, header incomplete)")
+    version, length, digest = _HEADER.unpack_from(raw, len(_MAGIC))
+    if version not in READS[1:]:
+        raise CheckpointError(f"{path}: checkpoint format {version} is not one this version reads "
+                              f"({', '.join(map(str, READS))}); use the sensorppo version that wrote it")
+    body = raw[start:]
+    if len(body) != length:
+        raise CheckpointError(f"{path} is truncated: {len(body)} of {length} payload bytes")
+    if hashlib.sha256(body).digest() != digest:
+        raise CheckpointError(f"{path} is corrupt: its SHA-256 does not match the one written with it")
+    return version, body
+
+
+def _refused_types(body: bytes, err: Exception) -> str:
+    """The types a refused file asked for, from its pickle (statically) or else from torch's message."""
+    names: list[str] = []
+    try:
+        names = sorted(torch.serialization.get_unsafe_globals_in_checkpoint(io.BytesIO(body)))
+    except Exception:  # noqa: BLE001 - not a zip checkpoint: the message below still names the type
+        pass
+    if not names:
+        text = str(err)
+        found = re.findall(r"GLOBAL ([\w.]+) was not an allowed global", text)
+        found += re.findall(r"got <class '([^']+)'>", text)
+        names = sorted(set(found))
+    return ", ".join(names[:4]) or "a type outside the allow-list"
+
+
+def load_checkpoint(path: Path, trust: bool = False) -> dict[str, Any]:
+    """Read a checkpoint, checking its length and checksum; :class:`CheckpointError` names what is wrong.
+
+    The payload is read with ``torch.load(weights_only=True)``; a file that asks for a type sensorppo
+    never writes is refused. ``trust=True`` reads it with the full unpickler instead, which runs any code
+    the file holds: only for files whose origin you trust.
+    """
     path = Path(path)
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise CheckpointError(f"{path} does not exist") from None
-    if raw.startswith(_MAGIC):
-        start = len(_MAGIC) + _HEADER.size
-        if len(raw) < start:
-            raise CheckpointError(f"{path} is truncated ({len(raw)} bytes, header incomplete)")
-        version, length, digest = _HEADER.unpack_from(raw, len(_MAGIC))
-        if version != FORMAT_VERSION:
-            raise CheckpointError(f"{path}: checkpoint format {version} is not one this version reads "
-                                  f"({FORMAT_VERSION}, or 1); use the sensorppo version that wrote it")
-        body = memoryview(raw)[start:]
-        if len(body) != length:
-            raise CheckpointError(f"{path} is truncated: {len(body)} of {length} payload bytes")
-        if hashlib.sha256(body).digest() != digest:
-            raise CheckpointError(f"{path} is corrupt: its SHA-256 does not match the one written with it")
-        source: Any = io.BytesIO(body)
-    else:
-        source = io.BytesIO(raw)  # format 1: a bare torch.save file
+    except IsADirectoryError:
+        raise CheckpointError(f"{path} is a directory, not a checkpoint") from None
+    version, body = _payload(path, raw)
+    allowed = [] if version == FORMAT_VERSION else _numpy_globals()
     try:
-        # Our own files hold numpy arrays and generator states, so the full unpickler is needed.
-        data = torch.load(source, map_location="cpu", weights_only=False)
+        if trust:
+            data = torch.load(io.BytesIO(body), map_location="cpu", weights_only=False)
+        else:
+            with torch.serialization.safe_globals(allowed):
+                data = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
+        if not trust and isinstance(err, pickle.UnpicklingError) and "Weights only load failed" in str(err):
+            with torch.serialization.safe_globals(allowed):
+                types = _refused_types(body, err)
+            earlier = f" (checkpoint format {version}, written by an earlier sensorppo)" if version < 3 else ""
+            raise CheckpointError(f"{path}{earlier} asks for {types}, which a sensorppo checkpoint never holds; "
+                                  f"not loaded, since unpickling it could run code from the file; "
+                                  f"{TRUST_HINT}") from None
         raise CheckpointError(f"{path} cannot be read ({type(err).__name__}: {str(err).splitlines()[0]})") from err
-    if not isinstance(data, dict) or data.get("format_version") not in (1, FORMAT_VERSION):
+    if not isinstance(data, dict) or data.get("format_version") not in READS:
         version = data.get("format_version") if isinstance(data, dict) else None
         raise CheckpointError(f"{path}: checkpoint format {version} is not one this version reads "
-                              f"({FORMAT_VERSION}, or 1)")
-    return data
+                              f"({', '.join(map(str, READS))})")
+    return _decode(data) if data["format_version"] == 3 else data
 
 
-def load_resume_checkpoint(ckpt_dir: Path, done_iteration: int | None = None) -> tuple[dict[str, Any], str]:
+def require(data: dict[str, Any], path: Path, keys: Iterable[str]) -> None:
+    """:class:`CheckpointError` naming the first of ``keys`` (dotted: ``pipeline.obs_rms``) ``data`` lacks."""
+    for key in keys:
+        node: Any = data
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                raise CheckpointError(f"{path} lacks the key {key!r}: it is not a complete sensorppo "
+                                      f"checkpoint (damaged, or written by another program)")
+            node = node[part]
+
+
+def load_resume_checkpoint(ckpt_dir: Path, done_iteration: int | None = None,
+                           trust: bool = False) -> tuple[dict[str, Any], str]:
     """The newest usable checkpoint in ``ckpt_dir`` (``last.pt``, else ``prev.pt``) and a line saying which.
 
     ``done_iteration`` (from status.json) is how far the run had got, to say how many iterations a fallback
@@ -113,7 +234,8 @@ def load_resume_checkpoint(ckpt_dir: Path, done_iteration: int | None = None) ->
     errors = []
     for name in (LAST, PREVIOUS):
         try:
-            data = load_checkpoint(ckpt_dir / name)
+            data = load_checkpoint(ckpt_dir / name, trust=trust)
+            require(data, ckpt_dir / name, RESUME_KEYS)
         except CheckpointError as err:
             errors.append(str(err))
             continue
@@ -148,19 +270,32 @@ class LoadedRun:
     act_dim: int
 
 
-def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu") -> LoadedRun:
-    """Load ``model.pt`` (``which="final"``) or ``checkpoints/last.pt`` (``"last"``) of a run directory,
-    with the agent on ``device`` (cpu, cuda, cuda:N, auto) whatever device trained it."""
-    run_dir = Path(run_dir)
+def run_file(run_dir: str | Path, which: str) -> Path:
+    """``RUN_DIR/model.pt`` (``which="final"``) or ``RUN_DIR/checkpoints/last.pt`` (``"last"``)."""
     if which not in ("final", "last"):
         raise ValueError(f"which must be 'final' or 'last', got {which!r}")
-    path = run_dir / ("model.pt" if which == "final" else "checkpoints/last.pt")
+    return Path(run_dir) / (MODEL if which == "final" else f"{CHECKPOINTS}/{LAST}")
+
+
+def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", trust: bool = False) -> LoadedRun:
+    """Load ``model.pt`` (``which="final"``) or ``checkpoints/last.pt`` (``"last"``) of a run directory,
+    with the agent on ``device`` (cpu, cuda, cuda:N, auto) whatever device trained it.
+
+    ``trust``: read a file that needs more than tensors and numpy values with the full unpickler (runs any
+    code it holds; see :func:`load_checkpoint`)."""
+    run_dir = Path(run_dir)
+    path = run_file(run_dir, which)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist (is the run finished? try which='last')")
-    data = load_checkpoint(path)
-    cfg = TrainConfig.from_record(data["config"])
-    agent = build_agent(cfg, data["in_dim"], data["act_dim"])
-    agent.load_state_dict(data["agent"])
+    data = load_checkpoint(path, trust=trust)
+    require(data, path, RUN_KEYS)
+    try:
+        cfg = TrainConfig.from_record(data["config"])
+        agent = build_agent(cfg, int(data["in_dim"]), int(data["act_dim"]))
+        agent.load_state_dict(data["agent"])
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise CheckpointError(f"{path}: its config or weights do not describe an agent ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0][:200]})") from None
     agent.to(resolve_device(device))
     agent.eval()
     return LoadedRun(run_dir, cfg, agent, data["pipeline"]["obs_rms"], data["pipeline"]["ret_rms"],

@@ -63,6 +63,10 @@ class EvaluateArgs:
     """final (model.pt) or last (latest checkpoint, for unfinished runs)."""
     device: str = "cpu"
     """Where the policy runs: cpu, cuda, cuda:N or auto (CUDA when present); MuJoCo stays on the CPU."""
+    trust_checkpoint: bool = False
+    """Load a model file that needs more than tensors and numpy values (a file of another origin, or an
+    earlier format refused as unsafe) with the full unpickler, which runs any code the file holds. Only for
+    files whose origin you trust (docs/security.md)."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +134,8 @@ def _evaluate(args: list[str]) -> int:
     video = a.video and _video_possible(a.run_dir)
     table = evaluate_run(a.run_dir, list(a.failure) or None, episodes=a.episodes, eval_seed=a.eval_seed,
                          which=a.which, device=a.device, sweep_availability=a.sweep_availability,
-                         fault_matrix=a.fault_matrix, trace=a.trace or a.video, video=video)
+                         fault_matrix=a.fault_matrix, trace=a.trace or a.video, video=video,
+                         trust=a.trust_checkpoint)
     print(summarize(table).to_string(index=False))
     print(f"per-episode returns in {(Path(a.run_dir) / 'eval.csv').resolve()}")
     if a.trace or a.video:
@@ -140,11 +145,10 @@ def _evaluate(args: list[str]) -> int:
 
 def _video_possible(run_dir: str) -> bool:
     """Whether MuJoCo renders the run's env offscreen here; says why not on stderr (the evaluation goes on)."""
-    import json
-
     from sensorppo.analysis.traces import render_unavailable
+    from sensorppo.rundir import read_config
 
-    env = json.loads((Path(run_dir) / "config.json").read_text()).get("env", "Hopper-v4")
+    env = read_config(run_dir).env
     reason = render_unavailable(env)
     if reason is not None:
         print(f"sensorppo evaluate: video skipped: {reason}", file=sys.stderr)

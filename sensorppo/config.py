@@ -8,8 +8,11 @@ for checking the PPO core against CleanRL's published returns.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
 import re
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -18,7 +21,8 @@ import tyro
 
 from sensorppo.encoders import EncoderConfig, encoder_config, known_encoders
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, parse_condition, resolve_mask_visible
-from sensorppo.ppo.config import PPOConfig, validate_ppo
+from sensorppo.ppo.config import PPOConfig, flag, validate_ppo
+from sensorppo.typecheck import describe, type_ok
 
 PRESETS = ("paper", "cleanrl")
 DEVICE_PATTERN = re.compile(r"cpu|auto|cuda(:\d+)?")
@@ -80,9 +84,16 @@ class TrainConfig(PPOConfig):
     run_dir: str = "runs/default"
     """Directory for config, metrics, TensorBoard events, checkpoints, model and evaluation."""
     resume: bool = False
-    """Continue a killed run from its last checkpoint."""
+    """Continue a killed run from its last checkpoint (an error when there is none; on a finished run it
+    does nothing and says so)."""
     force: bool = False
-    """Overwrite a run directory that holds a different config."""
+    """Start over in a run directory that holds a run: removes sensorppo's own files there (config, status,
+    metrics, episodes, checkpoints, model, tb/, eval.csv, traces/) and prints them; keeps every other file,
+    and refuses a directory sensorppo did not create (docs/training.md)."""
+    trust_checkpoint: bool = False
+    """With --resume: load a checkpoint that needs more than tensors and numpy values with the full unpickler,
+    which runs any code the file holds. Only for files whose origin you trust (docs/security.md). Never
+    recorded in config.json."""
     checkpoint_every: int = 5
     """Write a checkpoint every this many iterations (and at the end)."""
     progress: bool = True
@@ -145,6 +156,7 @@ class TrainConfig(PPOConfig):
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        del d["trust_checkpoint"]  # a decision of the command, never part of what a run records
         # Written only when set, so a run with the default fault and visibility keeps the config.json it had
         # before these fields existed (and readers that predate them still load it).
         for name in OPTIONAL_FIELDS:
@@ -162,22 +174,30 @@ class TrainConfig(PPOConfig):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """A config from plain values (config.json, a checkpoint, a grid job), each key's type checked."""
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown config keys {sorted(unknown)}; known: {sorted(known)}")
         arch = d.pop("arch", {}) or {}
+        _check_types(d, _hints(cls), "")
         if isinstance(arch, dict):
             arch_known = {f.name for f in dataclasses.fields(EncoderConfig)}
             bad = set(arch) - arch_known
             if bad:
                 raise ValueError(f"unknown encoder settings {sorted(bad)}; known: {sorted(arch_known)}")
+            _check_types(arch, _hints(EncoderConfig), "arch.")
             arch = EncoderConfig(**arch)
+        elif not isinstance(arch, EncoderConfig):
+            raise ValueError(f"key 'arch' must be an object of encoder settings, got {json.dumps(arch)[:60]}")
         return cls(arch=arch, **d)
 
     def save(self, path: Path) -> None:
-        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+        """Write the config as JSON, atomically (a reader sees the old file or the new one)."""
+        from sensorppo.rundir import write_json
+
+        write_json(path, self.to_dict(), sort_keys=True)
 
     @classmethod
     def from_record(cls, d: dict[str, Any]) -> TrainConfig:
@@ -187,7 +207,23 @@ class TrainConfig(PPOConfig):
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:
-        return cls.from_record(json.loads(Path(path).read_text()))
+        """The config in ``path`` (config.json); a torn file or a wrong-typed key is one error naming both."""
+        from sensorppo.rundir import read_config
+
+        return read_config(path)
+
+
+@functools.lru_cache(maxsize=4)
+def _hints(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls, include_extras=False)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> None:
+    """A value of the wrong type (``"num_steps": "2048"``) is named with its key before anything uses it."""
+    for key, value in values.items():
+        if key in hints and not type_ok(value, hints[key]):
+            raise ValueError(f"key '{prefix}{key}' must be {describe(hints[key])}, got {json.dumps(value)[:60]}")
 
 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
@@ -206,6 +242,7 @@ def validate(cfg: TrainConfig) -> None:
     """Reject bad settings before any work starts, naming the field, its value and what is allowed."""
     _check(isinstance(cfg.mask_visible, bool), f"mask_visible must be True or False, got {cfg.mask_visible!r}")
     _ = cfg.failure_settings  # validates the condition, the overrides, the start, fault and visibility
+    _check(cfg.seed >= 0, f"seed ({flag('seed')}) must be >= 0, got {cfg.seed} (seeds are non-negative integers)")
     _check(cfg.num_seeds >= 1, f"num_seeds must be >= 1, got {cfg.num_seeds}")
     _check(cfg.num_steps >= 1, f"num_steps must be >= 1, got {cfg.num_steps}")
     _check(
@@ -218,6 +255,18 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.rollout_device in ("auto", "cpu", "device"),
            f"rollout_device must be auto, cpu or device, got {cfg.rollout_device!r}")
     _check(cfg.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {cfg.checkpoint_every}")
+    for name, low in (("obs_clip", 0.0), ("reward_clip", 0.0)):
+        value = getattr(cfg, name)
+        _check(math.isfinite(value) and value > low,
+               f"{name} ({flag(name)}) must be a finite number > {low:g}, got {value} (it clips normalized values "
+               f"to +-{name})")
+    _check(math.isfinite(cfg.init_log_std) and -20.0 <= cfg.init_log_std <= 5.0,
+           f"init_log_std ({flag('init_log_std')}) must be a finite number in [-20, 5], got {cfg.init_log_std}")
+    # Encoder sizes and rates are checked by the encoder's own config below; NaN and inf by name here.
+    for f in dataclasses.fields(cfg.arch):
+        value = getattr(cfg.arch, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"arch.{f.name} ({flag(f.name)}) must be a finite number, got {value}")
     # Only the chosen encoder's knobs are checked (its config's own check); the encoder checks what depends
     # on the input size, and reports an unknown name with the known ones, when it is built.
     if cfg.encoder in known_encoders():

@@ -276,16 +276,23 @@ class Policy:
         return start.astype(bool)
 
 
-def load(run_dir: str | Path, seed: int | None = None, which: str = "final", device: str = "cpu") -> Policy:
+def load(run_dir: str | Path, seed: int | None = None, which: str = "final", device: str = "cpu",
+         trust: bool = False) -> Policy:
     """Load one seed of a trained run as a :class:`Policy`.
+
+    The model file is read with ``torch.load(weights_only=True)``: loading never runs code from it, and a
+    file that would need anything but tensors and numpy values is refused with an error naming the type.
 
     Args:
         run_dir: a run directory written by ``sensorppo train``.
         seed: a training seed of the run (default: its first); seeds frozen in training are refused.
         which: ``final`` (``model.pt``) or ``last`` (``checkpoints/last.pt``, for unfinished runs).
         device: where the network runs (cpu, cuda, cuda:N, auto).
+        trust: read a refused file with the full unpickler instead, which runs any code the file holds.
+            Only for files whose origin you trust (a file you wrote, or one of an earlier sensorppo
+            format); never for a model someone sent you (docs/security.md).
     """
-    run = load_run(run_dir, which, device="cpu")  # slice on the CPU, then move the one-seed agent
+    run = load_run(run_dir, which, device="cpu", trust=trust)  # slice on the CPU, then move the one-seed agent
     seeds = run.config.seeds
     seed = seeds[0] if seed is None else seed
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed not in seeds:

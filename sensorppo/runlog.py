@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
-import json
 import sys
 import time
 from collections import deque
@@ -14,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from sensorppo.util import atomic_write, atomic_write_text, fmt_duration, utc_timestamp
+from sensorppo.rundir import EPISODES, METRICS, STATUS, TB, read_status, write_json
+from sensorppo.util import atomic_write, fmt_duration, utc_timestamp
 
 METRIC_COLUMNS = [
     "iteration", "seed", "global_step", "episodic_return", "episodic_length", "episodes",
@@ -26,14 +26,13 @@ EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
 
 def write_status(run_dir: Path, state: str, **fields: Any) -> None:
     """``RUN_DIR/status.json``: running | stopped | done | failed, with progress and any error."""
-    path = run_dir / "status.json"
-    prev = json.loads(path.read_text()) if path.exists() else {}
+    prev = read_status(run_dir)  # a torn or wrong-typed file is one error naming file and key
     prev.update(fields)
     prev["state"] = state
     prev["updated"] = utc_timestamp()
     prev.setdefault("error", None)
     prev.setdefault("traceback", None)
-    atomic_write_text(path, json.dumps(prev, indent=2) + "\n")
+    write_json(Path(run_dir) / STATUS, prev)
 
 
 def truncate_csv(path: Path, keep) -> None:
@@ -101,8 +100,8 @@ class RunLogger:
                  progress: bool = True, start_step: int = 0):
         self.seeds = seeds
         self.total_steps = total_steps
-        self.metrics = CsvAppender(run_dir / "metrics.csv", METRIC_COLUMNS)
-        self.episodes = CsvAppender(run_dir / "episodes.csv", EPISODE_COLUMNS)
+        self.metrics = CsvAppender(run_dir / METRICS, METRIC_COLUMNS)
+        self.episodes = CsvAppender(run_dir / EPISODES, EPISODE_COLUMNS)
         self.progress = progress
         self.recent: list[deque] = [deque(maxlen=10) for _ in seeds]
         self.start_time = time.time()
@@ -112,7 +111,7 @@ class RunLogger:
             from torch.utils.tensorboard import SummaryWriter
 
             # purge_step drops events a killed run logged after its last checkpoint.
-            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start_step or None)
+            self.tb = SummaryWriter(str(run_dir / TB), purge_step=start_step or None)
 
     def log_episodes(self, episodes: list[tuple[int, float, int]], global_step: int) -> None:
         rows = []

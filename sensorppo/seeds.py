@@ -115,3 +115,18 @@ def episode_failure_rng(eval_seed: int, train_seed: int, episode: int) -> np.ran
         raise ValueError(f"eval_seed, train_seed and episode must be >= 0, got {eval_seed}, {train_seed}, {episode}")
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(
         [int(eval_seed), EVAL_DOMAIN, int(train_seed), int(episode)])))
+
+
+BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
+"""numpy bit generators a saved generator state may name (a checkpoint is data: the name picks one of
+these, never an arbitrary attribute of ``numpy.random``)."""
+
+
+def restore_generator(state: dict) -> np.random.Generator:
+    """A numpy generator continuing exactly from ``bit_generator.state`` (as saved in a checkpoint)."""
+    name = state.get("bit_generator") if isinstance(state, dict) else None
+    if name not in BIT_GENERATORS:
+        raise ValueError(f"a saved generator state names bit generator {name!r}; known: {', '.join(BIT_GENERATORS)}")
+    bit_gen = getattr(np.random, name)()
+    bit_gen.state = state
+    return np.random.Generator(bit_gen)

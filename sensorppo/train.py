@@ -7,7 +7,6 @@ Read top to bottom: validate -> prepare the run directory -> build env pipeline,
 from __future__ import annotations
 
 import copy
-import shutil
 import sys
 import time
 import traceback
@@ -16,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sensorppo.checkpoint import LAST, PREVIOUS, build_agent, load_resume_checkpoint, save_checkpoint
+from sensorppo import rundir
+from sensorppo.checkpoint import LAST, build_agent, load_resume_checkpoint, save_checkpoint
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders
@@ -29,7 +29,6 @@ from sensorppo.ppo.update import ppo_update
 from sensorppo.runlog import RunLogger, truncate_csv, write_status
 from sensorppo.seeds import env_seed, minibatch_rng, noise_generator
 from sensorppo.signals import RunStopped, StopSignals
-from sensorppo.util import read_json
 
 
 def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
@@ -57,30 +56,13 @@ def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
 
 
 def prepare_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
-    """Create or check the run directory; returns (path, resuming)."""
-    run_dir = Path(cfg.run_dir)
-    cfg_path = run_dir / "config.json"
-    if cfg_path.exists() and cfg.force:
-        shutil.rmtree(run_dir)
-    elif cfg_path.exists():
-        old = TrainConfig.load(cfg_path)
-        if old.comparable() != cfg.comparable():
-            diff = {k: (v, cfg.comparable().get(k)) for k, v in old.comparable().items()
-                    if cfg.comparable().get(k) != v}
-            raise ValueError(f"{run_dir} already holds a run with a different config (stored vs given: {diff}); "
-                             f"use another --run-dir or --force to overwrite")
-        if not cfg.resume:
-            raise ValueError(f"{run_dir} already holds this run; pass --resume to continue it or --force "
-                             f"to start over")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "checkpoints").mkdir(exist_ok=True)
-    resuming = cfg.resume and any((run_dir / "checkpoints" / n).exists() for n in (LAST, PREVIOUS))
-    if not resuming:
-        for name in ("metrics.csv", "episodes.csv", "model.pt", "eval.csv"):
-            (run_dir / name).unlink(missing_ok=True)
-        shutil.rmtree(run_dir / "tb", ignore_errors=True)
-    cfg.save(cfg_path)
-    return run_dir, resuming
+    """Check the run directory and prepare it (lock held); returns (path, resuming).
+
+    The rules (start, resume, --force, refusals) are :func:`sensorppo.rundir.training.prepare_training`'s.
+    """
+    from sensorppo.rundir.training import prepare_training
+
+    return Path(cfg.run_dir), prepare_training(cfg)
 
 
 class Trainer:
@@ -157,7 +139,7 @@ class Trainer:
 
     def checkpoint(self) -> None:
         # The previous checkpoint is kept as prev.pt: a corrupt last.pt still leaves one to resume from.
-        save_checkpoint(self.run_dir / "checkpoints" / LAST, self.payload(), keep_previous=True)
+        save_checkpoint(self.run_dir / rundir.CHECKPOINTS / LAST, self.payload(), keep_previous=True)
         self.saved_iteration = self.iteration
 
     def checkpoint_if_needed(self) -> None:
@@ -295,18 +277,33 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
-    """Train ``cfg``; returns the run directory. ``max_iterations`` stops early (checkpointed, resumable)."""
+    """Train ``cfg``; returns the run directory. ``max_iterations`` stops early (checkpointed, resumable).
+
+    Holds the run directory's lock throughout: a second writer fails at once, naming this process.
+    ``--resume`` on a finished run prints that it is finished and changes nothing.
+    """
+    from sensorppo.rundir.training import AlreadyFinished
+
+    with rundir.writing(cfg.run_dir, "train"):
+        try:
+            return _train(cfg, max_iterations)
+        except AlreadyFinished as done:
+            print(done, file=sys.stderr, flush=True)
+            return Path(cfg.run_dir)
+
+
+def _train(cfg: TrainConfig, max_iterations: int | None) -> Path:
     params, _ = check_config(cfg)
     run_dir, resuming = prepare_run_dir(cfg)
     trainer = Trainer(cfg, run_dir, params)
     if resuming:
-        done = (read_json(run_dir / "status.json") or {}).get("iteration")
-        data, message = load_resume_checkpoint(run_dir / "checkpoints", done)
+        done = rundir.read_status(run_dir).get("iteration")
+        data, message = load_resume_checkpoint(run_dir / rundir.CHECKPOINTS, done, trust=cfg.trust_checkpoint)
         print(message, file=sys.stderr, flush=True)
         trainer.restore(data)
         step = trainer.global_step
-        truncate_csv(run_dir / "metrics.csv", lambda r: int(r["global_step"]) <= step)
-        truncate_csv(run_dir / "episodes.csv", lambda r: int(r["global_step"]) <= step)
+        truncate_csv(run_dir / rundir.METRICS, lambda r: int(r["global_step"]) <= step)
+        truncate_csv(run_dir / rundir.EPISODES, lambda r: int(r["global_step"]) <= step)
     write_status(run_dir, "running", iteration=trainer.iteration, num_iterations=cfg.num_iterations,
                  global_step=trainer.global_step, error=None, traceback=None, signal=None,
                  failed_seeds=trainer._failed_json())
@@ -333,7 +330,7 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
                      global_step=trainer.global_step, failed_seeds=trainer._failed_json())
         raise err
     if trainer.iteration >= cfg.num_iterations:
-        save_checkpoint(run_dir / "model.pt", trainer.payload())
+        save_checkpoint(run_dir / rundir.MODEL, trainer.payload())
         write_status(run_dir, "done", iteration=trainer.iteration, global_step=trainer.global_step,
                      failed_seeds=trainer._failed_json())
         if cfg.progress:

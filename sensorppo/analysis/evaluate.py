@@ -8,6 +8,9 @@
   the same masks however long the earlier episodes lasted (common random numbers).
 - Seeds that failed during training (``failed_seeds`` in status.json) are left out.
 - Per-episode returns and lengths go to ``RUN_DIR/eval.csv`` (rows of re-evaluated conditions replaced).
+  An existing eval.csv is checked before any episode is played; a damaged one (unreadable, empty, wrong
+  columns, a cell that is not a number) is moved aside to ``eval.csv.damaged-<time>`` with a warning, so
+  neither its rows nor the new episodes are lost. The run directory's lock is held throughout.
 - Besides named conditions (``paper``, ``paper+hold``, ``paper+unannounced``), a run can be evaluated over
   an availability sweep and a fault-mode matrix (:mod:`sensorppo.analysis.conditions`), and one episode
   per condition saved as a trace (:mod:`sensorppo.analysis.traces`). docs/evaluation.md.
@@ -15,7 +18,7 @@
 
 from __future__ import annotations
 
-import json
+import os
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +27,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from sensorppo import rundir
 from sensorppo.analysis.conditions import (
     EvalCondition,
     matrix_conditions,
@@ -42,12 +46,14 @@ from sensorppo.analysis.traces import (
 from sensorppo.checkpoint import LoadedRun, load_run
 from sensorppo.envs.pipeline import EnvPipeline, StepResult
 from sensorppo.seeds import episode_failure_rng, eval_env_seed
-from sensorppo.util import atomic_write
+from sensorppo.util import atomic_write, utc_timestamp
 
 EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length",
                 "availability"]
 """eval.csv's columns. ``availability`` is the sweep's pi_x, empty for named conditions; files written
 before it existed lack it and still load (the report reads it when present)."""
+EVAL_REQUIRED = EVAL_COLUMNS[:-1]
+EVAL_NUMERIC = ("seed", "episode", "return", "length", "availability")
 DEFAULT_EVAL_FAILURES = ("none", "paper")
 
 
@@ -164,6 +170,7 @@ def evaluate_run(
     fault_matrix: bool = False,
     trace: bool = False,
     video: bool = False,
+    trust: bool = False,
 ) -> pd.DataFrame:
     """Evaluate a trained run under each failure condition; writes and returns the tidy eval table.
 
@@ -177,7 +184,9 @@ def evaluate_run(
       ``+unannounced`` (``+hidden`` for a run trained with the mask hidden);
     - ``trace``: the first episode of the first evaluated seed under each condition, saved to
       ``RUN_DIR/traces/<condition>.npz``; ``video`` (implies ``trace``) also writes it as a GIF/MP4 where
-      MuJoCo can render offscreen, and warns with the reason where it cannot.
+      MuJoCo can render offscreen, and warns with the reason where it cannot;
+    - ``trust``: load a model file that needs more than tensors and numpy values with the full unpickler,
+      which runs any code it holds (only for files whose origin you trust; docs/security.md).
     """
     run_dir = Path(run_dir)
     if episodes < 1:
@@ -186,7 +195,40 @@ def evaluate_run(
     names = list(eval_failures or ([] if extra else DEFAULT_EVAL_FAILURES))
     for name in names:
         split_unannounced(name)  # rejects unknown presets and modifiers before any work
-    run = load_run(run_dir, which, device=device)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir} is not a directory (a run directory written by sensorppo train)")
+    with rundir.writing(run_dir, "evaluate", create=False):
+        old = existing_eval(run_dir / rundir.EVAL)  # checked before any episode is played
+        run = load_run(run_dir, which, device=device, trust=trust)
+        table, labels = _evaluate(run, names, episodes, eval_seed, sweep_availability, fault_matrix, trace, video)
+        if old is not None:
+            table = pd.concat([old[~old.eval_failure.isin(labels)], table], ignore_index=True)
+        atomic_write(run_dir / rundir.EVAL, lambda tmp: table.to_csv(tmp, index=False))
+    return table
+
+
+def existing_eval(path: Path) -> pd.DataFrame | None:
+    """The rows of an existing eval.csv, or None; a damaged file is moved aside (with a warning) first.
+
+    Damaged: unreadable (binary, torn), empty, lacking a column, or holding a cell that is not a number.
+    The file is kept as ``eval.csv.damaged-<UTC time>`` beside it, never deleted.
+    """
+    if not path.exists():
+        return None
+    table, problem = rundir.read_table(path, EVAL_REQUIRED, EVAL_NUMERIC, allow_empty=("availability",))
+    if problem is None:
+        return table
+    backup = path.with_name(f"{path.name}.damaged-{utc_timestamp().replace(':', '')}")
+    os.replace(path, backup)
+    warnings.warn(f"{problem}; moved it aside to {backup.name} (its rows are kept there); the new episodes go "
+                  f"to a fresh {path.name}", RuntimeWarning, stacklevel=3)
+    return None
+
+
+def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, sweep_availability: Sequence[float],
+              fault_matrix: bool, trace: bool, video: bool) -> tuple[pd.DataFrame, list[str]]:
+    """Play every condition's episodes; the tidy table of this evaluation's rows and the conditions' labels."""
+    run_dir = run.run_dir
     cfg = run.config
     conditions = _conditions(run, names, sweep_availability, fault_matrix)
     failed = failed_seeds(run_dir)
@@ -216,13 +258,7 @@ def evaluate_run(
                 rows.append({"env": cfg.env, "encoder": cfg.encoder, "train_failure": cfg.failure,
                              "eval_failure": cond.label, "seed": seed, "episode": j, "return": ret,
                              "length": length, "availability": cond.availability})
-    table = pd.DataFrame(rows, columns=EVAL_COLUMNS)
-    path = run_dir / "eval.csv"
-    if path.exists():
-        old = pd.read_csv(path)
-        table = pd.concat([old[~old.eval_failure.isin([c.label for c in conditions])], table], ignore_index=True)
-    atomic_write(path, lambda tmp: table.to_csv(tmp, index=False))
-    return table
+    return pd.DataFrame(rows, columns=EVAL_COLUMNS), [c.label for c in conditions]
 
 
 def _conditions(run: LoadedRun, names: list[str], levels: Sequence[float], matrix: bool) -> list[EvalCondition]:
@@ -258,10 +294,7 @@ def _save_trace(run: LoadedRun, cond: EvalCondition, recorder: TraceRecorder, gr
 
 def failed_seeds(run_dir: str | Path) -> dict[int, str]:
     """Seeds a run froze during training (from ``status.json``), with the reason."""
-    path = Path(run_dir) / "status.json"
-    if not path.exists():
-        return {}
-    return {int(s): why for s, why in (json.loads(path.read_text()).get("failed_seeds") or {}).items()}
+    return {int(s): why for s, why in (rundir.read_status(run_dir).get("failed_seeds") or {}).items()}
 
 
 def summarize(table: pd.DataFrame) -> pd.DataFrame:

@@ -36,9 +36,16 @@ from sensorppo.analysis.tables import (
     retention_table,
 )
 from sensorppo.failure.settings import OVERRIDE_NAMES
+from sensorppo.rundir import publish, read_table
+from sensorppo.runlog import METRIC_COLUMNS
 from sensorppo.util import fmt_duration, utc_timestamp
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
+NUMERIC_COLUMNS = {"eval.csv": ("seed", "episode", "return", "length", "availability"), "metrics.csv": METRIC_COLUMNS}
+"""Columns whose every cell must be a number (empty allowed for ``availability``); a file with another
+cell leaves its run out of the report, with a note naming file, row and column."""
+REPORT_OUTPUTS = ("tables", "figures", "report.md", "report.html")
+"""What the report writes; each is moved into place only once all are written."""
 FAILURE_OVERRIDES = OVERRIDE_NAMES
 
 
@@ -90,9 +97,9 @@ def read_run(path: Path, root: Path) -> RunRecord:
         config = json.loads((path / "config.json").read_text())
         if not isinstance(config, dict):
             raise ValueError("config.json does not hold an object")
-    except (OSError, ValueError) as exc:
+        seed, num_seeds = int(config.get("seed", 0)), int(config.get("num_seeds", 1))
+    except (OSError, ValueError, TypeError) as exc:
         return RunRecord(path, name, "bad-config", error=f"config.json unreadable: {exc}")
-    seed, num_seeds = int(config.get("seed", 0)), int(config.get("num_seeds", 1))
     encoder, preset = config.get("encoder"), config.get("preset", "paper")
     # A CleanRL-preset agent is a different agent from the paper's encoder of the same name.
     agent = encoder if preset == "paper" else f"{encoder}-{preset}"
@@ -110,6 +117,8 @@ def read_run(path: Path, root: Path) -> RunRecord:
     rec.eval = _drop_failed_seeds(rec, _read_table(rec, "eval.csv", EVAL_COLUMNS), "eval.csv")
     if rec.eval is not None:
         rec.eval = rec.eval.assign(encoder=agent, run=name)
+    if rec.state == "bad-data":  # a damaged table: the whole run is left out, not half of it
+        rec.metrics = rec.eval = None
     return rec
 
 
@@ -168,14 +177,10 @@ def _read_table(rec: RunRecord, filename: str, required: Sequence[str]) -> pd.Da
     if not file.exists():
         rec.notes.append(f"no {filename}")
         return None
-    try:
-        df = pd.read_csv(file)
-    except (OSError, ValueError) as exc:  # pandas' EmptyDataError and ParserError are ValueErrors
-        rec.notes.append(f"{filename} unreadable: {exc}")
-        return None
-    missing = [c for c in required if c not in df.columns]
-    if missing:
-        rec.notes.append(f"{filename} lacks columns {missing}")
+    df, problem = read_table(file, required, NUMERIC_COLUMNS.get(filename, ()), allow_empty=("availability",))
+    if problem is not None:
+        rec.notes.append(f"left out of the report: {problem}")
+        rec.state, rec.error = "bad-data", problem
         return None
     if df.empty:
         rec.notes.append(f"{filename} has no rows")
@@ -241,13 +246,20 @@ def write_report(root: Path | str, out_dir: Path | str | None = None, n_resample
                  seed: int = 0) -> Path:
     """Write report.md, report.html (self-contained), figures/ and tables/ for the runs under ``root``.
 
-    Returns the path of report.html. ``n_resamples`` and ``seed`` drive every bootstrap.
+    Returns the path of report.html. ``n_resamples`` and ``seed`` drive every bootstrap. Everything is
+    written to a temporary directory first and moved into place at the end, so a report that fails
+    half-way leaves the previous one as it was.
     """
     if n_resamples < 1:
         raise ValueError(f"n_resamples must be >= 1, got {n_resamples}")
-    root = Path(root)
+    target = Path(out_dir) if out_dir is not None else Path(root)
+    html = publish(target, REPORT_OUTPUTS, lambda staging: _write_report(Path(root), staging, n_resamples, seed))
+    return target / html.name
+
+
+def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
+    """:func:`write_report` into the directory ``out``."""
     records = collect_runs(root)
-    out = Path(out_dir) if out_dir is not None else root
     (out / "tables").mkdir(parents=True, exist_ok=True)
     runs, failed = runs_table(records), failed_table(records)
     evals = [r.eval for r in records if r.eval is not None]

@@ -30,7 +30,9 @@ from typing import Any
 
 import numpy as np
 
-TRACE_DIR = "traces"
+from sensorppo.rundir import TRACES
+
+TRACE_DIR = TRACES
 TRACE_ARRAYS = ("mask", "raw", "features", "seen", "actions", "rewards", "groups")
 OFFSCREEN_BACKENDS = ("egl", "osmesa")
 

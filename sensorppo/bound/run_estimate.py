@@ -21,6 +21,7 @@ adds the measured full-vs-masked degradation of the same agent and, on request, 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Callable
@@ -30,6 +31,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from sensorppo import rundir
 from sensorppo.bound.args import BoundArgs, per_sensor
 from sensorppo.bound.estimate import (
     PolicyLipschitz,
@@ -46,6 +48,7 @@ from sensorppo.bound.run_session import RunSession, open_run, stored_return_std
 from sensorppo.bound.sweep import sweep_figure, sweep_severities
 from sensorppo.bound.theorem import compute_bound
 from sensorppo.failure import FailureParams
+from sensorppo.util import atomic_write_text
 
 _CRITIC_NOTE = (
     "; Q is the look-ahead on the learned critic, which estimates the value of the stochastic training "
@@ -284,11 +287,15 @@ def _sweep(session: RunSession, constants: RunConstants, args: BoundArgs) -> dic
         n_features=constants.n_inputs, labels={k: c.labels[k] for k in ("B", "h", "L_pi", "L_Q")},
     )
     # With a run, the sweep lands in the run directory unless a path is given.
-    figure = args.figure or str(Path(session.run_dir) / "bound" / "sweep")
+    figure = args.figure or str(Path(session.run_dir) / rundir.BOUND / "sweep")
     Path(figure).parent.mkdir(parents=True, exist_ok=True)
     table = Path(figure).with_suffix(".json")
-    table.write_text(json.dumps(rows, indent=2, default=str) + "\n")
-    return {"sweep": rows, "figure": [str(p) for p in sweep_figure(rows, figure)], "table": str(table)}
+    # Into the run directory only while holding its lock (one writer at a time).
+    inside = args.figure is None
+    with rundir.locked(session.run_dir, "bound --sweep") if inside else contextlib.nullcontext():
+        atomic_write_text(table, json.dumps(rows, indent=2, default=str) + "\n")
+        paths = [str(p) for p in sweep_figure(rows, figure)]
+    return {"sweep": rows, "figure": paths, "table": str(table)}
 
 
 def bound_from_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[..., Any] | None = None

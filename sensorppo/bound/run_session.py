@@ -131,10 +131,10 @@ def stored_return_std(loaded: Any, k: int, which: str) -> float | None:
     rms = next((r for r in held if r is not None), None)
     run_dir = getattr(loaded, "run_dir", None)
     if rms is None and run_dir is not None:
-        path = Path(run_dir) / ("model.pt" if which == "final" else "checkpoints/last.pt")
-        if path.exists():
-            from sensorppo.checkpoint import load_checkpoint
+        from sensorppo.checkpoint import load_checkpoint, run_file
 
+        path = run_file(run_dir, which)
+        if path.exists():
             rms = load_checkpoint(path).get("pipeline", {}).get("ret_rms")
     if rms is None:
         return None
@@ -142,10 +142,12 @@ def stored_return_std(loaded: Any, k: int, which: str) -> float | None:
     return float(np.sqrt(np.asarray(var, dtype=np.float64).reshape(-1)[k] + 1e-8))
 
 
-def _default_load() -> Callable[..., Any]:
+def _default_load(trust: bool = False) -> Callable[..., Any]:
+    import functools
+
     from sensorppo.checkpoint import load_run
 
-    return load_run
+    return functools.partial(load_run, trust=trust) if trust else load_run
 
 
 @dataclass
@@ -230,7 +232,7 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
     from sensorppo.envs.pipeline import make_env
 
     args = args if args is not None else BoundArgs()
-    loader = load if load is not None else _default_load()
+    loader = load if load is not None else _default_load(args.trust_checkpoint)
     loaded = loader(run_dir, which=args.which) if args.device == "cpu" else loader(run_dir, which=args.which,
                                                                                     device=args.device)
     cfg, agent = loaded.config, loaded.agent

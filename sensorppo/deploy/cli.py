@@ -32,6 +32,11 @@ class ExportArgs:
     """final (model.pt) or last (the latest checkpoint, for unfinished runs)."""
     verify: bool = True
     """Run the exported model against the policy on 200 random steps and print the largest difference."""
+    force: bool = False
+    """Replace an existing --out file (a file of a run directory, such as RUN/model.pt, never)."""
+    trust_checkpoint: bool = False
+    """Load a model file that needs more than tensors and numpy values with the full unpickler, which runs any
+    code the file holds. Only for files whose origin you trust (docs/security.md)."""
 
 
 @dataclass(frozen=True)
@@ -49,8 +54,8 @@ def main_export(a: ExportArgs) -> int:
     import sensorppo
     from sensorppo.deploy.export import PolicyStep, compare_with_policy, export_policy, load_exported
 
-    policy = sensorppo.load(a.run_dir, seed=a.seed, which=a.which)
-    path = export_policy(policy, a.out, a.format, value=a.value)
+    policy = sensorppo.load(a.run_dir, seed=a.seed, which=a.which, trust=a.trust_checkpoint)
+    path = export_policy(policy, a.out, a.format, value=a.value, force=a.force)
     step = PolicyStep(policy, with_value=a.value)
     print(f"wrote {Path(path).resolve()} ({a.format}): {policy.env_id} {policy.encoder}, seed {policy.seed}")
     shapes = {k: "[" + ", ".join(["n", *map(str, v)]) + "]" for k, v in step.state_shapes.items()}

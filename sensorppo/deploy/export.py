@@ -23,9 +23,11 @@ forward (:mod:`sensorppo.deploy.steps`). The TorchScript exporter is deprecated 
 present in the torch this project pins (2.13.0).
 """
 
+import contextlib
 import copy
 import json
 import math
+import os
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -34,6 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from sensorppo import rundir
 from sensorppo.deploy.steps import export_step, forward_only_autograd_functions
 from sensorppo.policy import Policy
 
@@ -188,8 +191,14 @@ def metadata(policy: Policy, step: PolicyStep, fmt: str) -> dict[str, str]:
     }
 
 
-def export_policy(policy: Policy, out: str | Path, fmt: str = "onnx", value: bool = False) -> Path:
-    """Write ``policy``'s step to ``out`` as ONNX (``fmt="onnx"``) or TorchScript (``"torchscript"``)."""
+def export_policy(policy: Policy, out: str | Path, fmt: str = "onnx", value: bool = False,
+                  force: bool = False) -> Path:
+    """Write ``policy``'s step to ``out`` as ONNX (``fmt="onnx"``) or TorchScript (``"torchscript"``).
+
+    An existing ``out`` is replaced only with ``force``; a file of a run directory (``RUN/model.pt``,
+    ``RUN/checkpoints/last.pt``, ...) never. The file is written to a temporary sibling and renamed into
+    place; inside a run directory, that directory's lock is held while writing.
+    """
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fmt == "onnx" and policy.agent.precision != "fp32":
@@ -199,7 +208,26 @@ def export_policy(policy: Policy, out: str | Path, fmt: str = "onnx", value: boo
     out = Path(out)
     if out.is_dir():
         raise ValueError(f"--out {out} is a directory; give a file name such as {out / 'policy.onnx'}")
+    owner = rundir.run_owning(out)
+    if owner is not None:
+        raise ValueError(f"--out {out} is a file of the run directory {owner}, which export never writes over; "
+                         f"give another name, such as {owner / ('policy' + ('.onnx' if fmt == 'onnx' else '.pt'))}")
+    if out.exists() and not force:
+        raise ValueError(f"--out {out} exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
+    inside = rundir.is_run_dir(out.parent)
+    with rundir.locked(out.parent, "export") if inside else contextlib.nullcontext():
+        tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+        try:
+            _write(policy, tmp, fmt, value)
+            os.replace(tmp, out)  # a reader never sees half a model
+        finally:
+            tmp.unlink(missing_ok=True)
+    return out
+
+
+def _write(policy: Policy, out: Path, fmt: str, value: bool) -> None:
+    """Trace ``policy``'s step and save it to ``out`` in ``fmt``."""
     step = PolicyStep(policy, with_value=value).eval()
     example = step.example_inputs()
     with torch.no_grad(), warnings.catch_warnings(), forward_only_autograd_functions():
@@ -212,7 +240,6 @@ def export_policy(policy: Policy, out: str | Path, fmt: str = "onnx", value: boo
             model = torch.jit.script(NamedPolicyStep(traced, step))
             extra = {"sensorppo.json": json.dumps(metadata(policy, step, fmt), indent=1)}
             torch.jit.save(model, str(out), _extra_files=extra)
-    return out
 
 
 def _export_onnx(step: PolicyStep, example: tuple[Tensor, ...], out: Path, meta: dict[str, str]) -> None:

@@ -8,13 +8,12 @@ finished, running or failed.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import statistics
 from pathlib import Path
 from typing import Any
 
-from sensorppo.config import TrainConfig
+from sensorppo import rundir
 from sensorppo.failure.settings import describe_settings
 
 RECENT_EPISODES = 10
@@ -66,15 +65,15 @@ def _evaluation(rows: list[dict[str, str]]) -> dict[str, dict[str, Any]]:
 def run_info(run_dir: str | Path) -> dict[str, Any]:
     """A run's summary as a JSON-ready dict (see the module docstring for the sources)."""
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
+    cfg_path = run_dir / rundir.CONFIG
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json; runs are written by "
                                 f"sensorppo train or sensorppo grid)")
-    cfg = TrainConfig.load(cfg_path)
-    status = json.loads((run_dir / "status.json").read_text()) if (run_dir / "status.json").exists() else {}
+    cfg = rundir.read_config(cfg_path)
+    status = rundir.read_status(run_dir)  # torn or wrong-typed: one line naming the file and the key
     steps_done = status.get("global_step")
     if steps_done is None:  # a run killed before its first status write: the metrics tell
-        metrics = _read_csv(run_dir / "metrics.csv")
+        metrics = _read_csv(run_dir / rundir.METRICS)
         steps_done = int(metrics[-1]["global_step"]) if metrics else 0
     info: dict[str, Any] = {
         "run_dir": str(run_dir), "env": cfg.env, "encoder": cfg.encoder, "preset": cfg.preset,
@@ -84,9 +83,10 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
         "iteration": status.get("iteration"), "num_iterations": cfg.num_iterations,
         "updated": status.get("updated"), "error": status.get("error"),
         "failed_seeds": {str(s): why for s, why in (status.get("failed_seeds") or {}).items()},
-        "checkpoints": [name for name in ("model.pt", "checkpoints/last.pt") if (run_dir / name).exists()],
-        "training_returns": _recent_returns(_read_csv(run_dir / "episodes.csv"), cfg.seeds),
-        "evaluation": _evaluation(_read_csv(run_dir / "eval.csv")),
+        "checkpoints": [name for name in (rundir.MODEL, f"{rundir.CHECKPOINTS}/{rundir.LAST}")
+                        if (run_dir / name).exists()],
+        "training_returns": _recent_returns(_read_csv(run_dir / rundir.EPISODES), cfg.seeds),
+        "evaluation": _evaluation(_read_csv(run_dir / rundir.EVAL)),
     }
     return info
 

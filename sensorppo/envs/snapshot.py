@@ -14,6 +14,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+WRAPPER_STATE = ("_elapsed_steps", "_has_reset")
+"""The wrapper attributes a snapshot holds (the TimeLimit step counter, the order-enforcing reset flag)."""
+
+
+def _data_attribute(base: gym.Env, name: str) -> bool:
+    """Whether a snapshot may set ``name``: a data attribute, not a method or property of the env's class."""
+    held = getattr(type(base), name, None)
+    return (isinstance(name, str) and not name.startswith(("__", "_np_random"))
+            and not (callable(held) or isinstance(held, property)))
+
 
 def _wrappers(env: gym.Env):
     while isinstance(env, gym.Wrapper):
@@ -26,7 +36,7 @@ def snapshot_env(env: gym.Env) -> dict[str, Any]:
     base = env.unwrapped
     snap: dict[str, Any] = {
         "wrappers": [
-            {k: copy.deepcopy(v) for k, v in vars(w).items() if k in ("_elapsed_steps", "_has_reset")}
+            {k: copy.deepcopy(v) for k, v in vars(w).items() if k in WRAPPER_STATE}
             for w in _wrappers(env)
         ],
         "np_random": base.np_random.bit_generator.state if base._np_random is not None else None,
@@ -52,7 +62,8 @@ def restore_env(env: gym.Env, snap: dict[str, Any]) -> None:
     base = env.unwrapped
     for w, attrs in zip(_wrappers(env), snap["wrappers"], strict=False):
         for k, v in attrs.items():
-            setattr(w, k, copy.deepcopy(v))
+            if k in WRAPPER_STATE:  # a snapshot is data from a file: it sets these counters, nothing else
+                setattr(w, k, copy.deepcopy(v))
     if snap["np_random"] is not None:
         rng = np.random.Generator(np.random.PCG64())
         rng.bit_generator.state = snap["np_random"]
@@ -64,4 +75,5 @@ def restore_env(env: gym.Env, snap: dict[str, Any]) -> None:
         mujoco.mj_forward(base.model, base.data)
     else:
         for k, v in snap["attrs"].items():
-            setattr(base, k, copy.deepcopy(v))
+            if _data_attribute(base, k):
+                setattr(base, k, copy.deepcopy(v))

@@ -102,9 +102,9 @@ def derived_fault_rng(mask_rng: np.random.Generator) -> np.random.Generator:
 def _restore(state: dict[str, Any] | None) -> np.random.Generator | None:
     if state is None:
         return None
-    bit_gen = getattr(np.random, state["bit_generator"])()
-    bit_gen.state = state
-    return np.random.Generator(bit_gen)
+    from sensorppo.seeds import restore_generator
+
+    return restore_generator(state)
 
 
 class FaultModel:

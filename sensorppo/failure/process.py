@@ -115,10 +115,9 @@ class MaskProcess:
 
     def set_full_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`get_full_state` returned; the process then continues exactly as before."""
-        rng_state = state["rng"]
-        bit_gen = getattr(np.random, rng_state["bit_generator"])()
-        bit_gen.state = rng_state
-        self.rng = np.random.Generator(bit_gen)
+        from sensorppo.seeds import restore_generator
+
+        self.rng = restore_generator(state["rng"])
         if state["z"] is None or state["y"] is None:
             self._z = self._y = None
         else:

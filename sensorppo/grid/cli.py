@@ -7,7 +7,6 @@ done; 1: some job failed; 2: invalid spec or arguments; 130: interrupted).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
@@ -31,6 +30,7 @@ from sensorppo.grid.spec import (
     seeds_per_job,
     with_overrides,
 )
+from sensorppo.rundir import write_json
 
 
 @dataclass
@@ -94,6 +94,10 @@ class GridArgs:
     """Seconds between polls of the running jobs."""
     progress_every: float = 30.0
     """Seconds between progress lines (also printed whenever a job ends)."""
+    trust_checkpoint: bool = False
+    """Let jobs resume from checkpoints that need more than tensors and numpy values, with the full
+    unpickler, which runs any code the files hold. Only for grid directories whose origin you trust
+    (docs/security.md)."""
 
 
 def default_out(spec_name: str) -> Path:
@@ -217,6 +221,8 @@ def run_grid(args: GridArgs) -> int:
                               gpus_per_job=args.gpus_per_job)
         out = Path(args.out) if args.out else default_out(spec.name)
         jobs = expand_jobs(spec, out)
+        if args.trust_checkpoint:
+            jobs = [dataclasses.replace(j, trust_checkpoint=True) for j in jobs]
         for warning in check_gpu_args(args, spec, jobs):
             print(f"[grid] warning: {warning}", file=sys.stderr)
     except (SpecError, GpuError) as err:
@@ -242,9 +248,8 @@ def run_grid(args: GridArgs) -> int:
         return 0
     out.mkdir(parents=True, exist_ok=True)
     gpus = list(parse_gpu_list(args.gpus)) if args.gpus is not None else None
-    (out / "grid.json").write_text(json.dumps({"spec": dataclasses.asdict(spec), "backend": args.backend,
-                                               "gpus": gpus, "slurm_gres": args.slurm_gres,
-                                               "jobs": [j.name for j in jobs]}, indent=2) + "\n")
+    write_json(out / "grid.json", {"spec": dataclasses.asdict(spec), "backend": args.backend, "gpus": gpus,
+                                   "slurm_gres": args.slurm_gres, "jobs": [j.name for j in jobs]})
     try:
         backend = make_backend(args, out, spec)
     except (RuntimeError, ValueError, ImportError) as err:

@@ -8,8 +8,10 @@ Its directory is an ordinary run directory plus:
   traceback (or the signal that killed the process), backend, host, pid, the ``CUDA_VISIBLE_DEVICES``
   the process was given, the step a resume started from, and a short history of earlier attempts.
 - ``job.log``: the job's stdout/stderr (training progress lines), one header per attempt.
-- ``.job.lock``: held (``flock``) while a process works on the job, so a rerun can tell a live job from
-  one whose process died; the kernel drops the lock when the process dies, however it dies.
+- ``.sensorppo.lock``: the run directory's one-writer lock (:mod:`sensorppo.rundir.lock`), held while a
+  process works on the job (train and evaluate inside take the same lock again), so a rerun can tell a
+  live job from one whose process died; the kernel drops it when the process dies, however it dies.
+  Directories of earlier versions have ``.job.lock`` instead; it is honoured the same way.
 
 Test hooks (environment variables, comma-separated job names such as ``Hopper-v4/mlp/none/seeds-1-1``):
 ``SENSORPPO_GRID_FAIL_JOB`` makes the named jobs raise before training; ``SENSORPPO_GRID_KILL_JOB``
@@ -19,8 +21,6 @@ makes the named jobs SIGKILL their own process as soon as their first checkpoint
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import json
 import os
 import signal
 import socket
@@ -31,11 +31,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sensorppo.util import atomic_write_text, configure_threads, read_json, utc_timestamp
+from sensorppo import rundir
+from sensorppo.util import configure_threads, read_json, utc_timestamp
 
-JOB_FILE = "job.json"
-LOCK_FILE = ".job.lock"
-LOG_FILE = "job.log"
+JOB_FILE = rundir.JOB
+LOG_FILE = rundir.JOB_LOG
 FAIL_HOOK = "SENSORPPO_GRID_FAIL_JOB"
 KILL_HOOK = "SENSORPPO_GRID_KILL_JOB"
 STATES = ("pending", "running", "done", "failed")
@@ -53,6 +53,8 @@ class Job:
     eval_failures: tuple[str, ...] = ("none", "paper")
     eval_episodes: int = 100
     eval_seed: int = 1_000_000
+    trust_checkpoint: bool = False
+    """Resume from checkpoints that need the full unpickler (``sensorppo grid --trust-checkpoint``)."""
 
     @property
     def num_seeds(self) -> int:
@@ -75,9 +77,8 @@ def read_record(run_dir: str | Path) -> dict[str, Any] | None:
 def write_record(run_dir: str | Path, record: dict[str, Any]) -> None:
     """Write ``job.json`` atomically; the grid and the job process both write it, so each process
     uses a temporary file of its own."""
-    path = Path(run_dir) / JOB_FILE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(record, indent=2, sort_keys=True) + "\n", per_process=True)
+    rundir.create(run_dir, "sensorppo grid")  # a new job directory is marked as sensorppo's
+    rundir.write_json(Path(run_dir) / JOB_FILE, record, per_process=True, sort_keys=True)
 
 
 def update_record(run_dir: str | Path, **changes: Any) -> dict[str, Any]:
@@ -88,41 +89,12 @@ def update_record(run_dir: str | Path, **changes: Any) -> dict[str, Any]:
     return record
 
 
-# ---------------------------------------------------------------- liveness lock
-
-
-def _try_lock(run_dir: Path) -> int | None:
-    """Take the job's exclusive lock without blocking; the fd on success, None when someone holds it."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        return None
-    except OSError:
-        # A filesystem without flock (e.g. Lustre mounted without it): run unlocked; liveness then
-        # rests on job.json alone.
-        pass
-    return fd
-
-
-def _unlock(fd: int) -> None:
-    with contextlib.suppress(OSError):
-        fcntl.flock(fd, fcntl.LOCK_UN)
-    os.close(fd)
+# ---------------------------------------------------------------- liveness
 
 
 def is_live(run_dir: str | Path) -> bool:
-    """True when some process holds the job's lock, i.e. is working on it right now."""
-    run_dir = Path(run_dir)
-    if not (run_dir / LOCK_FILE).exists():
-        return False
-    fd = _try_lock(run_dir)
-    if fd is None:
-        return True
-    _unlock(fd)
-    return False
+    """True when some process holds the job's run-directory lock, i.e. is working on it right now."""
+    return rundir.is_locked(run_dir)
 
 
 # ---------------------------------------------------------------- classification
@@ -132,7 +104,7 @@ def _config_matches(run_dir: Path, config: dict[str, Any]) -> bool:
     """Whether the run directory's config.json describes the same experiment as ``config``."""
     from sensorppo.config import TrainConfig
 
-    saved = read_json(run_dir / "config.json")
+    saved = read_json(run_dir / rundir.CONFIG)
     if saved is None:
         return False
     try:
@@ -144,8 +116,8 @@ def _config_matches(run_dir: Path, config: dict[str, Any]) -> bool:
 def training_finished(job: Job) -> bool:
     """The run's training is complete (status done, model.pt written, same config)."""
     run_dir = Path(job.run_dir)
-    status = read_json(run_dir / "status.json") or {}
-    return (status.get("state") == "done" and (run_dir / "model.pt").exists()
+    status = read_json(run_dir / rundir.STATUS) or {}
+    return (status.get("state") == "done" and (run_dir / rundir.MODEL).exists()
             and _config_matches(run_dir, job.config))
 
 
@@ -157,13 +129,13 @@ def is_complete(job: Job) -> bool:
     """
     record = read_record(job.run_dir) or {}
     run_dir = Path(job.run_dir)
-    evaluated = job.eval_episodes == 0 or (run_dir / "eval.csv").exists()
+    evaluated = job.eval_episodes == 0 or (run_dir / rundir.EVAL).exists()
     if record.get("state") != "done" or not evaluated:
         return False
     if training_finished(job):
         return True
-    status = read_json(run_dir / "status.json") or {}
-    pruned = job.eval_episodes > 0 and not (run_dir / "model.pt").exists()
+    status = read_json(run_dir / rundir.STATUS) or {}
+    pruned = job.eval_episodes > 0 and not (run_dir / rundir.MODEL).exists()
     return pruned and status.get("state") == "done" and _config_matches(run_dir, job.config)
 
 
@@ -182,8 +154,7 @@ def classify(job: Job) -> str:
     state = (read_record(run_dir) or {}).get("state")
     if state == "failed":
         return "failed"
-    if state in ("running", "done", "stopped") or any((run_dir / "checkpoints" / n).exists()
-                                                      for n in ("last.pt", "prev.pt")):
+    if state in ("running", "done", "stopped") or _has_checkpoint(run_dir):
         return "interrupted"
     return "pending"
 
@@ -200,7 +171,7 @@ def _kill_after_first_checkpoint(run_dir: Path, started: float) -> threading.Eve
 
     Setting the returned event stops the watch (a reused worker process must outlive the job).
     """
-    ckpt = run_dir / "checkpoints" / "last.pt"
+    ckpt = run_dir / rundir.CHECKPOINTS / rundir.LAST
     stop = threading.Event()
 
     def watch() -> None:
@@ -216,11 +187,15 @@ def _kill_after_first_checkpoint(run_dir: Path, started: float) -> threading.Eve
 # ---------------------------------------------------------------- the job function
 
 
-def _checkpoint_step(run_dir: Path) -> int | None:
+def _has_checkpoint(run_dir: Path) -> bool:
+    return any((run_dir / rundir.CHECKPOINTS / n).exists() for n in (rundir.LAST, rundir.PREVIOUS))
+
+
+def _checkpoint_step(run_dir: Path, trust: bool = False) -> int | None:
     from sensorppo.checkpoint import CheckpointError, load_resume_checkpoint
 
     try:
-        return int(load_resume_checkpoint(run_dir / "checkpoints")[0]["global_step"])
+        return int(load_resume_checkpoint(run_dir / rundir.CHECKPOINTS, trust=trust)[0]["global_step"])
     except CheckpointError:  # none usable: train reports it
         return None
 
@@ -241,8 +216,10 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
     configure_threads()
 
     run_dir = Path(job.run_dir)
-    lock = _try_lock(run_dir)
-    if lock is None:
+    rundir.create(run_dir, "sensorppo grid")
+    try:
+        rundir.lock.acquire(run_dir, f"grid job {job.name} ({backend})")
+    except rundir.RunDirBusy:
         return {"name": job.name, "state": "busy"}
     try:
         previous = read_record(run_dir) or {}
@@ -274,7 +251,7 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
         write_record(run_dir, record)
         return record
     finally:
-        _unlock(lock)
+        rundir.lock.release(run_dir)
 
 
 def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> None:
@@ -285,7 +262,7 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
 
     cfg = TrainConfig.from_dict(job.config)
     finished = training_finished(job)
-    step = None if finished else _checkpoint_step(run_dir)
+    step = None if finished else _checkpoint_step(run_dir, job.trust_checkpoint)
     record["resumed_from_step"] = step
     write_record(run_dir, record)
     what = "evaluation only" if finished else (f"resume from step {step}" if step else "fresh start")
@@ -298,8 +275,14 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
         if not finished:
             from sensorppo.train import train
 
-            # resume=True also when a run started but wrote no checkpoint yet: train then starts it over.
-            train(TrainConfig.from_dict({**cfg.to_dict(), "resume": (run_dir / "config.json").exists()}))
+            # Resume from a checkpoint when there is one; a run that never reached one starts over. A run
+            # that finished but whose weights were pruned (and whose evaluation is missing) trains again:
+            # --force replaces only sensorppo's own files, job.json and job.log stay.
+            pruned = ((read_json(run_dir / rundir.STATUS) or {}).get("state") == "done"
+                      and not (run_dir / rundir.MODEL).exists() and _config_matches(run_dir, job.config))
+            resume = _has_checkpoint(run_dir) and not pruned
+            train(TrainConfig.from_dict({**cfg.to_dict(), "resume": resume, "force": pruned and not resume,
+                                         "trust_checkpoint": job.trust_checkpoint}))
     finally:
         if stop_watch is not None:
             stop_watch.set()

@@ -18,6 +18,7 @@ from typing import Any
 from sensorppo.grid.backends import Backend, Finished
 from sensorppo.grid.gpus import MeasureDevice, measure_device
 from sensorppo.grid.jobs import Job, classify, read_json, read_record, update_record
+from sensorppo.rundir import METRICS, STATUS
 from sensorppo.util import fmt_duration, utc_timestamp
 
 # ---------------------------------------------------------------- planning
@@ -57,7 +58,7 @@ def plan_jobs(jobs: list[Job], retry_failed: bool = False) -> Plan:
 
 def _job_steps(job: Job) -> int:
     """Environment steps the job has done so far (all its seeds), from its status.json."""
-    status = read_json(Path(job.run_dir) / "status.json") or {}
+    status = read_json(Path(job.run_dir) / STATUS) or {}
     return min(int(status.get("global_step") or 0), int(job.config["total_steps"])) * job.num_seeds
 
 
@@ -270,7 +271,7 @@ def _measure(job: Job, steps: int, device: str = "cpu") -> tuple[float, float]:
         t0 = time.perf_counter()
         train(probe)
         wall = time.perf_counter() - t0
-        with open(Path(tmp) / "metrics.csv", newline="") as f:
+        with open(Path(tmp) / METRICS, newline="") as f:
             rows = [r for r in csv.DictReader(f) if r.get("iteration") == "2"]
     k = cfg.num_seeds
     try:

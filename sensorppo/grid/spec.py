@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import tomllib
-import types
 import typing
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
@@ -23,6 +22,8 @@ from typing import Any
 
 from sensorppo.grid.gpus import GpuError, check_gpu_count
 from sensorppo.grid.jobs import Job
+from sensorppo.typecheck import describe as _describe
+from sensorppo.typecheck import type_ok as _type_ok
 
 SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "seed_start", "seeds_per_job",
              "seeds_per_job_by_encoder", "total_steps", "train", "eval", "resources")
@@ -39,7 +40,12 @@ GRID_OWNED = {
     "run_dir": "the grid sets it from --out",
     "resume": "the grid resumes interrupted jobs by itself",
     "force": "delete a job's directory to start it over",
+    "trust_checkpoint": "pass sensorppo grid --trust-checkpoint (a decision of the command, never of the spec)",
 }
+
+
+MAX_SEEDS = 10_000
+"""The most seeds a grid takes (a larger count is a typo, and would not fit in memory as a job list)."""
 
 
 class SpecError(ValueError):
@@ -142,23 +148,46 @@ def parse_seeds(value: Any, start: int = 1, source: str = "spec") -> tuple[int, 
                 lo, hi = (int(v) for v in text.split("-", 1))
                 if hi < lo:
                     raise SpecError(f"{source}: seed range {text!r} is empty")
+                _check_seed_count(hi - lo + 1, source)
                 value = list(range(lo, hi + 1))
             else:
                 value = int(text)
+        except SpecError:
+            raise
         except ValueError:
             raise SpecError(f"{source}: seeds {value!r} is not a count ('8'), a range ('1-8') or a list "
                             "('1,2,3')") from None
     if isinstance(value, int) and not isinstance(value, bool):
         if value < 1:
             raise SpecError(f"{source}: axis seeds is empty (count {value}); give a count >= 1 or a list")
+        _check_seed_count(value, source)
         return tuple(range(start, start + value))
     if isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
         if not value:
             raise SpecError(f"{source}: axis seeds is empty; give a count >= 1 or a list of seeds")
+        _check_seed_count(len(value), source)
         if len(set(value)) != len(value):
             raise SpecError(f"{source}: seeds lists a seed twice: {value}")
+        negative = [v for v in value if v < 0]
+        if negative:
+            raise SpecError(f"{source}: seeds must be integers >= 0 (as train's --seed), got {negative[:5]}")
         return tuple(sorted(value))
     raise SpecError(f"{source}: seeds must be a count or a list of integers, got {value!r}")
+
+
+def _check_seed_count(count: int, source: str) -> None:
+    """Refuse a seed count no grid runs before any list of that size is built."""
+    if count > MAX_SEEDS:
+        raise SpecError(f"{source}: {count:,} seeds is more than a grid takes (at most {MAX_SEEDS:,}); "
+                        "give a count such as 8, a range such as 1-8 or a list")
+
+
+def check_name(name: Any, source: str) -> str:
+    """A spec name is one path component (the default grid directory is runs/grid-<name>)."""
+    if not isinstance(name, str) or not name.strip() or name in (".", "..") or any(c in name for c in "/\\\0"):
+        raise SpecError(f"{source}: name must be one path component (letters, digits, '-', '_', '.'; no '/' "
+                        f"and not '..'), got {name!r}")
+    return name
 
 
 def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "grid") -> GridSpec:
@@ -185,7 +214,7 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
     if bad_res:
         raise SpecError(f"{source}: unknown [resources] key(s) {bad_res}; known: {', '.join(RESOURCE_KEYS)}")
     return GridSpec(
-        name=str(data.get("name", default_name)),
+        name=check_name(data.get("name", default_name), source),
         description=str(data.get("description", "")),
         envs=_str_list(data["envs"], "envs", source),
         encoders=_str_list(data["encoders"], "encoders", source),
@@ -216,42 +245,6 @@ def _train_fields() -> tuple[dict[str, Any], dict[str, Any]]:
     arch_hints = typing.get_type_hints(EncoderConfig)
     return ({f.name: hints[f.name] for f in dataclasses.fields(TrainConfig)},
             {f.name: arch_hints[f.name] for f in dataclasses.fields(EncoderConfig)})
-
-
-def _type_ok(value: Any, hint: Any) -> bool:
-    """A small runtime check of TOML values against the config annotations."""
-    origin = typing.get_origin(hint)
-    if origin is typing.Annotated:
-        return _type_ok(value, typing.get_args(hint)[0])
-    if origin is typing.Literal:
-        return value in typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        return any(_type_ok(value, arg) for arg in typing.get_args(hint))
-    if hint is type(None):
-        return value is None
-    if hint is bool:
-        return isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if hint is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if isinstance(hint, type):
-        return isinstance(value, hint)
-    return True
-
-
-def _describe(hint: Any) -> str:
-    """``int``, ``float | None``, ``'paper' | 'cleanrl'``: the annotation in spec terms."""
-    origin = typing.get_origin(hint)
-    if origin is typing.Annotated:
-        return _describe(typing.get_args(hint)[0])
-    if origin is typing.Literal:
-        return " | ".join(repr(a) for a in typing.get_args(hint))
-    if origin in (typing.Union, types.UnionType):
-        return " | ".join(_describe(a) for a in typing.get_args(hint))
-    if hint is type(None):
-        return "None (omit the key)"
-    return getattr(hint, "__name__", str(hint))
 
 
 def _check_train_table(train: dict[str, Any], source: str) -> dict[str, Any]:

@@ -7,6 +7,7 @@ encoder settings.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -75,11 +76,23 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
+def flag(name: str) -> str:
+    """The command-line flag of a config field: ``learning_rate`` -> ``--learning-rate``."""
+    return "--" + name.replace("_", "-")
+
+
+def _number(cfg: PPOConfig, name: str, allowed: str, ok) -> None:
+    """``name`` must be a finite number for which ``ok`` holds (NaN and inf would train to garbage)."""
+    value = getattr(cfg, name)
+    _check(isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and ok(value),
+           f"{name} ({flag(name)}) must be a finite number {allowed}, got {value!r}")
+
+
 def validate_ppo(cfg: PPOConfig) -> None:
-    """Reject bad PPO settings, naming the field, its value and what is allowed."""
-    _check(cfg.learning_rate > 0, f"learning_rate must be > 0, got {cfg.learning_rate}")
-    _check(0.0 < cfg.gamma <= 1.0, f"gamma must be in (0, 1], got {cfg.gamma}")
-    _check(0.0 <= cfg.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {cfg.gae_lambda}")
+    """Reject bad PPO settings, naming the field, its flag, its value and what is allowed."""
+    _number(cfg, "learning_rate", "> 0", lambda v: v > 0)
+    _number(cfg, "gamma", "in (0, 1]", lambda v: 0.0 < v <= 1.0)
+    _number(cfg, "gae_lambda", "in [0, 1]", lambda v: 0.0 <= v <= 1.0)
     _check(cfg.update_epochs >= 1, f"update_epochs must be >= 1, got {cfg.update_epochs}")
     _check(cfg.num_minibatches >= 1, f"num_minibatches must be >= 1, got {cfg.num_minibatches}")
     _check(
@@ -89,8 +102,12 @@ def validate_ppo(cfg: PPOConfig) -> None:
     _check(cfg.seq_len >= 1, f"seq_len must be >= 1, got {cfg.seq_len}")
     _check(cfg.burn_in == "exact" or (type(cfg.burn_in) is int and cfg.burn_in >= 0),
            f"burn_in must be an integer >= 0 or 'exact', got {cfg.burn_in!r}")
-    _check(cfg.clip_coef > 0, f"clip_coef must be > 0, got {cfg.clip_coef}")
-    _check(cfg.target_kl is None or cfg.target_kl > 0, f"target_kl must be > 0 or None, got {cfg.target_kl}")
+    _number(cfg, "clip_coef", "> 0", lambda v: v > 0)
+    _number(cfg, "ent_coef", ">= 0", lambda v: v >= 0)
+    _number(cfg, "vf_coef", ">= 0", lambda v: v >= 0)
+    if cfg.target_kl is not None:
+        _number(cfg, "target_kl", "> 0 (or None: off)", lambda v: v > 0)
     _check(cfg.adam_kernel in ADAM_KERNELS,
            f"adam_kernel must be one of {', '.join(ADAM_KERNELS)}, got {cfg.adam_kernel!r}")
-    _check(cfg.max_grad_norm > 0, f"max_grad_norm must be > 0, got {cfg.max_grad_norm}")
+    _number(cfg, "max_grad_norm", "> 0", lambda v: v > 0)
+    _number(cfg, "adam_eps", "> 0", lambda v: v > 0)

@@ -1,0 +1,55 @@
+"""The run directory: the unit users copy, share and resume.
+
+One package owns it: its layout and marker (:mod:`~sensorppo.rundir.layout`), the one-writer lock
+(:mod:`~sensorppo.rundir.lock`) and its record files, written atomically and read with errors naming
+file and key (:mod:`~sensorppo.rundir.records`). Checkpoints are read by :mod:`sensorppo.checkpoint`
+(``torch.load(weights_only=True)``: loading a file never runs code from it). docs/security.md.
+"""
+
+from sensorppo.rundir.layout import (
+    BOUND,
+    CHECKPOINTS,
+    CONFIG,
+    EPISODES,
+    EVAL,
+    JOB,
+    JOB_LOG,
+    LAST,
+    LEGACY_LOCK,
+    LOCK,
+    MARKER,
+    METRICS,
+    MODEL,
+    PREVIOUS,
+    STATUS,
+    TB,
+    TRACES,
+    Contents,
+    RunDirError,
+    create,
+    describe,
+    inspect,
+    is_run_dir,
+    mark,
+    remove_outputs,
+    run_owning,
+    started,
+)
+from sensorppo.rundir.lock import RunDirBusy, holder, is_locked, locked, writing
+from sensorppo.rundir.records import (
+    STATES,
+    publish,
+    read_config,
+    read_json_object,
+    read_status,
+    read_table,
+    write_json,
+)
+
+__all__ = [
+    "BOUND", "CHECKPOINTS", "CONFIG", "EPISODES", "EVAL", "JOB", "JOB_LOG", "LAST", "LEGACY_LOCK", "LOCK",
+    "MARKER", "METRICS", "MODEL", "PREVIOUS", "STATES", "STATUS", "TB", "TRACES", "Contents", "RunDirBusy",
+    "RunDirError", "create", "describe", "holder", "inspect", "is_locked", "is_run_dir", "locked", "mark",
+    "publish", "read_config", "read_json_object", "read_status", "read_table", "remove_outputs", "run_owning",
+    "started", "write_json", "writing",
+]

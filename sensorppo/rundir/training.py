@@ -1,0 +1,106 @@
+"""What ``train`` may do with the directory it is given: start, resume, start over, or refuse.
+
+Called with the directory's lock held (:func:`sensorppo.rundir.lock.writing`), before anything is
+written. The rules, each with the one line it prints or raises:
+
+- ``--force``: removes sensorppo's own outputs (and says which) from a directory sensorppo recognizes
+  (:mod:`sensorppo.rundir.layout`); any other directory is refused, its files untouched.
+- config.json present: a different config is refused; ``--resume`` continues from the newest checkpoint,
+  is an error when there is none, and on a finished run does nothing and says so. A run that never
+  reached its first checkpoint (it failed at once, e.g. ``--device cuda`` without CUDA) does not block a
+  corrected retry: the retry takes its directory over.
+- no config.json: a directory holding results (eval.csv, metrics.csv, model.pt, checkpoints) is refused;
+  ``--resume`` is an error.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from sensorppo.rundir.layout import (
+    CHECKPOINTS,
+    CONFIG,
+    LAST,
+    PREVIOUS,
+    RunDirError,
+    describe,
+    inspect,
+    remove_outputs,
+    started,
+)
+from sensorppo.rundir.records import read_config, read_status
+
+if TYPE_CHECKING:
+    from sensorppo.config import TrainConfig
+
+
+class AlreadyFinished(Exception):  # noqa: N818 - an outcome, not an error
+    """``--resume`` on a run that is done: nothing to do, nothing touched (the message says so)."""
+
+
+def prepare_training(cfg: TrainConfig) -> bool:
+    """Check and prepare ``cfg.run_dir`` for training; True when resuming from a checkpoint.
+
+    Raises :class:`RunDirError` (one line) when the directory must not be used, and
+    :class:`AlreadyFinished` for ``--resume`` on a finished run.
+    """
+    run_dir = Path(cfg.run_dir)
+    if cfg.force and cfg.resume:
+        raise RunDirError("--force (start over) and --resume (continue) contradict each other; give one")
+    contents = inspect(run_dir)
+    resuming = False
+    if cfg.force:
+        if not contents.empty:
+            _removed(run_dir, remove_outputs(run_dir), "--force")
+    elif contents.has_config:
+        if _never_started(run_dir) and contents.recognized and not cfg.resume:
+            _removed(run_dir, remove_outputs(run_dir), "its earlier run never reached a checkpoint; starting over")
+        else:
+            resuming = _continue(cfg, run_dir)
+    else:
+        if cfg.resume:
+            raise RunDirError(f"--resume: {run_dir} holds no run to resume (no {CONFIG}); start it without "
+                              f"--resume")
+        results = contents.results()
+        if results:
+            raise RunDirError(f"{run_dir} holds {describe(results)} but no {CONFIG}: results of some run, not "
+                              f"overwritten; use another --run-dir, or move them away (--force cleans only a "
+                              f"directory sensorppo created)")
+    (run_dir / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
+    cfg.save(run_dir / CONFIG)
+    return resuming
+
+
+def _never_started(run_dir: Path) -> bool:
+    """No checkpoint, model or evaluation, and not finished (a run whose weights were pruned is done)."""
+    return not started(run_dir) and read_status(run_dir).get("state") != "done"
+
+
+def _continue(cfg: TrainConfig, run_dir: Path) -> bool:
+    """A directory that holds a run: same config, and ``--resume`` with something to resume."""
+    old = read_config(run_dir)
+    given, stored = cfg.comparable(), old.comparable()
+    if stored != given:
+        diff = {k: (v, given.get(k)) for k, v in stored.items() if given.get(k) != v}
+        raise RunDirError(f"{run_dir} already holds a run with a different config (stored vs given: {diff}); "
+                          f"use another --run-dir or --force to start over")
+    if not cfg.resume:
+        raise RunDirError(f"{run_dir} already holds this run; pass --resume to continue it or --force to start "
+                          f"over")
+    status = read_status(run_dir)
+    if status.get("state") == "done":
+        raise AlreadyFinished(f"{run_dir} is finished (iteration {status.get('iteration')}/{cfg.num_iterations}); "
+                              f"--resume has nothing to do, every file is kept")
+    if not any((run_dir / CHECKPOINTS / n).is_file() for n in (LAST, PREVIOUS)):
+        raise RunDirError(f"--resume: {run_dir} has no checkpoint to resume from ({CHECKPOINTS}/{LAST} and "
+                          f"{PREVIOUS} are missing); start it again without --resume, or --force to start over")
+    return True
+
+
+def _removed(run_dir: Path, removed: list[str], why: str) -> None:
+    """Say which of sensorppo's files were removed (every other file in the directory is kept)."""
+    if removed:
+        print(f"{run_dir}: {why}: removed sensorppo's {', '.join(removed)} (other files kept)", file=sys.stderr,
+              flush=True)

@@ -1,0 +1,102 @@
+"""Results are never thrown away: a damaged eval.csv is moved aside before any episode is played, a bad
+cell leaves its run out of the report with a note naming file, row and column, and a report is written
+whole or not at all."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import sensorppo.analysis.report as report
+from sensorppo.analysis.evaluate import evaluate_run
+from sensorppo.analysis.report import collect_runs, write_report
+from sensorppo.config import TrainConfig
+from sensorppo.train import train
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    """Two finished runs (mlp, seeds 1 and 2), evaluated under none."""
+    root = tmp_path_factory.mktemp("kept")
+    for seed in (1, 2):
+        run = train(TrainConfig(env="Pendulum-v1", encoder="mlp", failure="paper", seed=seed, num_seeds=1,
+                                total_steps=128, num_steps=64, num_minibatches=2, update_epochs=1,
+                                run_dir=str(root / f"mlp-{seed}"), progress=False, tensorboard=False))
+        evaluate_run(run, ["none"], episodes=2)
+    return root
+
+
+def _copy(runs: Path, tmp_path: Path) -> Path:
+    shutil.copytree(runs, tmp_path / "runs")
+    return tmp_path / "runs"
+
+
+@pytest.mark.parametrize(("damage", "problem"), [
+    (b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe", "cannot be read as CSV"),
+    (b"", "is empty"),
+    (b"a,b\n1,2\n", "lacks the columns"),
+    (None, "row 2 (line 3), column 'return': 'oops' is not a number"),
+])
+def test_a_damaged_eval_csv_loses_no_episode(tmp_path, runs, damage, problem):
+    run = _copy(runs, tmp_path) / "mlp-1"
+    path = run / "eval.csv"
+    if damage is None:
+        lines = path.read_text().splitlines()
+        cells = lines[2].split(",")
+        cells[6] = "oops"  # the return of the second row
+        lines[2] = ",".join(cells)
+        damage = ("\n".join(lines) + "\n").encode()
+    path.write_bytes(damage)
+    expected = rf"{re.escape(str(path))}.*{re.escape(problem)}.*moved it aside to eval.csv.damaged-"
+    with pytest.warns(RuntimeWarning, match=expected) as caught:
+        table = evaluate_run(run, ["paper"], episodes=2)
+    assert len(caught) == 1
+    backups = list(run.glob("eval.csv.damaged-*"))
+    assert len(backups) == 1 and backups[0].read_bytes() == damage  # the damaged file, byte for byte
+    saved = pd.read_csv(path)
+    assert len(saved) == len(table) == 2 and set(saved.eval_failure) == {"paper"}  # every new episode
+
+
+def test_a_healthy_eval_csv_is_merged(tmp_path, runs):
+    run = _copy(runs, tmp_path) / "mlp-1"
+    evaluate_run(run, ["paper"], episodes=2)
+    saved = pd.read_csv(run / "eval.csv")
+    assert sorted(set(saved.eval_failure)) == ["none", "paper"] and not list(run.glob("eval.csv.damaged-*"))
+
+
+@pytest.mark.parametrize(("file", "column", "row"), [("eval.csv", "return", 2), ("metrics.csv", "episodic_return", 1)])
+def test_a_bad_cell_leaves_its_run_out_of_the_report(tmp_path, runs, file, column, row):
+    root = _copy(runs, tmp_path)
+    path = root / "mlp-2" / file
+    df = pd.read_csv(path)
+    df[column] = df[column].astype(object)
+    df.loc[row - 1, column] = "n/a?"
+    df.to_csv(path, index=False)
+    html = write_report(root, n_resamples=20)
+    assert html == root / "report.html" and html.exists()
+    records = {r.name: r for r in collect_runs(root)}
+    bad = records["mlp-2"]
+    assert bad.state == "bad-data" and bad.eval is None and bad.metrics is None
+    assert f"row {row} (line {row + 1}), column '{column}': 'n/a?' is not a number" in bad.error
+    assert str(path) in bad.error
+    assert records["mlp-1"].eval is not None
+    assert f"{file} row {row}" in (root / "report.md").read_text()
+
+
+def test_a_report_that_fails_leaves_the_previous_one(tmp_path, runs, monkeypatch):
+    root = _copy(runs, tmp_path)
+    write_report(root, n_resamples=20)
+    before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file() and "mlp-" not in str(p)}
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full while rendering")
+
+    monkeypatch.setattr(report, "render_html", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_report(root, n_resamples=20)
+    after = {p: p.read_bytes() for p in root.rglob("*") if p.is_file() and "mlp-" not in str(p)}
+    assert after == before and not list(root.glob(".staging-*"))
