@@ -402,3 +402,21 @@ def test_scale_line_against_the_papers_design():
     assert scale_line([100_000, 200_000], [1, 4], {"Hopper-v4", "Ant-v4"}).startswith(
         "Scale: 10%–20% of the paper's training length (100,000–200,000 of 1,000,000 steps), 1–4 of its 8 seeds, "
         "2 of its 4 envs")
+
+
+def test_retention_of_full_trained_agents_under_every_condition_they_were_evaluated_under():
+    """Agents trained under none, evaluated under paper and paper+unannounced (no agent trained under either):
+    both retentions are in the table, paired with the same agents' full returns."""
+    from sensorppo.analysis.tables import retention_table
+
+    full = _eval_frame({("Hopper-v4", "mlp", "none"): 1000.0}, seed_sd=20.0)
+    rows = []
+    for cond, factor in (("paper", 0.5), ("paper+unannounced", 0.3)):
+        part = full.copy()
+        part["eval_failure"], part["return"] = cond, part["return"] * factor
+        rows.append(part)
+    table = retention_table(pd.concat([full, *rows]), n_resamples=300)
+    got = {r.condition: r for r in table.itertuples() if r.trained == "full"}
+    assert set(got) == {"paper", "paper+unannounced"}
+    assert abs(got["paper"].estimate - 0.5) < 0.01 and abs(got["paper+unannounced"].estimate - 0.3) < 0.01
+    assert got["paper"].high - got["paper"].low < 0.02  # paired: the same seeds' draws in both cells

@@ -135,7 +135,13 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
     for (env, enc), g in eval_df.groupby(["env", "encoder"], sort=False):
         if (env, enc, FULL, FULL) not in rs:
             continue
-        for cond in partial_conditions(g):
+        # Every condition some agent was trained under, plus every one the full-trained agents were
+        # evaluated under (an unannounced variant, an availability sweep): their retention answers whether
+        # the loss comes from missing information or from inputs never seen in training.
+        full_evals = g.loc[g["train_failure"] == FULL, "eval_failure"]
+        conds = condition_order(pd.concat([pd.Series(partial_conditions(g), dtype=object),
+                                           full_evals[full_evals != FULL].astype(object)]).unique())
+        for cond in conds:
             for trained, train_cond in (("matched", cond), ("full", FULL)):
                 if (env, enc, train_cond, cond) not in rs:
                     continue
