@@ -138,9 +138,11 @@ class Policy:
         self.append_mask = cfg.mask_appended
         self.obs_clip = float(cfg.obs_clip)
         self.global_step = run.global_step
-        fault = getattr(cfg.failure_settings.resolve(), "fault", None)
-        # Failed features are zeroed (the paper's model) unless the run trained under another fault mode.
-        self.zero_failed = fault is None or fault.is_zero
+        params = cfg.failure_settings.resolve()
+        fault = getattr(params, "fault", None)
+        # Failed features are zeroed (the paper's model) unless the run trained under another fault mode (in
+        # any group: with modes per group every faulty reading is passed through).
+        self.zero_failed = fault is None or bool(getattr(params, "zeroes_faults", fault.is_zero))
         self._observations = _FrozenObservations(run.obs_rms, self.seed_index, self.obs_clip, self.append_mask,
                                                  self.zero_failed)
         self.obs_mean = self._observations.obs_rms.mean[0].copy()

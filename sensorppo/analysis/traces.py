@@ -88,8 +88,10 @@ class TraceRecorder:
 
 
 def trace_path(run_dir: str | Path, condition: str, suffix: str = ".npz") -> Path:
-    """``RUN_DIR/traces/<condition><suffix>``."""
-    return Path(run_dir) / TRACE_DIR / f"{condition}{suffix}"
+    """``RUN_DIR/traces/<condition><suffix>``; the '/' of a condition file's path become '_' (one name, inside
+    traces/)."""
+    name = str(condition).replace("/", "_").replace("\\", "_")
+    return Path(run_dir) / TRACE_DIR / f"{name}{suffix}"
 
 
 def save_trace(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:

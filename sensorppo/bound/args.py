@@ -45,8 +45,8 @@ class BoundArgs:
     """Override the preset's group failure probability."""
     p_group_recover: float | None = None
     """Override the preset's group recovery probability."""
-    groups: int | None = None
-    """Override the preset's number of sensor groups."""
+    groups: int | str | None = None
+    """Override the preset's sensor groups: a number, or index lists separated by ';' ("0,1,2;3,4,5")."""
     obs_dim: int | None = None
     """Number of observed features d when every per-sensor value is a single one (default 11, Hopper).
     Lists of more than one value set d themselves. Not used with --run (the run's inputs set d)."""

@@ -166,7 +166,7 @@ def estimate_constants(session: RunSession, args: BoundArgs | None = None) -> Ru
     d, append = session.obs_dim, session.append_mask
     B, h = estimate_B_h(feats)
     ones = np.ones(d)
-    pi_x = np.full(d, session.params.pi_x)
+    pi_x = session.params.availability(d) if session.params.heterogeneous else np.full(d, session.params.pi_x)
 
     sub = rng.choice(len(feats), size=min(len(feats), 2000), replace=False)  # keeps the Jacobians fast
     lp = lipschitz_policy(session.policy_t, x_masked[sub], pairs=(x_full[sub], x_masked[sub]),

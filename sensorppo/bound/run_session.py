@@ -21,6 +21,7 @@ from sensorppo.bound.measure import PolicyRollout
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.failure import FailureParams, FailureSettings, resolve_failure
 from sensorppo.failure.layouts import STATIC_PRESETS
+from sensorppo.failure.settings import resolve_params
 
 
 def _require_markov(cfg: Any, agent: Any, run_dir: str | Path) -> None:
@@ -67,6 +68,10 @@ def require_zeroing(settings: FailureSettings, what: str) -> None:
         raise ValueError(
             f"{what} uses the static preset {settings.preset!r}, which hides features for good (pi_x = 0 for "
             "them); the bound's estimate takes one pi_x for all sensors. Give --failure with another preset")
+    if settings.file is not None and not settings.resolve().zeroes_faults:
+        raise ValueError(
+            f"the bound (Theorem 5.1) is stated for failed features set to 0, but {what} gives groups a fault "
+            "other than zero in its file; take the bound for a condition whose groups all read 0 (docs/bound.md)")
 
 
 def run_failure(args: BoundArgs, cfg: Any) -> FailureParams:
@@ -76,6 +81,11 @@ def run_failure(args: BoundArgs, cfg: Any) -> FailureParams:
     under ``none`` nothing is ever masked and the bound is trivially 0. Settings the theorem does not
     cover (a fault other than zero, a static preset) are refused (:func:`require_zeroing`).
     """
+    if args.failure is None and getattr(cfg, "failure_file", None) is not None:
+        # Trained under a condition file: its recorded content, not the file (which may be gone).
+        require_zeroing(cfg.failure_settings, f"the run (trained under {cfg.failure!r})")
+        given = {name: getattr(args, name) for name in FAILURE_OVERRIDES}
+        return resolve_params(cfg.failure_settings.resolve(), given)
     trained = "paper" if cfg.failure == "none" else cfg.failure
     preset = args.failure if args.failure is not None else trained
     if args.failure is not None:

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from sensorppo.failure.features import stationary_up
 from sensorppo.failure.model import FailureParams
 from sensorppo.seeds import episode_failure_rng, failure_rng
 
@@ -43,6 +44,11 @@ class MaskProcess:
         # None when nothing is hidden, so the default mask is computed exactly as before.
         self._observed = params.observed(self.obs_dim) if params.hidden else None
         self.n_groups = params.n_groups
+        # Per-chain rates as arrays (all equal with shared rates: the same comparisons, the same masks).
+        self._p_fail, self._p_recover = params.sensor_arrays(self.obs_dim)
+        self._p_group_fail, self._p_group_recover = params.group_arrays()
+        self._pi_z = stationary_up(self._p_fail, self._p_recover)
+        self._pi_y = stationary_up(self._p_group_fail, self._p_group_recover)
         self.rng = rng
         self.start = start
         self._z: np.ndarray | None = None
@@ -63,8 +69,8 @@ class MaskProcess:
         """Draw a start state (stationary law, or everything up) and return its mask (float32 0/1)."""
         u_z, u_y = self._draw()
         if self.start == "stationary":
-            self._z = u_z < self.params.pi_z
-            self._y = u_y < self.params.pi_y
+            self._z = u_z < self._pi_z
+            self._y = u_y < self._pi_y
         else:
             self._z = np.ones(self.obs_dim, dtype=bool)
             self._y = np.ones(self.n_groups, dtype=bool)
@@ -74,11 +80,10 @@ class MaskProcess:
         """Advance every sensor and group chain one step and return the new mask."""
         if self._z is None or self._y is None:
             raise RuntimeError("MaskProcess.step() called before reset()")
-        p = self.params
         u_z, u_y = self._draw()
         # An up chain stays up unless u < p_fail; a down chain comes back if u < p_recover.
-        self._z = np.where(self._z, u_z >= p.p_fail, u_z < p.p_recover)
-        self._y = np.where(self._y, u_y >= p.p_group_fail, u_y < p.p_group_recover)
+        self._z = np.where(self._z, u_z >= self._p_fail, u_z < self._p_recover)
+        self._y = np.where(self._y, u_y >= self._p_group_fail, u_y < self._p_group_recover)
         return self._mask()
 
     @property

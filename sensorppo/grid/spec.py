@@ -387,12 +387,13 @@ def check_names(spec: GridSpec) -> None:
     for enc in (*spec.encoders, *spec.seeds_per_job_by_encoder):
         if enc not in encoders:
             raise SpecError(f"unknown encoder {enc!r}; known encoders: {', '.join(encoders)}")
+    from sensorppo.failure.condition_file import is_condition_file
     from sensorppo.failure.settings import FailureSettings
 
     presets = known_failures()
     for what, names in (("failure", spec.failures), ("eval failure", spec.eval_failures)):
         for name in names:
-            if name.split("+")[0] not in presets:
+            if name.split("+")[0] not in presets and not is_condition_file(name.split("+")[0]):
                 raise SpecError(f"unknown {what} preset {name!r}; known presets: {', '.join(presets)}")
             for env in spec.envs:  # parses the modifiers; checks presets defined by an env's layout
                 try:
@@ -430,7 +431,8 @@ def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job
         for encoder in spec.encoders:
             for failure in spec.failures:
                 for first, count in seed_chunks(spec.seeds, seeds_per_job(spec, encoder)):
-                    name = f"{env_dir}/{encoder}/{failure}/seeds-{first}-{first + count - 1}"
+                    failure_dir = failure.replace("/", "_").replace("\\", "_")  # a condition file's path
+                    name = f"{env_dir}/{encoder}/{failure_dir}/seeds-{first}-{first + count - 1}"
                     values = {**spec.train, "env": env, "encoder": encoder, "failure": failure,
                               "seed": first, "num_seeds": count, "total_steps": spec.total_steps,
                               "run_dir": str(out / name)}
