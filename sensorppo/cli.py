@@ -24,7 +24,8 @@ commands:
   report     collect every run under DIR into report.md / report.html with figures and claim checks
   grid       run an experiment grid (local process pool, Ray or Slurm), resumable
   bound      the robustness bound (Theorem 5.1) from constants or from a trained run
-  failure    print a failure condition's closed forms (pi_x, effective rates, mixing times); --plot draws it
+  failure    print a failure condition's closed forms (pi_x, effective rates, mixing times); --plot draws it;
+             --fit LOG.csv fits the failure process to sensor logs and writes a condition file
   export     export one seed of a run as a standalone ONNX or TorchScript model (normalization baked in)
   info       what a run is: env, encoder, failure, seeds, progress, recent returns, evaluation, failed seeds
 
@@ -82,7 +83,8 @@ class ReportArgs:
 
 @dataclass(frozen=True)
 class FailureArgs:
-    """Print the closed forms of a failure condition (with optional overrides); --plot draws its masks."""
+    """Print the closed forms of a failure condition (with optional overrides; per sensor for a condition
+    file, --preset PATH.toml); --plot draws its masks. `sensorppo failure --fit LOG.csv --help`: fitting."""
 
     settings: Annotated[FailureSettings, tyro.conf.arg(name="")] = FailureSettings()
     obs_dim: int | None = None
@@ -103,6 +105,8 @@ class FailureArgs:
             if self.obs_dim < 1:
                 raise ValueError(f"obs_dim must be >= 1, got {self.obs_dim}")
             return self.obs_dim
+        if self.settings.file is not None:  # a condition file lists its sensors
+            return int(self.settings.file.params().dim)
         env = self.settings.env
         if env is None:
             return 11
@@ -180,15 +184,19 @@ def _bound(args: list[str]) -> int:
 
 
 def _failure(args: list[str]) -> int:
-    import json
+    from sensorppo.failure.commands import describe_json
 
+    if "--fit" in args or any(a.startswith("--fit=") for a in args):
+        from sensorppo.failure.fit_cli import FitArgs, main_fit
+
+        return main_fit(tyro.cli(FitArgs, args=args, prog="sensorppo failure"))
     a = tyro.cli(FailureArgs, args=args, prog="sensorppo failure")
     obs_dim = a.observation_size()
     params = a.settings.resolve(obs_dim)
     info = params.describe(obs_dim)
     if a.settings.condition != a.settings.preset:
         info = {"condition": a.settings.condition, **info}
-    print(json.dumps(info, indent=2, default=str))
+    print(describe_json(info))
     if a.plot is not None:
         from sensorppo.failure.plot import plot_failure
         from sensorppo.failure.settings import describe_settings
