@@ -264,3 +264,24 @@ def test_read_condition_file_records_its_content(tmp_path):
     from sensorppo.failure.condition_file import ConditionFile
 
     assert ConditionFile.from_record(record).params() == read_condition_file(path).params()
+
+
+def test_bound_on_a_run_takes_its_recorded_condition(tmp_path):
+    from sensorppo.bound.args import BoundArgs
+    from sensorppo.bound.run_session import run_failure
+    from sensorppo.config import TrainConfig
+
+    names = ", ".join(f'"s{i}"' for i in range(11))
+    text = SMALL.replace('fault = "hold"\n', "").replace('"a", "b", "c", "d", "e"', names)
+    text = text.replace('"a", "c"', '"s0", "s2"').replace("[sensor.c]", "[sensor.s2]")
+    path = _write(tmp_path, text)
+    cfg = TrainConfig(env="Hopper-v4", failure=path)
+    expected = cfg.failure_settings.resolve()
+    Path(path).unlink()
+    assert run_failure(BoundArgs(), cfg) == expected  # the record, not the (gone) file
+    with pytest.raises(ValueError, match="would not reach them"):
+        run_failure(BoundArgs(p_fail=0.1), cfg)
+    hold = text.replace('name = "left"', 'name = "left"\nfault = "hold"')
+    held = TrainConfig(env="Hopper-v4", failure=_write(tmp_path, hold, "hold.toml"))
+    with pytest.raises(ValueError, match="fault other than zero"):
+        run_failure(BoundArgs(), held)
