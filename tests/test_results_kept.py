@@ -91,6 +91,7 @@ def test_a_report_that_fails_leaves_the_previous_one(tmp_path, runs, monkeypatch
     root = _copy(runs, tmp_path)
     write_report(root, n_resamples=20)
     before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file() and "mlp-" not in str(p)}
+    (root / "mlp-2" / "eval.csv").unlink()  # the next report would differ (one run not evaluated)
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk full while rendering")
