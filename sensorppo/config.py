@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from sensorppo.encoders import EncoderConfig, encoder_config, known_encoders
+from sensorppo.failure.condition_file import ConditionFile, is_condition_file, read_condition_file
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, parse_condition, resolve_mask_visible
 from sensorppo.ppo.config import PPOConfig, flag, validate_ppo
 from sensorppo.typecheck import describe, type_ok
@@ -54,8 +55,12 @@ class TrainConfig(PPOConfig):
     """Override the preset's group failure probability."""
     p_group_recover: float | None = None
     """Override the preset's group recovery probability."""
-    groups: int | None = None
-    """Override the number of sensor groups (contiguous split of the observation)."""
+    groups: int | str | None = None
+    """Override the sensor groups: a number (contiguous split of the observation) or explicit index lists,
+    groups separated by ';' (e.g. "0,1,2;3,4,5")."""
+    failure_file: Annotated[dict | None, tyro.conf.Suppress] = None
+    """The content of the condition file ``failure`` names (``{"source", "content"}``): read when the config
+    is made, recorded in config.json, so the run never needs the file again. Not a flag."""
     fast_env: bool = True
     """Step the MuJoCo v4 locomotion tasks with the bit-identical fast path (docs/fast-envs.md)."""
     failure_start: Literal["stationary", "all_up"] = "stationary"
@@ -126,6 +131,8 @@ class TrainConfig(PPOConfig):
     """Encoder architecture settings."""
 
     def __post_init__(self) -> None:
+        if self.failure_file is None and is_condition_file(self.failure.split("+")[0]):
+            object.__setattr__(self, "failure_file", read_condition_file(self.failure.split("+")[0]).to_record())
         validate(self)
 
     # ---- derived ----
@@ -144,6 +151,7 @@ class TrainConfig(PPOConfig):
         return FailureSettings(preset=self.failure, start=self.failure_start, env=self.env, fault=self.fault,
                                fault_scale=self.fault_scale, drift_kind=self.drift_kind,
                                drift_reset=self.drift_reset, mask_visible=self.mask_appended,
+                               file=None if self.failure_file is None else ConditionFile.from_record(self.failure_file),
                                **{name: getattr(self, name) for name in OVERRIDE_NAMES})
 
     @property
@@ -228,7 +236,7 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
-OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible")
+OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
 

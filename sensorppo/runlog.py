@@ -20,6 +20,7 @@ METRIC_COLUMNS = [
     "iteration", "seed", "global_step", "episodic_return", "episodic_length", "episodes",
     "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "first_approx_kl", "first_clipfrac",
     "explained_variance", "learning_rate", "sps", "rollout_time", "update_time", "wall_time", "epochs", "failed",
+    "logratio_start_max", "logratio_start_mean",
 ]
 EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
 

@@ -25,7 +25,7 @@ from sensorppo.failure import FailureParams
 from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.ppo.gae import compute_gae
 from sensorppo.ppo.optim import SeedAdam
-from sensorppo.ppo.update import ppo_update
+from sensorppo.ppo.update import UpdateStats, ppo_update
 from sensorppo.runlog import RunLogger, truncate_csv, write_status
 from sensorppo.seeds import env_seed, minibatch_rng, noise_generator
 from sensorppo.signals import RunStopped, StopSignals
@@ -77,7 +77,7 @@ class Trainer:
                                     failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env)
         self.k = len(seeds)
         self.device = resolve_device(cfg.device)
-        self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device)
+        self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device, cfg.precision)
         self.agent = build_agent(cfg, self.pipeline.in_dim, self.pipeline.act_dim).to(self.device)
         # The rollout runs on a CPU copy of the weights when that is faster (small per-step ops), synced
         # after every update; otherwise it is the trained agent itself.
@@ -131,7 +131,7 @@ class Trainer:
     @property
     def active(self) -> torch.Tensor:
         """``[K]`` bool: the seeds still training (not frozen after a failure)."""
-        return torch.tensor([s not in self.failed_seeds for s in self.cfg.seeds])
+        return torch.tensor([s not in self.failed_seeds for s in self.cfg.seeds], device="cpu")
 
     def _sync_rollout_agent(self) -> None:
         if self.rollout_agent is not self.agent:
@@ -148,13 +148,27 @@ class Trainer:
             self.checkpoint()
 
     # ---- one iteration ----
+    def update(self) -> UpdateStats:
+        """The PPO update of the last rollout (update ``self.iteration``) on the update device.
+
+        The rollout buffer lives on the rollout device; it is copied to the update's device first, and the
+        rollout agent gets the new weights afterwards. Benchmarks call this too, so they measure what
+        training runs.
+        """
+        buf = self.buffer if self.rollout_device == self.device else self.buffer.to(self.device)
+        with torch.autocast(self.device.type, enabled=False):  # the encoders enable their own autocast
+            stats = ppo_update(self.agent, self.optimizer, buf, self.cfg, self.mb_rngs, self.iteration,
+                               active=self.active)
+        self._sync_rollout_agent()
+        return stats
+
     def rollout(self) -> tuple[list[tuple[int, float, int]], float]:
         cfg, agent, buf, k = self.cfg, self.rollout_agent, self.buffer, self.k
         rdev = self.rollout_device
         agent.eval()  # no dropout in rollouts
         # Drawn on the CPU from per-seed generators whatever the device, so the noise never depends on it.
-        noise = torch.stack([torch.randn(cfg.num_steps, agent.act_dim, generator=g) for g in self.noise_gens],
-                            1).to(rdev)
+        noise = torch.stack([torch.randn(cfg.num_steps, agent.act_dim, generator=g, device="cpu")
+                             for g in self.noise_gens], 1).to(rdev)
         std = agent.log_std.detach().exp()
         frozen = (~self.active).to(rdev)
         any_frozen = bool(frozen.any())  # a Python bool: no per-step reduction (or device sync) in the loop
@@ -168,7 +182,7 @@ class Trainer:
                 mean = mean.view(k, -1)
                 action = mean + std * noise[t]
                 if any_frozen:  # a frozen seed's weights may be non-finite: its env gets zero actions
-                    action[frozen] = 0.0
+                    action = action.masked_fill(frozen.view(k, 1), 0.0)  # no boolean indexing: no device sync
                 logprob = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
                 if cfg.check_finite:
                     self._check_outputs(mean, value, action, t)
@@ -211,11 +225,7 @@ class Trainer:
             self.iteration += 1
             self.global_step += cfg.num_steps
             t1 = time.perf_counter()
-            update_buf = self.buffer if self.rollout_device == self.device else self.buffer.to(self.device)
-            with torch.autocast(self.device.type, enabled=False):  # the encoders enable their own autocast
-                stats = ppo_update(self.agent, self.optimizer, update_buf, cfg, self.mb_rngs, self.iteration,
-                                   active=self.active)
-            self._sync_rollout_agent()
+            stats = self.update()
             for i, why in stats.failed.items():
                 self.failed_seeds[cfg.seeds[i]] = why
                 print(f"seed {cfg.seeds[i]} failed and is frozen; the other seeds go on: {why}", flush=True)
@@ -268,6 +278,8 @@ class Trainer:
                 "entropy": float(stats.entropy[k]), "approx_kl": float(stats.approx_kl[k]),
                 "clipfrac": float(stats.clipfrac[k]), "first_approx_kl": float(stats.first_approx_kl[k]),
                 "first_clipfrac": float(stats.first_clipfrac[k]), "epochs": int(stats.epochs[k]),
+                "logratio_start_max": float(stats.logratio_start_max[k]),
+                "logratio_start_mean": float(stats.logratio_start_mean[k]),
                 "failed": int(self.cfg.seeds[k] in self.failed_seeds),
                 "explained_variance": float("nan") if var_y == 0 else float(1 - np.var(y - v) / var_y),
                 "learning_rate": lr, "sps": self.k * self.cfg.num_steps / wall,

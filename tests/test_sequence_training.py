@@ -223,3 +223,39 @@ def test_exact_burn_in_needs_a_bounded_state_horizon(tmp_path):
 def test_burn_in_setting_is_validated(value):
     with pytest.raises(ValueError, match="burn_in"):
         TrainConfig(burn_in=value)
+
+
+def test_first_minibatch_log_ratio_is_logged_and_is_rounding_without_dropout(tmp_path):
+    run = train(_cfg(tmp_path, "transformer"))
+    m = pd.read_csv(run / "metrics.csv")
+    assert (m.logratio_start_max < 1e-5).all(), m.logratio_start_max.tolist()
+    assert (m.logratio_start_mean <= m.logratio_start_max).all()
+
+
+def _diverging_rollout(monkeypatch, by: float = 0.01) -> None:
+    """Store rollout log-probs ``by`` off what the policy computed: a rollout forward that rounds differently."""
+    from sensorppo.ppo.buffer import RolloutBuffer
+
+    add = RolloutBuffer.add
+
+    def shifted(self, t, **kw):
+        kw["logprob"] = kw["logprob"] + by
+        add(self, t, **kw)
+
+    monkeypatch.setattr(RolloutBuffer, "add", shifted)
+
+
+@pytest.mark.parametrize("encoder", ["gru", "transformer"])
+def test_first_minibatch_log_ratio_sees_a_rollout_forward_that_diverges(tmp_path, monkeypatch, encoder):
+    _diverging_rollout(monkeypatch)
+    m = pd.read_csv(train(_cfg(tmp_path, encoder)) / "metrics.csv")
+    assert (m.logratio_start_max > 5e-3).all(), m.logratio_start_max.tolist()
+    assert (m.logratio_start_mean > 5e-3).all()
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "gru", "transformer"])
+def test_recomputed_old_log_probs_undo_a_diverging_rollout(tmp_path, monkeypatch, encoder):
+    _diverging_rollout(monkeypatch)
+    m = pd.read_csv(train(_cfg(tmp_path, encoder, old_logprob="recompute")) / "metrics.csv")
+    assert (m.logratio_start_max < 1e-5).all(), m.logratio_start_max.tolist()
+    assert (m.first_approx_kl.abs() < 1e-6).all()

@@ -53,6 +53,10 @@ class PPOConfig:
     rounding, ~1e-7 per step) or foreach (torch.optim.Adam(foreach=True) op for op, bitwise as runs made before
     the fused kernel existed; config.json files without this key are such runs). Like the device, not part of
     a run's identity: a resumed run uses the kernel it is given."""
+    old_logprob: Literal["rollout", "recompute"] = "rollout"
+    """Where PPO's old log-probs and values come from: rollout (what the rollout forward computed, CleanRL) or
+    recompute (the stored batch evaluated once by the training forward before the first epoch: no grad, no
+    dropout, same precision), so the first ratio is exactly 1 even when the two forwards round differently."""
     target_kl: float | None = None
     """CleanRL's early stop: a seed stops this iteration's epochs once the approx KL of an epoch's last
     minibatch exceeds this (per seed, with its own Adam step count; None = off, the paper's setting)."""
@@ -109,5 +113,7 @@ def validate_ppo(cfg: PPOConfig) -> None:
         _number(cfg, "target_kl", "> 0 (or None: off)", lambda v: v > 0)
     _check(cfg.adam_kernel in ADAM_KERNELS,
            f"adam_kernel must be one of {', '.join(ADAM_KERNELS)}, got {cfg.adam_kernel!r}")
+    _check(cfg.old_logprob in ("rollout", "recompute"),
+           f"old_logprob must be rollout or recompute, got {cfg.old_logprob!r}")
     _number(cfg, "max_grad_norm", "> 0", lambda v: v > 0)
     _number(cfg, "adam_eps", "> 0", lambda v: v > 0)

@@ -18,6 +18,10 @@ class LossTerms:
     entropy: Tensor
     approx_kl: Tensor
     clipfrac: Tensor
+    logratio_abs_max: Tensor
+    """Largest ``|log pi_new - log pi_old|`` over the minibatch: on the first minibatch, how far the training
+    forward is from the rollout forward (float rounding in fp32 without dropout)."""
+    logratio_abs_mean: Tensor
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
@@ -59,6 +63,9 @@ def ppo_loss(
     with torch.no_grad():
         approx_kl = masked_mean((ratio - 1) - logratio, mask)
         clipfrac = masked_mean(((ratio - 1.0).abs() > clip_coef).to(ratio.dtype), mask)
+        abs_lr = logratio.abs() * mask
+        logratio_abs_max = abs_lr.flatten(1).max(1).values
+        logratio_abs_mean = masked_mean(logratio.abs(), mask)
     adv = normalize_advantages(advantages, mask) if norm_adv else advantages
     pg1 = -adv * ratio
     pg2 = -adv * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
@@ -71,4 +78,4 @@ def ppo_loss(
         value_loss = 0.5 * masked_mean((new_value - returns).pow(2), mask)
     ent = masked_mean(entropy, mask)
     loss = policy_loss - ent_coef * ent + vf_coef * value_loss
-    return LossTerms(loss, policy_loss, value_loss, ent, approx_kl, clipfrac)
+    return LossTerms(loss, policy_loss, value_loss, ent, approx_kl, clipfrac, logratio_abs_max, logratio_abs_mean)

@@ -9,6 +9,7 @@ the rollout use the state stored at their start.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +43,9 @@ class UpdateStats:
     first_clipfrac: np.ndarray
     epochs: np.ndarray
     """Epochs each seed ran (fewer than ``update_epochs`` after a ``target_kl`` stop)."""
+    logratio_start_max: np.ndarray
+    """Largest ``|log-ratio|`` of the first minibatch: the rollout and training forwards' disagreement."""
+    logratio_start_mean: np.ndarray
     failed: dict[int, str] = field(default_factory=dict)
     """Seed index -> why it was frozen during this update."""
 
@@ -138,6 +142,41 @@ def ppo_update(
         return _update(agent, optimizer, buf, cfg, mb_rngs, iteration, active)
 
 
+def recompute_old_outputs(agent: Agent, buf: RolloutBuffer, cfg: PPOConfig) -> RolloutBuffer:
+    """The rollout with its log-probs and values replaced by the training forward's (``old_logprob =
+    "recompute"``): no gradient, no dropout, the agent's precision, the segments and burn-in of the update.
+
+    The first minibatch's ratio then starts at exactly 1 whatever the rollout forward computed (another
+    device's kernels, another autocast op list, steps one at a time). Advantages and returns stay those of
+    the rollout's values, as GAE computed them.
+    """
+    out = copy.copy(buf)
+    out.logprobs, out.values = buf.logprobs.clone(), buf.values.clone()
+    k = buf.k
+    if agent.stateless:
+        chunks = [torch.arange(cfg.num_steps, device=buf.device).view(1, 1, -1).expand(1, k, -1)]
+    else:
+        starts = torch.arange(0, cfg.num_steps, cfg.seq_len, device=buf.device).view(1, -1).expand(k, -1)
+        per = max(1, starts.shape[1] // cfg.num_minibatches)
+        chunks = [starts[:, i:i + per] for i in range(0, starts.shape[1], per)]
+    was_training = agent.training
+    agent.eval()
+    with torch.no_grad():
+        for idx in chunks:
+            if agent.stateless:
+                tidx, state = idx, {}
+            else:
+                tidx = idx.unsqueeze(0) + torch.arange(cfg.seq_len, device=idx.device).view(-1, 1, 1)
+                state = _warm_state(agent, buf, idx, cfg.burn_in)
+            mb = buf.minibatch(tidx, state)
+            mean, value, _ = agent(mb.obs, mb.state, mb.starts)
+            kidx = torch.arange(k, device=tidx.device).view(1, k, 1)
+            out.logprobs[tidx, kidx] = agent.log_prob(mean, mb.actions)
+            out.values[tidx, kidx] = value
+    agent.train(was_training)
+    return out
+
+
 def _update(
     agent: Agent,
     optimizer: SeedAdam,
@@ -147,6 +186,8 @@ def _update(
     iteration: int,
     active: torch.Tensor | None,
 ) -> UpdateStats:
+    if cfg.old_logprob == "recompute":
+        buf = recompute_old_outputs(agent, buf, cfg)
     agent.train()
     k = buf.k
     params = [p for p in agent.parameters() if p.requires_grad]
@@ -202,5 +243,7 @@ def _update(
         first_approx_kl=np_(first.approx_kl),
         first_clipfrac=np_(first.clipfrac),
         epochs=epochs_run,
+        logratio_start_max=np_(first.logratio_abs_max),
+        logratio_start_mean=np_(first.logratio_abs_mean),
         failed=failed,
     )
