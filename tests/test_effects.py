@@ -30,6 +30,8 @@ def test_judge_reads_the_effects_own_interval():
     assert judge(1.1, 1.3, 1.0, BELOW) == CONTRADICTED
     assert judge(float("nan"), 1.0, 0.0, ABOVE) == NOT_TESTABLE
     assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=1) == NOT_TESTABLE  # one seed: no seed-level interval
+    assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=2) == INCONCLUSIVE  # two seeds: shown, not decisive
+    assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=3) == SUPPORTED
     with pytest.raises(ValueError, match="claimed must be"):
         judge(0.0, 1.0, 0.0, "up")
 

@@ -123,8 +123,9 @@ def test_write_report_writes_everything(tree):
         hits = [h for h in headings if title in h]
         assert hits, title
         assert all(re.search(pattern, h) for h in hits), hits
-    # Synthetic returns: transformer > gru > mlp in every cell, partial = 0.6 x full.
-    assert any("Transformer scores the highest median" in h and h.endswith(SUPPORTED) for h in headings)
+    # Synthetic returns: transformer > gru > mlp in every cell, partial = 0.6 x full; 2 seeds per cell, so
+    # the clear lead is shown leaning toward the claim but judged inconclusive (too few seeds to decide).
+    assert any("Transformer scores the highest median" in h and "inconclusive (leans toward" in h for h in headings)
     assert any("UniTS underperforms" in h and h.endswith(NOT_TESTABLE) for h in headings)
     assert md.count("Paper: \u201c") == len(headings)  # every claim quotes the paper
     assert not re.search(r": (holds|does not hold|not enough data)$", md, re.M) and "tied for best" not in md

@@ -7,7 +7,8 @@ A claim is judged from the interval of its own effect (a difference, a ratio, X 
 - ``contradicted``: it lies entirely on the other side;
 - ``inconclusive``: it contains the null; the point estimate and the way it leans are shown;
 - ``not testable``: the data cannot say (a cell is missing, has one seed, or the effect is undefined);
-  the report says which runs would make it testable.
+  the report says which runs would make it testable. With 2 seeds in a cell an effect is shown but
+  judged at most inconclusive (:data:`DECISIVE_SEEDS`).
 
 A claim checked on several cases (envs, encoders, pairs) combines the cases' verdicts by counting
 (:func:`combine`). docs/statistics.md states each claim's effect.
@@ -23,17 +24,24 @@ VERDICTS = (SUPPORTED, CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE)
 ABOVE, BELOW = "above", "below"
 # A seed-level interval needs seeds to vary: one seed gives a zero-width interval that says nothing.
 MIN_SEEDS = 2
+# A decisive verdict needs at least this many seeds in every cell the effect uses: with 2 seeds a bootstrap
+# over seeds has only 3 distinct resamples per cell and its interval never reaches past the two seeds' own
+# values, so it covers far less often than its nominal 95%; such effects are shown, judged inconclusive.
+DECISIVE_SEEDS = 3
 
 
-def judge(low: float, high: float, null: float, claimed: str, min_seeds: int = MIN_SEEDS) -> str:
+def judge(low: float, high: float, null: float, claimed: str, min_seeds: int = DECISIVE_SEEDS) -> str:
     """The verdict of one effect from its interval [low, high] against ``null`` (0 for a difference,
-    1 for a ratio). ``claimed`` is the side the claim predicts (``"above"`` or ``"below"`` the null).
+    1 for a ratio). ``claimed`` is the side the claim predicts (``"above"`` or ``"below"`` the null);
+    ``min_seeds`` the fewest seeds of a cell the interval resamples (default: enough to decide).
     Not testable when a bound is undefined (NaN) or a cell the effect uses has fewer than
-    :data:`MIN_SEEDS` seeds."""
+    :data:`MIN_SEEDS` seeds; at most inconclusive with fewer than :data:`DECISIVE_SEEDS`."""
     if claimed not in (ABOVE, BELOW):
         raise ValueError(f"claimed must be {ABOVE!r} or {BELOW!r}, got {claimed!r}")
     if min_seeds < MIN_SEEDS or not (math.isfinite(low) and math.isfinite(high)):
         return NOT_TESTABLE
+    if min_seeds < DECISIVE_SEEDS:
+        return INCONCLUSIVE
     if low > null:
         return SUPPORTED if claimed == ABOVE else CONTRADICTED
     if high < null:
