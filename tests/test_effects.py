@@ -40,7 +40,8 @@ def test_combine_counts_cases():
     s, c, i, n = SUPPORTED, CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE
     # Every case (fraction 1): one contradiction contradicts, one open case leaves it open.
     assert combine([s, s, s]) == s and combine([s, c, s]) == c and combine([s, i, s]) == i
-    assert combine([s, n]) == s and combine([n, n]) == n and combine([]) == n
+    assert combine([s, n]) == i and combine([n, n]) == n and combine([]) == n  # an untested case blocks "every"
+    assert combine([s, s, n], 0.5) == s and combine([c, c, n], 0.5) == c and combine([s, n, n], 0.5) == i
     # At least half: 2 of 4 supported suffice; 3 of 4 contradicted leave too few to reach 2.
     assert combine([s, s, c, c], 0.5) == s
     assert combine([s, c, c, c], 0.5) == c and combine([c, c, c, i], 0.5) == c

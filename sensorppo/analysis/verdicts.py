@@ -62,20 +62,21 @@ def needed(n: int, fraction: float) -> int:
 def combine(verdicts: Sequence[str], fraction: float = 1.0) -> str:
     """The verdict of a claim about at least ``fraction`` of its cases, from the cases' verdicts.
 
-    Cases that are not testable are left out. Supported when at least ``needed`` of the tested cases are
-    supported; contradicted when so many are contradicted that the rest could not reach ``needed``;
-    inconclusive otherwise; not testable when no case is testable. With ``fraction=1`` ("every env",
-    "all agents") one contradicted case contradicts the claim and every case must be supported.
+    ``needed`` counts every case, tested or not: a claim about every encoder is not supported while one
+    encoder cannot be tested. Supported when at least ``needed`` cases are supported; contradicted when so
+    many are contradicted that the rest could not reach ``needed``; inconclusive otherwise; not testable
+    when no case is testable. With ``fraction=1`` ("every env", "all agents") one contradicted case
+    contradicts the claim and every case must be tested and supported.
     """
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"fraction must be in (0, 1], got {fraction}")
     tested = [v for v in verdicts if v != NOT_TESTABLE]
     if not tested:
         return NOT_TESTABLE
-    need = needed(len(tested), fraction)
+    need = needed(len(verdicts), fraction)
     if tested.count(SUPPORTED) >= need:
         return SUPPORTED
-    if tested.count(CONTRADICTED) > len(tested) - need:
+    if tested.count(CONTRADICTED) > len(verdicts) - need:
         return CONTRADICTED
     return INCONCLUSIVE
 
