@@ -9,8 +9,8 @@ Loading a file never runs code from it: every file is read with ``torch.load(wei
 unpickler builds tensors and plain containers only. Files of this format hold nothing else (numpy values
 are stored as tensors); files of format 2 and 1 also hold numpy arrays, scalars and dtypes, which are
 allowed by exact name and nothing more. A file asking for any other type is refused with one line naming
-it; ``trust=True`` (``--trust-checkpoint``) loads it with the full unpickler, which runs whatever code the
-file holds: only for files whose origin you trust. docs/security.md.
+it, and no setting loads it otherwise: ``trust=True`` (``--trust-checkpoint``) only admits the earlier
+formats' numpy types in a file of any format. docs/security.md.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ without an integrity check)."""
 READS = (1, 2, 3)
 _MAGIC = b"SENSORPPO-CKPT\n"
 _HEADER = struct.Struct("<IQ32s")  # format version, payload length, SHA-256 of the payload
-TRUST_HINT = ("load it only if you trust where the file came from: --trust-checkpoint on the command line, "
-              "trust=True in Python (the full unpickler runs any code the file holds)")
+TRUST_HINT = ("sensorppo reads checkpoints only with torch.load(weights_only=True), so no flag loads it "
+              "(--trust-checkpoint / trust=True only admit the earlier formats' numpy types in any file)")
 
 RUN_KEYS = ("config", "in_dim", "act_dim", "agent", "global_step", "pipeline.obs_rms", "pipeline.ret_rms")
 """What loading a run for evaluation needs from ``model.pt`` or a checkpoint."""
@@ -179,8 +179,8 @@ def load_checkpoint(path: Path, trust: bool = False) -> dict[str, Any]:
     """Read a checkpoint, checking its length and checksum; :class:`CheckpointError` names what is wrong.
 
     The payload is read with ``torch.load(weights_only=True)``; a file that asks for a type sensorppo
-    never writes is refused. ``trust=True`` reads it with the full unpickler instead, which runs any code
-    the file holds: only for files whose origin you trust.
+    never writes is refused. ``trust=True`` admits the numpy types of formats 1-2 in a file of any format;
+    it never switches to the full unpickler, so no file can run code here.
     """
     path = Path(path)
     try:
@@ -190,15 +190,12 @@ def load_checkpoint(path: Path, trust: bool = False) -> dict[str, Any]:
     except IsADirectoryError:
         raise CheckpointError(f"{path} is a directory, not a checkpoint") from None
     version, body = _payload(path, raw)
-    allowed = [] if version == FORMAT_VERSION else _numpy_globals()
+    allowed = [] if version == FORMAT_VERSION and not trust else _numpy_globals()
     try:
-        if trust:
-            data = torch.load(io.BytesIO(body), map_location="cpu", weights_only=False)
-        else:
-            with torch.serialization.safe_globals(allowed):
-                data = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(allowed):
+            data = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
-        if not trust and isinstance(err, pickle.UnpicklingError) and "Weights only load failed" in str(err):
+        if isinstance(err, pickle.UnpicklingError) and "Weights only load failed" in str(err):
             with torch.serialization.safe_globals(allowed):
                 types = _refused_types(body, err)
             earlier = f" (checkpoint format {version}, written by an earlier sensorppo)" if version < 3 else ""
@@ -281,8 +278,8 @@ def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", tru
     """Load ``model.pt`` (``which="final"``) or ``checkpoints/last.pt`` (``"last"``) of a run directory,
     with the agent on ``device`` (cpu, cuda, cuda:N, auto) whatever device trained it.
 
-    ``trust``: read a file that needs more than tensors and numpy values with the full unpickler (runs any
-    code it holds; see :func:`load_checkpoint`)."""
+    ``trust``: admit the earlier formats' numpy types in a file of any format; loading stays weights-only
+    (see :func:`load_checkpoint`)."""
     run_dir = Path(run_dir)
     path = run_file(run_dir, which)
     if not path.exists():

@@ -65,9 +65,8 @@ class EvaluateArgs:
     device: str = "cpu"
     """Where the policy runs: cpu, cuda, cuda:N or auto (CUDA when present); MuJoCo stays on the CPU."""
     trust_checkpoint: bool = False
-    """Load a model file that needs more than tensors and numpy values (a file of another origin, or an
-    earlier format refused as unsafe) with the full unpickler, which runs any code the file holds. Only for
-    files whose origin you trust (docs/security.md)."""
+    """Admit the earlier checkpoint formats' numpy types in a file of any format;
+    loading stays torch.load(weights_only=True), so no setting runs code from a file (docs/security.md)."""
 
 
 @dataclass(frozen=True)

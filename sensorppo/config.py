@@ -96,8 +96,8 @@ class TrainConfig(PPOConfig):
     metrics, episodes, checkpoints, model, tb/, eval.csv, traces/) and prints them; keeps every other file,
     and refuses a directory sensorppo did not create (docs/training.md)."""
     trust_checkpoint: bool = False
-    """With --resume: load a checkpoint that needs more than tensors and numpy values with the full unpickler,
-    which runs any code the file holds. Only for files whose origin you trust (docs/security.md). Never
+    """With --resume: admit the earlier checkpoint formats' numpy types in a file of any format;
+    loading stays torch.load(weights_only=True), so no setting runs code from a file (docs/security.md). Never
     recorded in config.json."""
     checkpoint_every: int = 5
     """Write a checkpoint every this many iterations (and at the end)."""

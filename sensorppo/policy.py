@@ -290,9 +290,8 @@ def load(run_dir: str | Path, seed: int | None = None, which: str = "final", dev
         seed: a training seed of the run (default: its first); seeds frozen in training are refused.
         which: ``final`` (``model.pt``) or ``last`` (``checkpoints/last.pt``, for unfinished runs).
         device: where the network runs (cpu, cuda, cuda:N, auto).
-        trust: read a refused file with the full unpickler instead, which runs any code the file holds.
-            Only for files whose origin you trust (a file you wrote, or one of an earlier sensorppo
-            format); never for a model someone sent you (docs/security.md).
+        trust: admit the earlier formats' numpy types in a file of any format; loading stays
+            weights-only, so no file runs code (docs/security.md).
     """
     run = load_run(run_dir, which, device="cpu", trust=trust)  # slice on the CPU, then move the one-seed agent
     seeds = run.config.seeds

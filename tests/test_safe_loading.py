@@ -155,7 +155,7 @@ def test_a_checkpoint_without_a_key_names_it(tmp_path, finished):
 def _refused(capsys, marker: Path) -> str:
     err = capsys.readouterr().err
     assert not marker.exists(), "the payload ran"
-    assert "builtins.exec" in err and "--trust-checkpoint" in err, err
+    assert "builtins.exec" in err and "weights_only=True" in err, err
     assert len(err.strip().splitlines()) == 1, err
     return err
 
@@ -170,12 +170,13 @@ def test_a_malicious_model_runs_nothing(tmp_path, finished, capsys):
     _refused(capsys, marker)
     assert main(["bound", "--run", str(run), "--episodes", "2", "--max-steps", "5"]) == 2
     _refused(capsys, marker)
-    with pytest.raises(CheckpointError, match=r"asks for builtins.exec.*trust=True"):
+    with pytest.raises(CheckpointError, match=r"asks for builtins.exec.*weights_only=True"):
         sensorppo.load(run)
     assert not marker.exists()
-    # The payload is live: the explicit opt-in runs it (which is what the refusal protects from).
-    sensorppo.load(run, trust=True)
-    assert marker.exists()
+    # Not even the opt-in runs it: no path reads a checkpoint with the full unpickler.
+    with pytest.raises(CheckpointError, match=r"asks for builtins.exec"):
+        sensorppo.load(run, trust=True)
+    assert not marker.exists()
 
 
 def test_a_malicious_last_checkpoint_runs_nothing(tmp_path, unfinished, capsys):

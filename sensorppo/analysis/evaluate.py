@@ -185,8 +185,8 @@ def evaluate_run(
     - ``trace``: the first episode of the first evaluated seed under each condition, saved to
       ``RUN_DIR/traces/<condition>.npz``; ``video`` (implies ``trace``) also writes it as a GIF/MP4 where
       MuJoCo can render offscreen, and warns with the reason where it cannot;
-    - ``trust``: load a model file that needs more than tensors and numpy values with the full unpickler,
-      which runs any code it holds (only for files whose origin you trust; docs/security.md).
+    - ``trust``: admit the earlier formats' numpy types in a file of any format (never the full
+      unpickler; docs/security.md).
     """
     run_dir = Path(run_dir)
     if episodes < 1:

@@ -75,8 +75,8 @@ class BoundArgs:
     device: str = "cpu"
     """With --run: where the agent runs (cpu, cuda, cuda:N, auto); the estimators themselves run on the CPU."""
     trust_checkpoint: bool = False
-    """With --run: load a model file that needs more than tensors and numpy values with the full unpickler,
-    which runs any code the file holds. Only for files whose origin you trust (docs/security.md)."""
+    """With --run: admit the earlier checkpoint formats' numpy types in a file of any format;
+    loading stays torch.load(weights_only=True), so no setting runs code from a file (docs/security.md)."""
     seed_index: int = 0
     """With --run: which of the run's K seeds (0-based)."""
     episodes: int = 10

@@ -35,8 +35,8 @@ class ExportArgs:
     force: bool = False
     """Replace an existing --out file (a file of a run directory, such as RUN/model.pt, never)."""
     trust_checkpoint: bool = False
-    """Load a model file that needs more than tensors and numpy values with the full unpickler, which runs any
-    code the file holds. Only for files whose origin you trust (docs/security.md)."""
+    """Admit the earlier checkpoint formats' numpy types in a file of any format;
+    loading stays torch.load(weights_only=True), so no setting runs code from a file (docs/security.md)."""
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,7 @@ class Job:
     eval_episodes: int = 100
     eval_seed: int = 1_000_000
     trust_checkpoint: bool = False
-    """Resume from checkpoints that need the full unpickler (``sensorppo grid --trust-checkpoint``)."""
+    """Admit the earlier formats' numpy types in checkpoints of any format (``sensorppo grid --trust-checkpoint``)."""
 
     @property
     def num_seeds(self) -> int:
