@@ -139,8 +139,7 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
         # evaluated under (an unannounced variant, an availability sweep): their retention answers whether
         # the loss comes from missing information or from inputs never seen in training.
         full_evals = g.loc[g["train_failure"] == FULL, "eval_failure"]
-        conds = condition_order(pd.concat([pd.Series(partial_conditions(g), dtype=object),
-                                           full_evals[full_evals != FULL].astype(object)]).unique())
+        conds = condition_order([*partial_conditions(g), *full_evals[full_evals != FULL]])
         for cond in conds:
             for trained, train_cond in (("matched", cond), ("full", FULL)):
                 if (env, enc, train_cond, cond) not in rs:
