@@ -15,11 +15,13 @@ See docs/encoders/transformer.md for every choice.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
+from sensorppo.devices import autocast_off
 from sensorppo.encoders._window import (
     EnsembleTransformerEncoderLayer,
     fold_mask,
@@ -32,6 +34,7 @@ from sensorppo.encoders.base import Encoder, State, WindowConfig, default, regis
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, torch_default_linear
 
 ALIGNMENTS = ("right", "left")
+PRECISION_STAGES = ("input", "layers", "pool")
 _NEG = -1e9  # finite fill for masked pooling scores (never -inf: no NaN even if misused)
 
 
@@ -42,6 +45,22 @@ class TransformerConfig(WindowConfig):
     transformer_align: str = "right"
     """Transformer window slot alignment: right ("now" is slot L-1) | left (valid tokens first, the paper's
     rolled buffer)."""
+    transformer_fp32_stages: str = ""
+    """Under --precision bf16, the Transformer stages computed in fp32 (comma-separated; empty: all under
+    autocast): input (input projection + positional encoding), layers (the encoder layers), pool (the
+    attention pooling, whose output feeds the fp32 heads). No effect in fp32."""
+
+    def check(self) -> None:
+        super().check()
+        stages = fp32_stage_set(self.transformer_fp32_stages)
+        bad = sorted(stages - set(PRECISION_STAGES))
+        if bad:
+            raise ValueError(f"transformer_fp32_stages: unknown stage(s) {bad}; known: {', '.join(PRECISION_STAGES)}")
+
+
+def fp32_stage_set(text: str) -> set[str]:
+    """The stage names of a comma-separated ``transformer_fp32_stages`` value."""
+    return {part.strip() for part in text.split(",") if part.strip()}
 
 
 class TransformerEncoder(Encoder):
@@ -77,6 +96,17 @@ class TransformerEncoder(Encoder):
         self.pool = seed_init.param((hidden,), torch_default_linear(hidden))
         self.register_buffer("pe", sinusoid_table(cfg.window, hidden), persistent=False)
         self.out_dim = hidden
+        self.fp32_stages = frozenset(fp32_stage_set(cfg.transformer_fp32_stages))
+
+    def _stage(self, name: str, device: torch.device) -> contextlib.AbstractContextManager:
+        """Autocast switched off for a stage kept in fp32 (a no-op in fp32 runs and for the other stages)."""
+        return autocast_off(device.type) if name in self.fp32_stages else contextlib.nullcontext()
+
+    def _layer(self, layer: nn.Module, h: Tensor, mask: Tensor | None, qkv: Tensor | None = None) -> Tensor:
+        if "layers" not in self.fp32_stages:
+            return layer(h, mask, qkv)
+        with autocast_off(h.device.type):
+            return layer(h.float(), mask, None if qkv is None else qkv.float())
 
     def initial_state(self, batch: int) -> State:
         return window_initial_state(self.k, batch, self.window, self.in_dim)
@@ -95,10 +125,11 @@ class TransformerEncoder(Encoder):
             h, qkv = self.first_layer_inputs(seq, valid)
             valid = valid.reshape(k, n, self.window)
             mask = fold_mask(valid)
-            h = self.layers[0](h, mask, qkv)
+            h = self._layer(self.layers[0], h, mask, qkv)
             for layer in self.layers[1:]:
-                h = layer(h, mask)
-        z = self.pool_windows(h, valid)
+                h = self._layer(layer, h, mask)
+        with self._stage("pool", x.device):
+            z = self.pool_windows(h.float() if "pool" in self.fp32_stages else h, valid)
         return z.view(k, b, t_len, -1).permute(2, 0, 1, 3), new_state
 
     def first_layer_inputs(self, seq: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
@@ -111,10 +142,13 @@ class TransformerEncoder(Encoder):
         t, length = valid.shape[2], self.window
         proj = self.layers[0].self_attn.in_proj
         hidden = self.out_dim
-        a = torch.bmm(seq.reshape(k, b * s, d), self.w_in.weight)  # x W_in per observation
-        aq = torch.bmm(a, proj.weight).view(k, b, s, 3 * hidden)  # x W_in W_qkv
-        slot_const = self.w_in.bias.unsqueeze(1) + self.pe  # [K, L, H]: b_in + P_j
-        slot_qkv = torch.baddbmm(proj.bias.unsqueeze(1), slot_const, proj.weight)  # [K, L, 3H]
+        with self._stage("input", seq.device):
+            a = torch.bmm(seq.reshape(k, b * s, d), self.w_in.weight)  # x W_in per observation
+            slot_const = self.w_in.bias.unsqueeze(1) + self.pe  # [K, L, H]: b_in + P_j
+        with self._stage("layers", seq.device):
+            a_in = a.float() if "layers" in self.fp32_stages else a
+            aq = torch.bmm(a_in, proj.weight).view(k, b, s, 3 * hidden)  # x W_in W_qkv
+            slot_qkv = torch.baddbmm(proj.bias.unsqueeze(1), slot_const, proj.weight)  # [K, L, 3H]
         weight = valid.unsqueeze(-1).to(seq.dtype)  # [K, B, T, L, 1]
         if self.align == "right":
             shape = (k, 1, 1, length)
@@ -135,10 +169,11 @@ class TransformerEncoder(Encoder):
         The per-window form of what :meth:`forward` computes (it reaches the same values through
         :meth:`first_layer_inputs`); for windows that were not cut from one sequence.
         """
-        h = self.w_in(tokens) + self.positions(valid)
+        with self._stage("input", tokens.device):
+            h = self.w_in(tokens) + self.positions(valid)
         mask = fold_mask(valid)
         for layer in self.layers:
-            h = layer(h, mask)
+            h = self._layer(layer, h, mask)
         return h
 
     def slot_index(self, valid: Tensor) -> Tensor:
