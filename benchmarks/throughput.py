@@ -325,9 +325,11 @@ def plan(args: argparse.Namespace, settings: dict[str, Any]) -> list[dict[str, A
         configs += [{"name": f"env-pipeline/K{k}", "kind": "env-pipeline", "seeds": k} for k in args.seeds]
     if args.peers:
         configs += [{"name": p, "kind": p, "seeds": 1} for p in PEERS]
-    configs += [{"name": f"sensorppo/{e}/K{k}", "kind": "sensorppo", "encoder": e, "seeds": k}
-                for e in args.encoders for k in args.seeds]
-    return [c | settings for c in configs]
+    # Precisions of one (encoder, K) run next to each other, so their ratio sees the same machine state.
+    configs += [{"name": f"sensorppo/{e}/K{k}" + ("" if p == "fp32" else f"/{p}"), "kind": "sensorppo",
+                 "encoder": e, "seeds": k, "precision": p}
+                for e in args.encoders for k in args.seeds for p in args.precision]
+    return [settings | c for c in configs]
 
 
 def summarize(configs: list[dict[str, Any]], runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -371,18 +373,30 @@ def ratios(summary: list[dict[str, Any]], k: int) -> list[dict[str, Any]]:
             status = "met" if value >= target else "missed"
         out.append({"ratio": label.format(K=k), "numerator": num, "denominator": den, "value": value,
                     "value_cpu_time": value_cpu, "target": target, "status": status})
+    for name in sps:  # every lower-precision row against its fp32 twin (measured interleaved)
+        base, _, precision = name.rpartition("/")
+        if name.startswith("sensorppo/") and precision in ("bf16",) and base in sps:
+            missing = [n for n in (name, base) if not sps.get(n)]
+            out.append({"ratio": f"{base.removeprefix('sensorppo/')}: {precision} / fp32", "numerator": name,
+                        "denominator": base, "value": None if missing else sps[name] / sps[base],
+                        "value_cpu_time": None if missing else cpu[name] / cpu[base], "target": None,
+                        "status": "not measured: " + ", ".join(missing) if missing else "information"})
     return out
 
 
 def machine_info() -> dict[str, Any]:
-    model = "unknown"
+    model, flags = "unknown", set()
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith("model name") and model == "unknown":
                 model = line.split(":", 1)[1].strip()
-                break
+            elif line.startswith("flags") and not flags:
+                flags = set(line.split(":", 1)[1].split())
+    # bf16 matmuls are fast only with one of these (AMX tiles or AVX512-BF16 dot products).
+    bf16_hw = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
     return {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-            "cpus_usable": len(os.sched_getaffinity(0)), "cpu_model": model, "loadavg": os.getloadavg()}
+            "cpus_usable": len(os.sched_getaffinity(0)), "cpu_model": model, "loadavg": os.getloadavg(),
+            "bf16_hardware": " ".join(bf16_hw) if bf16_hw else "none (no amx_bf16, no avx512_bf16)"}
 
 
 def versions() -> dict[str, str]:
@@ -420,6 +434,7 @@ def markdown(result: dict[str, Any]) -> str:
         f" env-only rows: {s['env_steps']} steps per env. Median of {s['repeats']} interleaved repeat(s), "
         f"each configuration in a fresh process with 1 torch thread.", "",
         f"Machine: {m['cpu_model']}, {m['cpu_count']} CPUs ({m['cpus_usable']} usable), {m['platform']}; "
+        f"bf16 hardware: {m.get('bf16_hardware', 'not recorded')}; "
         f"1-min load average at start {m['loadavg'][0]:.1f}.", "",
         "Versions: " + ", ".join(f"{k} {v}" for k, v in result["versions"].items()), "",
         "| configuration | K | steps/s (all seeds) | steps/s per seed | time per 1M steps per seed "
@@ -477,7 +492,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--ceiling", action=argparse.BooleanOptionalAction, default=True,
                    help="measure the env pipeline alone and raw gymnasium")
     p.add_argument("--device", default="cpu", help="where the update runs: cpu, cuda, cuda:N, auto (sensorppo rows)")
-    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="encoder arithmetic (sensorppo rows)")
+    p.add_argument("--precision", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
+                   help="encoder arithmetic of the sensorppo rows; several: each (encoder, K) in each, "
+                        "interleaved, with a ratio row per lower precision against fp32")
     p.add_argument("--timeout", type=float, default=7200.0, help="seconds allowed per configuration run")
     p.add_argument("--out", type=Path, default=Path("bench-out"), help="output directory")
     p.add_argument("--profile", metavar="NAME",
@@ -523,7 +540,7 @@ def settings_of(args: argparse.Namespace) -> dict[str, Any]:
     return {"num_steps": num_steps, "epochs": epochs,
             "minibatches": minibatches, "iterations": args.iterations, "warmup": args.warmup,
             "env_steps": args.env_steps or (2048 if args.quick else 20480), "quick": args.quick,
-            "device": args.device, "precision": args.precision}
+            "device": args.device, "precision": args.precision[0]}
 
 
 def profile(args: argparse.Namespace, settings: dict[str, Any]) -> None:

@@ -14,7 +14,7 @@ PY=${PYTHON:-python3}
 WHEELS=${WHEELS:-.whl}
 SITE=${SITE:-/tmp/sensorppo-site}
 TESTS="timeout 240 $PY -m pytest -q -p no:cacheprovider -o addopts= -m gpu tests/test_devices.py tests/test_explicit_devices.py"
-BENCH="timeout 300 $PY benchmarks/throughput.py --device cuda --encoders mlp gru transformer gtrxl units --seeds 1 8 --num-steps 512 --repeats 1 --no-peers --no-ceiling --out bench-gpu"
+BENCH="timeout 420 $PY benchmarks/throughput.py --device cuda --encoders mlp gru transformer gtrxl units --seeds 1 8 --precision fp32 bf16 --num-steps 512 --repeats 1 --no-peers --no-ceiling --out bench-gpu"
 if [ "${1:-}" = "--dry-run" ]; then
     # What this machine has, what would be brought from $WHEELS, and what would run; nothing is installed.
     "$PY" scripts/gpu_needs.py --report "$WHEELS"

@@ -30,3 +30,19 @@ def test_the_benchmark_runs_the_trainers_update(monkeypatch):
                                           "warmup": True, "epochs": 1, "minibatches": 2})
     assert calls == [1, 2, 3]  # the warm-up iteration, then the two measured ones
     assert out["steps"] == 2 * 64 * 2
+
+
+def test_precisions_run_interleaved_with_a_ratio_row_against_fp32():
+    bench = _benchmark()
+    args = bench.parse_args(["--encoders", "transformer", "units", "--seeds", "8", "--precision", "fp32", "bf16",
+                             "--no-peers", "--no-ceiling"])
+    configs = bench.plan(args, bench.settings_of(args))
+    assert [(c["name"], c["precision"]) for c in configs] == [
+        ("sensorppo/transformer/K8", "fp32"), ("sensorppo/transformer/K8/bf16", "bf16"),
+        ("sensorppo/units/K8", "fp32"), ("sensorppo/units/K8/bf16", "bf16")]
+    rates = [400, 100, 300, None]
+    summary = [{"name": c["name"], "sps": sps, "sps_cpu": sps} for c, sps in zip(configs, rates, strict=True)]
+    rows = {r["ratio"]: r for r in bench.ratios(summary, 8)}
+    assert rows["transformer/K8: bf16 / fp32"]["value"] == 0.25
+    assert rows["units/K8: bf16 / fp32"]["status"] == "not measured: sensorppo/units/K8/bf16"
+    assert "bf16_hardware" in bench.machine_info()
