@@ -9,10 +9,11 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
+from sensorppo.envs.custom import ENV_KWARGS_FLAG
 from sensorppo.failure.settings import FailureSettings
 from sensorppo.util import configure_threads
 
@@ -86,6 +87,11 @@ class FailureArgs:
     file, --preset PATH.toml); --plot draws its masks. `sensorppo failure --fit LOG.csv --help`: fitting."""
 
     settings: Annotated[FailureSettings, tyro.conf.arg(name="")] = FailureSettings()
+    env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
+                           tyro.conf.UseAppendAction] = ()
+    """Module to import before --env is made (one that registers it; give the flag once per module)."""
+    env_kwargs: Annotated[dict[str, Any] | None, ENV_KWARGS_FLAG] = None
+    """Keyword arguments of --env's constructor, a JSON object (they can change its observation size)."""
     obs_dim: int | None = None
     """Observation size, for the exact mixing time (default: the --env's, else 11 as for Hopper-v4)."""
     plot: str | None = None
@@ -111,11 +117,13 @@ class FailureArgs:
             return 11
         from sensorppo.failure.layouts import LAYOUTS
 
-        if env in LAYOUTS:
+        if env in LAYOUTS and not self.env_kwargs:
             return LAYOUTS[env].dim
+        from sensorppo.envs.custom import EnvSpec, parse_env_kwargs
         from sensorppo.envs.pipeline import make_env
 
-        made = make_env(env)
+        kwargs = parse_env_kwargs(self.env_kwargs) if isinstance(self.env_kwargs, str) else self.env_kwargs
+        made = make_env(EnvSpec(env, self.env_imports, kwargs or {}))
         made.close()
         return int(made.observation_space.shape[0])
 
@@ -151,8 +159,7 @@ def _video_possible(run_dir: str) -> bool:
     from sensorppo.analysis.traces import render_unavailable
     from sensorppo.rundir import read_config
 
-    env = read_config(run_dir).env
-    reason = render_unavailable(env)
+    reason = render_unavailable(read_config(run_dir).env_spec)
     if reason is not None:
         print(f"sensorppo evaluate: video skipped: {reason}", file=sys.stderr)
     return reason is None

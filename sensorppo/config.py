@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from sensorppo.encoders import EncoderConfig, encoder_config, known_encoders
+from sensorppo.envs.custom import ENV_KWARGS_FLAG, EnvSpec, check_env_names, parse_env_kwargs
 from sensorppo.failure.condition_file import ConditionFile, is_condition_file, read_condition_file
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, parse_condition, resolve_mask_visible
 from sensorppo.ppo.config import PPOConfig, flag, validate_ppo
@@ -37,7 +38,15 @@ class TrainConfig(PPOConfig):
 
     # ---- run ----
     env: str = "Hopper-v4"
-    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and Box actions)."""
+    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and Box actions), or
+    MODULE:ENV_ID for an env of your own (MODULE is imported first; docs/custom-envs.md)."""
+    env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
+                           tyro.conf.UseAppendAction] = ()
+    """Module to import before the env is made, e.g. one that calls gymnasium.register (give the flag once per
+    module). Recorded, and imported again by every command that makes the run's env."""
+    env_kwargs: Annotated[dict[str, Any] | None, ENV_KWARGS_FLAG] = None
+    """Keyword arguments of the env's constructor, a JSON object (gymnasium.make(env, **kwargs)), e.g.
+    '{"mass": 2.0}'. Recorded with the run."""
     encoder: str = "mlp"
     """Encoder name (mlp, gru, lstm, lru, transformer, gtrxl, units, mamba, linoss)."""
     preset: Literal["paper", "cleanrl"] = "paper"
@@ -131,6 +140,13 @@ class TrainConfig(PPOConfig):
     """Encoder architecture settings."""
 
     def __post_init__(self) -> None:
+        # The command line gives the kwargs as JSON text and the imports as a sequence: stored as dict and tuple.
+        if isinstance(self.env_kwargs, str):
+            object.__setattr__(self, "env_kwargs", parse_env_kwargs(self.env_kwargs))
+        if self.env_kwargs == {}:  # no kwargs, written one way
+            object.__setattr__(self, "env_kwargs", None)
+        if isinstance(self.env_imports, list | tuple):
+            object.__setattr__(self, "env_imports", tuple(self.env_imports))
         if self.failure_file is None and is_condition_file(self.failure.split("+")[0]):
             object.__setattr__(self, "failure_file", read_condition_file(self.failure.split("+")[0]).to_record())
         validate(self)
@@ -143,6 +159,11 @@ class TrainConfig(PPOConfig):
     @property
     def num_iterations(self) -> int:
         return self.total_steps // self.num_steps
+
+    @property
+    def env_spec(self) -> EnvSpec:
+        """How to make this run's env: its id, the modules imported first and the constructor's kwargs."""
+        return EnvSpec(self.env, self.env_imports, self.env_kwargs or {})
 
     @property
     def failure_settings(self) -> FailureSettings:
@@ -236,7 +257,8 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
-OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file")
+OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file",
+                   "env_imports", "env_kwargs")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
 
@@ -248,6 +270,9 @@ def _check(ok: bool, message: str) -> None:
 
 def validate(cfg: TrainConfig) -> None:
     """Reject bad settings before any work starts, naming the field, its value and what is allowed."""
+    _check(isinstance(cfg.env_imports, tuple) and all(isinstance(m, str) for m in cfg.env_imports),
+           f"env_imports must be a list of module names, got {cfg.env_imports!r}")
+    check_env_names(cfg.env, cfg.env_imports, cfg.env_kwargs)  # their shape; the env itself is made by train
     _check(isinstance(cfg.mask_visible, bool), f"mask_visible must be True or False, got {cfg.mask_visible!r}")
     _ = cfg.failure_settings  # validates the condition, the overrides, the start, fault and visibility
     _check(cfg.seed >= 0, f"seed ({flag('seed')}) must be >= 0, got {cfg.seed} (seeds are non-negative integers)")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -36,7 +37,8 @@ from sensorppo.agent import Agent
 from sensorppo.checkpoint import LoadedRun, build_agent, load_run
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device
-from sensorppo.envs.pipeline import EnvPipeline
+from sensorppo.envs.custom import EnvSpec
+from sensorppo.envs.pipeline import EnvPipeline, make_env
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 
 NumpyState = dict[str, np.ndarray]
@@ -114,7 +116,8 @@ def policy_key(agent_key: str) -> str:
 class Policy:
     """One seed of a trained run: raw observations and masks in, actions (and values) out, on NumPy arrays.
 
-    Attributes: ``env_id``, ``encoder``, ``seed``, ``obs_dim`` (raw features d), ``act_dim``, ``in_dim``
+    Attributes: ``env_id`` (``env_spec``: with the run's env imports and kwargs; :meth:`make_env` makes it),
+    ``encoder``, ``seed``, ``obs_dim`` (raw features d), ``act_dim``, ``in_dim``
     (what the agent sees: d, or 2d with the mask appended), ``append_mask``, ``obs_clip``, ``config``
     (the run's :class:`~sensorppo.config.TrainConfig`), ``agent`` (the one-seed agent),
     ``obs_mean``/``obs_var`` (this seed's frozen normalization statistics), ``state_shapes`` and
@@ -155,6 +158,16 @@ class Policy:
         self._critic_state = any(k.startswith("c/") for k in self._agent_keys)
         self.state_shapes: dict[str, tuple[int, ...]] = {
             policy_key(k): tuple(v.shape[2:]) for k, v in self.agent.initial_state(1).items()}
+
+    @property
+    def env_spec(self) -> EnvSpec:
+        """How the run made its env: id, modules imported first, constructor kwargs (from its config.json)."""
+        return self.config.env_spec
+
+    def make_env(self) -> gym.Env:
+        """A fresh env as the run trained on (its ``--env-import`` modules imported, its ``--env-kwargs``
+        passed), without sensorppo's wrappers: raw observations, for :meth:`act`."""
+        return make_env(self.env_spec)
 
     def __repr__(self) -> str:
         return (f"Policy(env={self.env_id}, encoder={self.encoder}, seed={self.seed}, obs_dim={self.obs_dim}, "

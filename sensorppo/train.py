@@ -36,7 +36,7 @@ def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
     if cfg.encoder not in known_encoders():
         raise ValueError(f"unknown encoder {cfg.encoder!r}; known encoders: {', '.join(known_encoders())}")
     params = cfg.failure_settings.resolve()
-    env = make_env(cfg.env)
+    env = make_env(cfg.env_spec)  # imports the run's env modules; a bad name or kwargs fails here
     obs_dim = int(env.observation_space.shape[0])
     env.close()
     if params.pi_x < 1.0:  # a process that never fails may use any group count (the pipeline fits it)
@@ -72,7 +72,7 @@ class Trainer:
         self.cfg, self.run_dir = cfg, run_dir
         seeds = cfg.seeds
         env_seeds = [env_seed(s) for s in seeds]
-        self.pipeline = EnvPipeline(cfg.env, env_seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
+        self.pipeline = EnvPipeline(cfg.env_spec, env_seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                                     failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env)
         self.k = len(seeds)

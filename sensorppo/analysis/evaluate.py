@@ -112,7 +112,7 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str | EvalCondition, eval_s
     def episode_rng(k: int, episode: int) -> np.random.Generator:
         return episode_failure_rng(eval_seed, cfg.seeds[k], episode)
 
-    pipe = EvalPipeline(cfg.env, seeds, cond.params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
+    pipe = EvalPipeline(cfg.env_spec, seeds, cond.params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                         reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                         failure_start=cond.settings.start, fast_env=cfg.fast_env,
                         episode_failure_rng=episode_rng, unannounced=cond.unannounced)
@@ -236,7 +236,7 @@ def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, s
     if len(skip) == len(cfg.seeds):
         raise ValueError(f"{run_dir}: every seed failed in training ({failed}); nothing to evaluate")
     trace = trace or video  # the video replays the traced episode
-    if video and (reason := render_unavailable(cfg.env)) is not None:
+    if video and (reason := render_unavailable(cfg.env_spec)) is not None:
         warnings.warn(f"video skipped: {reason}", RuntimeWarning, stacklevel=2)
         video = False
     traced = next(i for i in range(len(cfg.seeds)) if i not in skip)
@@ -286,7 +286,7 @@ def _save_trace(run: LoadedRun, cond: EvalCondition, recorder: TraceRecorder, gr
     if video:
         try:
             write_video({**arrays, **meta}, trace_path(run.run_dir, cond.label, video_suffix()),
-                        eval_env_seed(eval_seed, seed))
+                        eval_env_seed(eval_seed, seed), spec=cfg.env_spec)
         except Exception as exc:  # a video is an extra: the evaluation's rows must still be written
             warnings.warn(f"video of {cond.label!r} not written: {type(exc).__name__}: {exc}", RuntimeWarning,
                           stacklevel=3)

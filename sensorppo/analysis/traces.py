@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from sensorppo.envs.custom import EnvSpec, make_gym_env
 from sensorppo.rundir import TRACES
 
 TRACE_DIR = TRACES
@@ -115,8 +116,9 @@ def load_trace(path: str | Path) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=8)
-def render_unavailable(env_id: str = "Hopper-v4") -> str | None:
-    """Why MuJoCo cannot render ``env_id`` offscreen here, or None when it can (one frame is tried)."""
+def render_unavailable(env_id: str | EnvSpec = "Hopper-v4") -> str | None:
+    """Why MuJoCo cannot render ``env_id`` (an id or a run's :class:`EnvSpec`) offscreen here, or None when it
+    can (one frame is tried)."""
     backend = os.environ.get("MUJOCO_GL", "")
     if backend not in OFFSCREEN_BACKENDS and not os.environ.get("DISPLAY"):
         return (f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend or 'unset'}, no DISPLAY); set "
@@ -135,12 +137,11 @@ def render_unavailable(env_id: str = "Hopper-v4") -> str | None:
     return None
 
 
-def _render_env(env_id: str, size: int = 320) -> Any:
-    import gymnasium as gym
-
+def _render_env(env_id: str | EnvSpec, size: int = 320) -> Any:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the v4 deprecation chatter
-        return gym.make(env_id, render_mode="rgb_array", width=size, height=size)
+        # A run's own env comes with its imports and kwargs (MuJoCo envs take width and height).
+        return make_gym_env(env_id, render_mode="rgb_array", width=size, height=size)
 
 
 def video_suffix() -> str:
@@ -157,13 +158,14 @@ def failed_caption(mask: np.ndarray, step: int, condition: str) -> str:
 
 
 def write_video(trace: dict[str, Any], path: str | Path, eval_env_seed: int, fps: int = 50,
-                size: int = 320) -> Path:
+                size: int = 320, spec: EnvSpec | None = None) -> Path:
     """Replay ``trace``'s actions in a rendering env reset with ``eval_env_seed`` and write the frames
-    (each with :func:`failed_caption`) to ``path`` (GIF or MP4 by its suffix). Raises ``RuntimeError``
+    (each with :func:`failed_caption`) to ``path`` (GIF or MP4 by its suffix). ``spec``: the run's env with
+    its imports and kwargs (default: the trace's env id). Raises ``RuntimeError``
     when the replay leaves the recorded trajectory (the video would show another episode)."""
     import imageio.v3 as iio
 
-    env = _render_env(str(trace["env"]), size)
+    env = _render_env(spec or str(trace["env"]), size)
     frames = []
     try:
         obs, _ = env.reset(seed=int(eval_env_seed))

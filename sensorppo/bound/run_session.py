@@ -257,5 +257,5 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
         gamma=float(args.gamma if args.gamma is not None else cfg.gamma), params=run_failure(args, cfg),
         obs_dim=obs_dim, policy_t=_seed_fn(agent.policy_mean, agent, k, n_seeds),
         value_t=_seed_fn(agent.value, agent, k, n_seeds), normalize=frozen_normalizer(mean[k], var[k], cfg.obs_clip),
-        env=make_env(cfg.env), look_env=make_env(cfg.env), max_steps=args.max_steps,
+        env=make_env(cfg.env_spec), look_env=make_env(cfg.env_spec), max_steps=args.max_steps,
     )

@@ -38,6 +38,7 @@ from torch import Tensor, nn
 
 from sensorppo import rundir
 from sensorppo.deploy.steps import export_step, forward_only_autograd_functions
+from sensorppo.envs.custom import record_fields
 from sensorppo.policy import Policy
 
 FORMATS = ("onnx", "torchscript")
@@ -188,6 +189,8 @@ def metadata(policy: Policy, step: PolicyStep, fmt: str) -> dict[str, str]:
         "state_shapes": json.dumps({k: [*v] for k, v in step.state_shapes.items()}),
         "note": "obs: raw float32 observations [n, obs_dim]; mask: 1 = sensor working; action: policy mean, "
                 "not clipped to the action space",
+        # An env of the user's own: what makes it (only when set, so other exports keep their keys).
+        **{key: json.dumps(value) for key, value in record_fields(policy.env_spec).items()},
     }
 
 

@@ -8,12 +8,14 @@ finished, running or failed.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import statistics
 from pathlib import Path
 from typing import Any
 
 from sensorppo import rundir
+from sensorppo.envs.custom import record_fields
 from sensorppo.failure.settings import describe_settings
 
 RECENT_EPISODES = 10
@@ -76,7 +78,8 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
         metrics = _read_csv(run_dir / rundir.METRICS)
         steps_done = int(metrics[-1]["global_step"]) if metrics else 0
     info: dict[str, Any] = {
-        "run_dir": str(run_dir), "env": cfg.env, "encoder": cfg.encoder, "preset": cfg.preset,
+        "run_dir": str(run_dir), "env": cfg.env, **record_fields(cfg.env_spec), "encoder": cfg.encoder,
+        "preset": cfg.preset,
         "failure": describe_settings(cfg.failure_settings), "mask_appended": cfg.mask_appended,
         "seeds": cfg.seeds, "state": status.get("state", "unknown"),
         "steps_done": int(steps_done), "total_steps": cfg.total_steps,
@@ -97,8 +100,11 @@ def _fmt(x: float | None) -> str:
 
 def format_info(info: dict[str, Any]) -> str:
     """The summary in a few lines."""
+    made = [f"imports {', '.join(info['env_imports'])}"] if info.get("env_imports") else []
+    made += [f"kwargs {json.dumps(info['env_kwargs'])}"] if info.get("env_kwargs") else []
+    env = f"{info['env']} ({'; '.join(made)})" if made else info["env"]
     lines = [
-        f"{info['run_dir']}: {info['env']}, encoder {info['encoder']} (preset {info['preset']}, mask "
+        f"{info['run_dir']}: {env}, encoder {info['encoder']} (preset {info['preset']}, mask "
         f"{'appended' if info['mask_appended'] else 'not appended'}), trained under failure {info['failure']}",
         f"seeds {', '.join(map(str, info['seeds']))} | {info['state']} | {info['steps_done']:,}/"
         f"{info['total_steps']:,} steps per seed (iteration {info['iteration'] or 0}/{info['num_iterations']}) | "

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from sensorppo.envs.custom import EnvSpec, make_gym_env
 from sensorppo.envs.fast_mujoco import make_fast_stepper
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.envs.snapshot import restore_env, snapshot_env
@@ -37,14 +38,13 @@ class NonFiniteError(RuntimeError):
     """An env (or, with ``check_finite``, the policy) produced NaN/inf; the message names where."""
 
 
-def make_env(env_id: str) -> gym.Env:
+def make_env(env_id: str | EnvSpec) -> gym.Env:
     """``gym.make(env_id)`` with the MuJoCo-v4 deprecation chatter silenced; checks the spaces."""
-    if env_id not in gym.envs.registry:
-        raise ValueError(f"unknown env {env_id!r}; e.g. Hopper-v4, HalfCheetah-v4, Walker2d-v4, Ant-v4 "
-                         f"(any id registered with gymnasium)")
+    # An id, MODULE:ENV_ID, or an EnvSpec with the modules to import and the constructor's kwargs.
+    spec, env_id = EnvSpec.of(env_id), str(env_id)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        env = gym.make(env_id)
+        env = make_gym_env(spec)
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise ValueError(f"{env_id}: observation space must be a flat Box, got {obs_space}")
@@ -75,7 +75,7 @@ class EnvPipeline:
 
     def __init__(
         self,
-        env_id: str,
+        env_id: str | EnvSpec,
         seeds: list[int],
         failure: FailureParams,
         *,

@@ -293,6 +293,8 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
     """
     import gymnasium
 
+    from sensorppo.envs.custom import EnvSpec
+
     env = jobs[0].config["env"]
     where = measure_device(str(jobs[0].config.get("device", "cpu")), gpus_per_job, local_unpinned)
     gpu_on = where.device == "cuda" and gpus_per_job > 0
@@ -305,7 +307,8 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
              f"iterations, {probe.num_seeds} seeds) on {where.label} ...")
         sps, rollout_sps = _measure(probe, min(steps, int(probe.config["num_steps"])), where.device)
         train_s = sum(j.total_steps for j in mine) / sps
-        max_len = gymnasium.spec(env).max_episode_steps or 1000
+        # The probe made the env, so its modules are imported; MODULE:ENV_ID is registered as ENV_ID.
+        max_len = gymnasium.spec(EnvSpec(env).registered_id).max_episode_steps or 1000
         # Upper bound: every episode runs to the time limit, at the rollout rate.
         eval_steps = sum(j.eval_episodes * len(j.eval_failures) * max_len * j.num_seeds for j in mine)
         eval_s = eval_steps / rollout_sps

@@ -373,16 +373,20 @@ def known_failures() -> list[str]:
 
 
 def check_names(spec: GridSpec) -> None:
-    """Every env is registered in gymnasium, every encoder and failure preset exists."""
-    import gymnasium
-
+    """Every env is registered in gymnasium (after ``[train] env_imports`` and a ``MODULE:ENV_ID`` env's
+    module are imported), every encoder and failure preset exists."""
     from sensorppo.encoders import known_encoders
+    from sensorppo.envs.custom import EnvSpec, check_env_names, resolve_env
 
-    envs = list(gymnasium.envs.registry)
+    imports = spec.train.get("env_imports", [])
+    if not isinstance(imports, list | tuple) or not all(isinstance(m, str) for m in imports):
+        raise SpecError(f"train.env_imports = {imports!r} is not a list of module names (e.g. [\"my_robot_env\"])")
     for env in spec.envs:
-        if env not in gymnasium.envs.registry:
-            raise SpecError(f"unknown env {env!r}{_close(env, envs)}; it must be a gymnasium registered id "
-                            "(e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4)")
+        try:
+            check_env_names(env, imports, spec.train.get("env_kwargs"))
+            resolve_env(EnvSpec(env, tuple(imports)), import_flag="[train] env_imports =")
+        except ValueError as err:
+            raise SpecError(str(err)) from None
     encoders = known_encoders()
     for enc in (*spec.encoders, *spec.seeds_per_job_by_encoder):
         if enc not in encoders:
