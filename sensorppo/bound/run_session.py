@@ -252,10 +252,17 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
     k = args.seed_index
     if not 0 <= k < n_seeds:
         raise ValueError(f"seed_index must be in 0..{n_seeds - 1} (the run has {n_seeds} seeds), got {k}")
+    env, look_env = make_env(cfg.env_spec), make_env(cfg.env_spec)  # the run's env imports and kwargs
+    if not hasattr(look_env.unwrapped, "data"):  # an env of the user's own, say: no simulator state to restore
+        env.close()
+        look_env.close()
+        raise ValueError(f"{run_dir}: the bound's constants are estimated by one-step look-ahead from saved MuJoCo "
+                         f"simulator states, and {cfg.env} ({type(look_env.unwrapped).__name__}) is not a MuJoCo "
+                         f"env; give the constants instead (--L-Q, --L-pi, --B or --h, --pi-x or --failure)")
     return RunSession(
         run_dir=str(run_dir), loaded=loaded, which=args.which, seed_index=k,
         gamma=float(args.gamma if args.gamma is not None else cfg.gamma), params=run_failure(args, cfg),
         obs_dim=obs_dim, policy_t=_seed_fn(agent.policy_mean, agent, k, n_seeds),
         value_t=_seed_fn(agent.value, agent, k, n_seeds), normalize=frozen_normalizer(mean[k], var[k], cfg.obs_clip),
-        env=make_env(cfg.env_spec), look_env=make_env(cfg.env_spec), max_steps=args.max_steps,
+        env=env, look_env=look_env, max_steps=args.max_steps,
     )

@@ -147,8 +147,7 @@ def resolve_env(env: str | EnvSpec, import_flag: str = "--env-import") -> str:
     close matches and how to register it (``import_flag``: how the caller's user names imports)."""
     spec = EnvSpec.of(env)
     for name in spec.imports:
-        import_env_module(name, f"{import_flag} {name}" if import_flag != "--env-import"
-                          else f"--env-import {name}; a run records it as env_imports")
+        import_env_module(name, f"{import_flag} {name}")
     if spec.module is not None:
         import_env_module(spec.module, f"from env {spec.id}")
     env_id = spec.registered_id
