@@ -98,6 +98,20 @@ def test_env_kwargs_reach_the_constructor_and_are_recorded(tmp_path):
     assert json.loads(meta["env_kwargs"]) == {"mass": 2.5, "friction": 0.25}
 
 
+def test_info_and_bound_make_the_run_s_env(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _train_cli(run, "--env", "MyRobot-v0", "--env-import", "my_robot_env", "--env-kwargs", '{"mass": 2.5}',
+                      "--failure", "none") == 0
+    capsys.readouterr()
+    assert main(["info", str(run), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["env_imports"] == ["my_robot_env"] and info["env_kwargs"] == {"mass": 2.5}
+    # The bound makes the env (imports and kwargs applied), then says why its run estimate needs MuJoCo.
+    assert main(["bound", "--run", str(run), "--episodes", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "MyRobot-v0 (MyRobotEnv) is not a MuJoCo env; give the constants instead" in err and "\n" not in err
+
+
 def test_config_without_the_new_fields_loads_and_writes_none():
     cfg = TrainConfig(env="Hopper-v4")
     recorded = cfg.to_dict()
