@@ -100,13 +100,41 @@ def run_one(variant: str, out: Path, steps: int, seeds: int) -> dict:
             "steps_per_s": float(np.median(metrics.groupby("iteration").sps.first()))}
 
 
+def curve(run_dir: Path, every: int = 25_000, width: int = 10_000) -> dict[int, list[float]]:
+    """Per seed, the mean return of the episodes that ended in the ``width`` steps before each multiple of
+    ``every`` (a learning curve at matched steps, readable while a run is still going)."""
+    episodes = pd.read_csv(run_dir / "episodes.csv")
+    out: dict[int, list[float]] = {}
+    for at in range(every, int(episodes.global_step.max()) + 1, every):
+        window = episodes[(episodes.global_step > at - width) & (episodes.global_step <= at)]
+        out[at] = [round(float(v), 1) for v in window.groupby("seed")["return"].mean()]
+    return out
+
+
+def curves_table(out: Path, variants: list[str]) -> str:
+    """Markdown: each variant's per-seed returns at matched steps (runs still going included)."""
+    found = {v: curve(out / v) for v in variants if (out / v / "episodes.csv").exists()}
+    steps = sorted({at for c in found.values() for at in c})
+    lines = ["| variant | " + " | ".join(f"{at // 1000}k" for at in steps) + " |",
+             "|---|" + "---:|" * len(steps)]
+    for v, c in found.items():
+        cells = [", ".join(f"{x:.0f}" for x in c[at]) if at in c else "" for at in steps]
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("runs/bf16-stages"))
     p.add_argument("--variants", nargs="+", default=["fp32", "fp32-obs-bf16", "bf16-emulated"])
     p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--curves", action="store_true",
+                   help="only print the variants' returns at matched steps (from what their runs wrote so far)")
     args = p.parse_args(argv)
+    if args.curves:
+        print(curves_table(args.out, args.variants))
+        return
     import torch
 
     from sensorppo.util import configure_threads
