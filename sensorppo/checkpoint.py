@@ -267,6 +267,16 @@ class LoadedRun:
     act_dim: int
 
 
+class RunFileMissing(FileNotFoundError):
+    """A run lacks ``model.pt`` (or its last checkpoint). The message says how to read the latest checkpoint
+    in Python (``which='last'``); ``cli_message`` says it as a command-line flag (``--which last``)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        super().__init__(f"{path} does not exist (is the run finished? try which='last')")
+        self.cli_message = f"{path} does not exist (is the run finished? --which last reads its latest checkpoint)"
+
+
 def run_file(run_dir: str | Path, which: str) -> Path:
     """``RUN_DIR/model.pt`` (``which="final"``) or ``RUN_DIR/checkpoints/last.pt`` (``"last"``)."""
     if which not in ("final", "last"):
@@ -283,7 +293,7 @@ def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", tru
     run_dir = Path(run_dir)
     path = run_file(run_dir, which)
     if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist (is the run finished? try which='last')")
+        raise RunFileMissing(path)
     data = load_checkpoint(path, trust=trust)
     require(data, path, RUN_KEYS)
     try:

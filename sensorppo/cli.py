@@ -6,6 +6,8 @@ Each subcommand is one dataclass parsed by tyro, so every setting is a documente
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +15,7 @@ from typing import Annotated
 
 import tyro
 
+from sensorppo.cli_parse import EMPTY_DEFAULT, UsageError, parse
 from sensorppo.failure.settings import FailureSettings
 from sensorppo.util import configure_threads
 
@@ -37,13 +40,13 @@ commands:
 class EvaluateArgs:
     """Evaluate a trained run: policy-mean actions, frozen training statistics."""
 
-    run_dir: Annotated[str, tyro.conf.Positional]
+    run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory to evaluate."""
-    failure: tuple[str, ...] = ()
+    failure: Annotated[tuple[str, ...], EMPTY_DEFAULT] = ()
     """Failure conditions to evaluate under (presets, optionally with modifiers), e.g. --failure none paper
     fast-group paper+hold paper+unannounced (mask bits fed as all ones). Default: none paper, unless
     --sweep-availability or --fault-matrix is given (then only those)."""
-    sweep_availability: tuple[float, ...] = ()
+    sweep_availability: Annotated[tuple[float, ...], EMPTY_DEFAULT] = ()
     """Also evaluate under the training condition's chains (paper for a run trained under none) with p_fail
     and p_group_fail rescaled to each stationary availability pi_x in (0, 1], e.g. --sweep-availability 1.0
     0.9 0.8 0.7 0.6 0.5; rows labelled CONDITION@LEVEL, the level in eval.csv's availability column."""
@@ -73,7 +76,7 @@ class EvaluateArgs:
 class ReportArgs:
     """Write report.md, report.html and figures/ for every run under DIR."""
 
-    dir: Annotated[str, tyro.conf.Positional]
+    dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
     """Directory holding run directories (searched recursively)."""
     n_resamples: int = 2000
     """Bootstrap resamples of every interval in the report (at 2,000 a bound's Monte Carlo error is about
@@ -124,7 +127,7 @@ def _train(args: list[str]) -> int:
     from sensorppo.config import TrainConfig
     from sensorppo.train import train
 
-    cfg = tyro.cli(TrainConfig, args=args, prog="sensorppo train")
+    cfg = parse(TrainConfig, args, "sensorppo train")
     run_dir = train(cfg)
     print(f"results in {Path(run_dir).resolve()}  (config.json, metrics.csv, episodes.csv, tb/, model.pt)")
     return 0
@@ -133,7 +136,7 @@ def _train(args: list[str]) -> int:
 def _evaluate(args: list[str]) -> int:
     from sensorppo.analysis.evaluate import evaluate_run, summarize
 
-    a = tyro.cli(EvaluateArgs, args=args, prog="sensorppo evaluate")
+    a = parse(EvaluateArgs, args, "sensorppo evaluate")
     video = a.video and _video_possible(a.run_dir)
     table = evaluate_run(a.run_dir, list(a.failure) or None, episodes=a.episodes, eval_seed=a.eval_seed,
                          which=a.which, device=a.device, sweep_availability=a.sweep_availability,
@@ -161,7 +164,7 @@ def _video_possible(run_dir: str) -> bool:
 def _report(args: list[str]) -> int:
     from sensorppo.analysis.report import write_report
 
-    a = tyro.cli(ReportArgs, args=args, prog="sensorppo report")
+    a = parse(ReportArgs, args, "sensorppo report")
     path = write_report(Path(a.dir), n_resamples=a.n_resamples)
     from sensorppo.analysis.report_claims import verdict_lines
 
@@ -173,13 +176,13 @@ def _report(args: list[str]) -> int:
 def _grid(args: list[str]) -> int:
     from sensorppo.grid.cli import GridArgs, run_grid
 
-    return run_grid(tyro.cli(GridArgs, args=args, prog="sensorppo grid"))
+    return run_grid(parse(GridArgs, args, "sensorppo grid"))
 
 
 def _bound(args: list[str]) -> int:
     from sensorppo.bound.cli import BoundArgs, main_bound
 
-    return main_bound(tyro.cli(BoundArgs, args=args, prog="sensorppo bound"))
+    return main_bound(parse(BoundArgs, args, "sensorppo bound"))
 
 
 def _failure(args: list[str]) -> int:
@@ -188,8 +191,8 @@ def _failure(args: list[str]) -> int:
     if "--fit" in args or any(a.startswith("--fit=") for a in args):
         from sensorppo.failure.fit_cli import FitArgs, main_fit
 
-        return main_fit(tyro.cli(FitArgs, args=args, prog="sensorppo failure"))
-    a = tyro.cli(FailureArgs, args=args, prog="sensorppo failure")
+        return main_fit(parse(FitArgs, args, "sensorppo failure"))
+    a = parse(FailureArgs, args, "sensorppo failure")
     obs_dim = a.observation_size()
     params = a.settings.resolve(obs_dim)
     info = params.describe(obs_dim)
@@ -213,13 +216,13 @@ def _failure(args: list[str]) -> int:
 def _export(args: list[str]) -> int:
     from sensorppo.deploy.cli import ExportArgs, main_export
 
-    return main_export(tyro.cli(ExportArgs, args=args, prog="sensorppo export"))
+    return main_export(parse(ExportArgs, args, "sensorppo export"))
 
 
 def _info(args: list[str]) -> int:
     from sensorppo.deploy.cli import InfoArgs, main_info
 
-    return main_info(tyro.cli(InfoArgs, args=args, prog="sensorppo info"))
+    return main_info(parse(InfoArgs, args, "sensorppo info"))
 
 
 COMMANDS = {"train": _train, "evaluate": _evaluate, "report": _report, "grid": _grid, "bound": _bound,
@@ -227,14 +230,26 @@ COMMANDS = {"train": _train, "evaluate": _evaluate, "report": _report, "grid": _
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``sensorppo`` console script."""
-    argv = sys.argv[1:] if argv is None else list(argv)
+    """Entry point of the ``sensorppo`` console script; returns the exit status."""
+    try:
+        code = _main(sys.argv[1:] if argv is None else list(argv))
+        sys.stdout.flush()  # a reader that went away (`| head`) shows here, not in the exit's flush
+        return code
+    except BrokenPipeError:
+        # The reader closed the pipe: stop quietly, as a shell tool does. Point stdout at devnull so the
+        # interpreter's last flush does not raise again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+
+
+def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0
     command, rest = argv[0], argv[1:]
     if command not in COMMANDS:
-        print(f"sensorppo: unknown command {command!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        print(f"sensorppo: error: unknown command {command!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     from sensorppo.signals import RunStopped
 
@@ -244,10 +259,11 @@ def main(argv: list[str] | None = None) -> int:
     except RunStopped as err:  # SIGTERM/SIGINT: checkpointed; exit 128 + signal number
         print(f"sensorppo {command}: {err}", file=sys.stderr)
         return err.exit_code
-    except (ValueError, FileNotFoundError) as err:
-        # Bad input (rejected before work starts, naming what was wrong) is one line; anything else, a
-        # TypeError deep in training say, is a bug and keeps its traceback.
-        print(f"sensorppo {command}: error: {err}", file=sys.stderr)
+    except (UsageError, ValueError, FileNotFoundError) as err:
+        # Bad input (a flag tyro could not parse, or a value rejected before work starts, naming what was
+        # wrong) is one line; anything else, a TypeError deep in training say, is a bug and keeps its traceback.
+        # An error may word itself for the command line (``--which last`` where Python says which='last').
+        print(f"sensorppo {command}: error: {getattr(err, 'cli_message', err)}", file=sys.stderr)
         return 2
 
 

@@ -25,6 +25,11 @@ METRIC_COLUMNS = [
 EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
 
 
+def _all_seeds(n: int) -> str:
+    """"all 4 seeds", or "1 seed" for a run of one."""
+    return "1 seed" if n == 1 else f"all {n} seeds"
+
+
 def write_status(run_dir: Path, state: str, **fields: Any) -> None:
     """``RUN_DIR/status.json``: running | stopped | done | failed, with progress and any error."""
     prev = read_status(run_dir)  # a torn or wrong-typed file is one error naming file and key
@@ -150,7 +155,7 @@ class RunLogger:
         ret = f"{np.median(recent):9.1f}" if recent else "      n/a"
         print(
             f"[{iteration:>4}/{num_iterations}] step {global_step:>9,}/{self.total_steps:,} per seed | "
-            f"{sps:7.0f} steps/s (all {len(self.seeds)} seeds) | recent return {ret} | "
+            f"{sps:7.0f} steps/s ({_all_seeds(len(self.seeds))}) | recent return {ret} | "
             f"left {fmt_duration(left)}",
             file=sys.stderr,
             flush=True,

@@ -107,3 +107,9 @@ def configure_threads(n: int | None = None) -> int:
 
     torch.set_num_threads(n)
     return n
+
+
+def counted(n: int, noun: str, plural: str | None = None) -> str:
+    """``n`` with its noun in the right number: ``counted(1, "seed")`` is "1 seed", ``counted(4, "seed")``
+    "4 seeds" (``plural`` for nouns that do not take an s)."""
+    return f"{n:,} {noun if n == 1 else (plural or noun + 's')}"

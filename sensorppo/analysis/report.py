@@ -26,6 +26,7 @@ from sensorppo.analysis import figures, robustness
 from sensorppo.analysis.claims import check_claims
 from sensorppo.analysis.names import FULL
 from sensorppo.analysis.report_claims import claim_sections, claims_table, scale_of
+from sensorppo.analysis.report_missing import missing_evaluations, summary_line
 from sensorppo.analysis.report_render import Block, render_html, render_markdown
 from sensorppo.analysis.tables import (
     CELL,
@@ -38,7 +39,7 @@ from sensorppo.analysis.tables import (
 from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.rundir import publish, read_table
 from sensorppo.runlog import METRIC_COLUMNS
-from sensorppo.util import fmt_duration, utc_timestamp
+from sensorppo.util import counted, fmt_duration, utc_timestamp
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
 NUMERIC_COLUMNS = {"eval.csv": ("seed", "episode", "return", "length", "availability"), "metrics.csv": METRIC_COLUMNS}
@@ -73,6 +74,17 @@ class RunRecord:
 
 
 # ------------------------------------------------------------------------------------------- reading
+
+
+def check_has_runs(root: Path | str) -> None:
+    """Refuse (ValueError, one line) a report root that is not a directory or holds no run directory."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"report root {str(root)!r} is not a directory")
+    if not any(root.rglob("config.json")):
+        raise ValueError(f"{str(root)!r} holds no run directories (searched recursively): a run directory holds "
+                         "config.json and status.json, with metrics.csv and, once evaluated, eval.csv; "
+                         "sensorppo train and sensorppo grid write them")
 
 
 def collect_runs(root: Path | str) -> list[RunRecord]:
@@ -252,6 +264,7 @@ def write_report(root: Path | str, out_dir: Path | str | None = None, n_resample
     """
     if n_resamples < 1:
         raise ValueError(f"n_resamples must be >= 1, got {n_resamples}")
+    check_has_runs(root)
     target = Path(out_dir) if out_dir is not None else Path(root)
     html = publish(target, REPORT_OUTPUTS, lambda staging: _write_report(Path(root), staging, n_resamples, seed))
     return target / html.name
@@ -308,7 +321,8 @@ def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics, n_resampl
         else "no agents trained under full observability and evaluated under failures",
         "retention": (lambda p: figures.retention_figure(retention[retention["trained"] == "matched"], p))
         if not retention.empty and (retention["trained"] == "matched").any()
-        else "no env x encoder evaluated under both full and partial observability",
+        else "no env x encoder evaluated under both full and partial observability (the Retention section "
+             "lists which runs lack which evaluation)",
     }
     for name, job in jobs.items():
         if isinstance(job, str):
@@ -346,11 +360,11 @@ def _methods(summary: pd.DataFrame) -> str:
 def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) -> list[Block]:
     states = runs["state"].value_counts().to_dict() if not runs.empty else {}
     n_failed_seeds = sum(len(r.failed_seeds) for r in records)
-    seed_note = f"; {n_failed_seeds} failed seeds inside them" if n_failed_seeds else ""
+    seed_note = f"; {counted(n_failed_seeds, 'failed seed')} inside them" if n_failed_seeds else ""
     b: list[Block] = [
         Block("h1", f"sensorppo report: {root}"),
-        Block("p", f"Generated {utc_timestamp()}; {len(records)} run "
-                   f"directories ({', '.join(f'{v} {k}' for k, v in states.items()) or 'none'}{seed_note})."
+        Block("p", f"Generated {utc_timestamp()}; {counted(len(records), 'run directory', 'run directories')} "
+                   f"({', '.join(f'{v} {k}' for k, v in states.items()) or 'none'}{seed_note})."
                    " Full observability = failure condition 'none'; any other condition is partial."),
         Block("h2", "Runs"), Block("table", runs),
         Block("h2", "Failed, unfinished and missing"),
@@ -369,9 +383,12 @@ def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) 
         b.append(Block("table", _summary_view(summary[~matched])) if (~matched).any()
                  else Block("p", "No cross-condition evaluations."))
     b.append(Block("h2", "Retention (partial / full)"))
-    if retention.empty:
-        b.append(Block("p", "Needs evaluations under both full and partial observability."))
-    else:
+    missing = missing_evaluations(records)
+    if retention.empty and missing.empty:
+        b.append(Block("p", "Needs finished runs evaluated under both full and partial observability."))
+    if not missing.empty:
+        b += [Block("p", summary_line(missing)), Block("table", missing)]
+    if not retention.empty:
         view = retention[["env", "encoder", "condition", "trained"]].copy()
         view["retention of median [CI]"] = _ci(retention, "estimate", "low", "high", 3)
         view["seeds (partial, full)"] = [f"{p}, {f}" for p, f in zip(retention["n_seeds_partial"],

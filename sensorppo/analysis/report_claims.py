@@ -17,6 +17,7 @@ import pandas as pd
 from sensorppo.analysis.claims import Claim
 from sensorppo.analysis.effects import DETECTABLE_METHOD, Effect
 from sensorppo.analysis.verdicts import ABOVE, CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED
+from sensorppo.util import counted
 
 # The paper's design (Section 5): 1M steps per agent, 8 seeds, 4 MuJoCo envs.
 PAPER_STEPS, PAPER_SEEDS, PAPER_ENVS = 1_000_000, 8, 4
@@ -94,8 +95,8 @@ def _detectable(e: Effect) -> str:
 
 def _cells(e: Effect) -> str:
     """"MLP 4×100; GRU 4×100": seeds × episodes per seed of each cell (total episodes when uneven)."""
-    return "; ".join(f"{label} {n}×{m // n}" if n and m % n == 0 else f"{label} {n} seeds, {m} episodes"
-                     for label, n, m in e.cells)
+    return "; ".join(f"{label} {n}×{m // n}" if n and m % n == 0
+                     else f"{label} {counted(n, 'seed')}, {counted(m, 'episode')}" for label, n, m in e.cells)
 
 
 def reading(e: Effect) -> str:

@@ -24,6 +24,7 @@ from sensorppo.analysis.conditions import VISIBILITIES, matrix_cell, matrix_pres
 from sensorppo.analysis.names import condition_order, encoder_order, env_order
 from sensorppo.analysis.traces import TRACE_DIR, load_trace
 from sensorppo.failure.faults import FAULT_KINDS
+from sensorppo.util import counted
 
 CURVE_KEYS = ["env", "train_failure", "swept", "encoder"]
 CURVE_COLUMNS = [*CURVE_KEYS, "availability", "median", "low", "high", "n_seeds", "n_episodes", "method"]
@@ -84,7 +85,7 @@ def auc_table(sweep_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) ->
         by_level = {lv: dict(list(g.groupby(_seed_keys(g)))) for lv, g in curve.groupby("availability")}
         common = sorted(set.intersection(*(set(d) for d in by_level.values())))
         dropped = len(set().union(*by_level.values())) - len(common)
-        note = f"{dropped} seeds not evaluated at every level left out" if dropped else ""
+        note = f"{counted(dropped, 'seed')} not evaluated at every level left out" if dropped else ""
         row["levels"] = f"{levels[0]:g} to {levels[-1]:g}, {len(levels)} levels"
         if len(levels) < 2 or not common:
             rows.append({**row, "auc": np.nan, "low": np.nan, "high": np.nan, "n_seeds": len(common), "method": "",

@@ -227,17 +227,19 @@ def main_bound(args: BoundArgs) -> int:
     try:
         result = run_bound(args)
     except (ValueError, FileNotFoundError) as err:  # bad input: a one-line message, not a traceback
-        print(f"sensorppo bound: error: {err}", file=sys.stderr)
+        print(f"sensorppo bound: error: {getattr(err, 'cli_message', err)}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2, default=str) if args.json else format_terms(result))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sensorppo.bound.cli``: parse ``BoundArgs`` with tyro and run :func:`main_bound`."""
-    import tyro
+    """``python -m sensorppo.bound.cli``: ``sensorppo bound`` (parse ``BoundArgs``, run :func:`main_bound`)."""
+    import sys
 
-    return main_bound(tyro.cli(BoundArgs, args=argv, prog="sensorppo bound"))
+    from sensorppo.cli import main as sensorppo_main
+
+    return sensorppo_main(["bound", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.failure import FailureParams, FailureSettings, resolve_failure
 from sensorppo.failure.layouts import STATIC_PRESETS
 from sensorppo.failure.settings import resolve_params
+from sensorppo.util import counted
 
 
 def _require_markov(cfg: Any, agent: Any, run_dir: str | Path) -> None:
@@ -251,7 +252,7 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
     n_seeds, obs_dim = mean.shape
     k = args.seed_index
     if not 0 <= k < n_seeds:
-        raise ValueError(f"seed_index must be in 0..{n_seeds - 1} (the run has {n_seeds} seeds), got {k}")
+        raise ValueError(f"seed_index must be in 0..{n_seeds - 1} (the run has {counted(n_seeds, 'seed')}), got {k}")
     return RunSession(
         run_dir=str(run_dir), loaded=loaded, which=args.which, seed_index=k,
         gamma=float(args.gamma if args.gamma is not None else cfg.gamma), params=run_failure(args, cfg),

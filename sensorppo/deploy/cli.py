@@ -18,7 +18,7 @@ class ExportArgs:
     state_in.KEY; outputs: action [n, a] (the policy mean), value [n] with --value, state_out.KEY.
     """
 
-    run_dir: Annotated[str, tyro.conf.Positional]
+    run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory to export from."""
     format: Literal["onnx", "torchscript"]
     """onnx (needs pip install 'sensorppo[export]') or torchscript."""
@@ -43,7 +43,7 @@ class ExportArgs:
 class InfoArgs:
     """What a run is: env, encoder, failure, seeds, progress, recent returns, evaluation, failed seeds."""
 
-    run_dir: Annotated[str, tyro.conf.Positional]
+    run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory."""
     json: bool = False
     """Print the summary as JSON."""

@@ -17,6 +17,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from sensorppo.cli_parse import empty_default_hint
 from sensorppo.grid.backends import Backend, LocalBackend, RayBackend, SlurmBackend
 from sensorppo.grid.gpus import GpuError, cuda_index, gpu_list_text, gres_gpu_count, parse_gpu_list
 from sensorppo.grid.jobs import Job
@@ -31,6 +32,7 @@ from sensorppo.grid.spec import (
     with_overrides,
 )
 from sensorppo.rundir import write_json
+from sensorppo.util import counted
 
 
 @dataclass
@@ -57,7 +59,7 @@ class GridArgs:
     """Replace how many seeds one process trains together."""
     total_steps: int | None = None
     """Replace the environment steps per seed."""
-    set_: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
+    set_: Annotated[tuple[str, ...], tyro.conf.arg(name="set", help_behavior_hint=empty_default_hint)] = ()
     """TrainConfig overrides key=value (arch.hidden_size=64, learning_rate=1e-4); eval.episodes=10 too."""
     dry_run: bool = False
     """Print the job list and core-hours (GPU-hours with GPUs) extrapolated from a short measured training on
@@ -95,8 +97,8 @@ class GridArgs:
     progress_every: float = 30.0
     """Seconds between progress lines (also printed whenever a job ends)."""
     trust_checkpoint: bool = False
-    """Let jobs resume from checkpoints that need more than tensors and numpy values, with the full
-    unpickler, which runs any code the files hold. Only for grid directories whose origin you trust
+    """Let jobs admit the earlier checkpoint formats' numpy types in a checkpoint of any format when they
+    resume; loading stays torch.load(weights_only=True), so no setting runs code from a file
     (docs/security.md)."""
 
 
@@ -212,7 +214,7 @@ def run_grid(args: GridArgs) -> int:
     for name in ("workers", "slurm_time"):
         value = getattr(args, name)
         if value is not None and value < 1:
-            print(f"[grid] error: --{name.replace('_', '-')} must be >= 1, got {value}", file=sys.stderr)
+            print(f"sensorppo grid: error: --{name.replace('_', '-')} must be >= 1, got {value}", file=sys.stderr)
             return 2
     try:
         spec = with_overrides(load_spec(args.spec), envs=args.envs, encoders=args.encoders,
@@ -226,15 +228,15 @@ def run_grid(args: GridArgs) -> int:
         for warning in check_gpu_args(args, spec, jobs):
             print(f"[grid] warning: {warning}", file=sys.stderr)
     except (SpecError, GpuError) as err:
-        print(f"[grid] error: {err}", file=sys.stderr)
+        print(f"sensorppo grid: error: {err}", file=sys.stderr)
         return 2
     workers = args.workers or os.cpu_count() or 1
     plan = plan_jobs(jobs, retry_failed=args.retry_failed)
     groups = sorted({len(seed_chunks(spec.seeds, seeds_per_job(spec, e))) for e in spec.encoders})
-    print(f"[grid] spec {spec.name}: {len(jobs)} jobs = {len(spec.envs)} envs x "
-          f"{len(spec.encoders)} encoders x {len(spec.failures)} failures x "
-          f"{' or '.join(map(str, groups))} seed group(s); "
-          f"{len(spec.seeds)} seeds x {spec.total_steps:,} steps; grid dir {out}")
+    print(f"[grid] spec {spec.name}: {counted(len(jobs), 'job')} = {counted(len(spec.envs), 'env')} x "
+          f"{counted(len(spec.encoders), 'encoder')} x {counted(len(spec.failures), 'failure')} x "
+          f"{' or '.join(map(str, groups))} seed group{'' if groups == [1] else 's'}; "
+          f"{counted(len(spec.seeds), 'seed')} x {spec.total_steps:,} steps; grid dir {out}")
     gpu_line = describe_gpus(args, spec, jobs)
     if gpu_line:
         print(f"[grid] {gpu_line}")
@@ -253,7 +255,7 @@ def run_grid(args: GridArgs) -> int:
     try:
         backend = make_backend(args, out, spec)
     except (RuntimeError, ValueError, ImportError) as err:
-        print(f"[grid] error: {err}", file=sys.stderr)
+        print(f"sensorppo grid: error: {err}", file=sys.stderr)
         return 2
     summary = run_plan(plan, backend, out, len(jobs), poll_s=args.poll, progress_every_s=args.progress_every)
     print(summary.text())
@@ -263,8 +265,10 @@ def run_grid(args: GridArgs) -> int:
 
 
 def main() -> None:
-    """Entry point: ``python -m sensorppo.grid.cli --spec smoke``."""
-    sys.exit(run_grid(tyro.cli(GridArgs)))
+    """Entry point: ``python -m sensorppo.grid.cli --spec smoke`` (as ``sensorppo grid --spec smoke``)."""
+    from sensorppo.cli import main as sensorppo_main
+
+    sys.exit(sensorppo_main(["grid", *sys.argv[1:]]))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from sensorppo.grid.backends import Backend, Finished
 from sensorppo.grid.gpus import MeasureDevice, measure_device
 from sensorppo.grid.jobs import Job, classify, read_json, read_record, update_record
 from sensorppo.rundir import METRICS, STATUS
-from sensorppo.util import fmt_duration, utc_timestamp
+from sensorppo.util import counted, fmt_duration, utc_timestamp
 
 # ---------------------------------------------------------------- planning
 
@@ -252,7 +252,7 @@ class Estimate:
 
 def row_text(r: dict[str, Any]) -> str:
     gpu = f", {r['gpu_hours']:.2f} GPU-h" if r.get("gpu_hours") is not None else ""
-    return (f"[grid]   {r['encoder']:<12} {r['sps']:>9,.0f} steps/s per process ({r['num_seeds']} seeds)  "
+    return (f"[grid]   {r['encoder']:<12} {r['sps']:>9,.0f} steps/s per process ({counted(r['num_seeds'], 'seed')})  "
             f"{r['jobs']:>3} jobs  {r['core_hours']:8.2f} core-h{gpu} (eval <= {r['eval_core_hours']:.2f})")
 
 
@@ -302,7 +302,7 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
         probe = next((j for j in mine if j.config["env"] == env), mine[0])
         probe = replace(probe, config={**probe.config, "env": env})
         echo(f"[grid] measuring {encoder} on {env} ({min(steps, probe.config['num_steps'])} steps x 2 "
-             f"iterations, {probe.num_seeds} seeds) on {where.label} ...")
+             f"iterations, {counted(probe.num_seeds, 'seed')}) on {where.label} ...")
         sps, rollout_sps = _measure(probe, min(steps, int(probe.config["num_steps"])), where.device)
         train_s = sum(j.total_steps for j in mine) / sps
         max_len = gymnasium.spec(env).max_episode_steps or 1000

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from sensorppo.rundir.layout import (
     CHECKPOINTS,
@@ -78,14 +78,37 @@ def _never_started(run_dir: Path) -> bool:
     return not started(run_dir) and read_status(run_dir).get("state") != "done"
 
 
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def config_diff(stored: dict[str, Any], given: dict[str, Any]) -> str:
+    """Only the settings that differ, ``key: stored → given`` (nested ones dotted, ``arch.hidden_size``),
+    joined by ``; ``; a key one side lacks shows as ``(unset)``."""
+    old, new = _flat(stored), _flat(given)
+    missing = object()
+    parts = []
+    for key in sorted(old.keys() | new.keys()):
+        a, b = old.get(key, missing), new.get(key, missing)
+        if a != b:
+            show = [("(unset)" if v is missing else repr(v)) for v in (a, b)]
+            parts.append(f"{key}: {show[0]} → {show[1]}")
+    return "; ".join(parts)
+
+
 def _continue(cfg: TrainConfig, run_dir: Path) -> bool:
     """A directory that holds a run: same config, and ``--resume`` with something to resume."""
     old = read_config(run_dir)
     given, stored = cfg.comparable(), old.comparable()
     if stored != given:
-        diff = {k: (v, given.get(k)) for k, v in stored.items() if given.get(k) != v}
-        raise RunDirError(f"{run_dir} already holds a run with a different config (stored vs given: {diff}); "
-                          f"use another --run-dir or --force to start over")
+        raise RunDirError(f"{run_dir} already holds a run with a different config (stored → given: "
+                          f"{config_diff(stored, given)}); use another --run-dir or --force to start over")
     if not cfg.resume:
         raise RunDirError(f"{run_dir} already holds this run; pass --resume to continue it or --force to start "
                           f"over")
