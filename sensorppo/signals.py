@@ -11,6 +11,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from types import FrameType, TracebackType
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -34,8 +35,13 @@ class StopSignals:
     """Context manager that turns the first SIGTERM/SIGINT into a request (``received``) and the second into
     :class:`RunStopped`. Outside the main thread (Ray workers, threads) signals cannot be caught: no-op."""
 
-    def __init__(self) -> None:
+    def __init__(self, message: str = "finishing this iteration, then checkpointing and stopping",
+                 on_first: Callable[[int], None] | None = None) -> None:
+        """``message``: what the first signal does, printed after its name; ``on_first(signum)`` runs in the
+        handler on the first signal (keep it to setting flags: it interrupts whatever the program was doing)."""
         self.received: int | None = None
+        self.message = message
+        self.on_first = on_first
         self._previous: dict[int, object] = {}
 
     def __enter__(self) -> StopSignals:
@@ -48,8 +54,10 @@ class StopSignals:
         if self.received is not None:
             raise RunStopped(signum, immediate=True)
         self.received = signum
-        print(f"{signal.Signals(signum).name}: finishing this iteration, then checkpointing and stopping "
-              f"(send it again to stop at once)", file=sys.stderr, flush=True)
+        if self.on_first is not None:
+            self.on_first(signum)
+        print(f"{signal.Signals(signum).name}: {self.message} (send it again to stop at once)", file=sys.stderr,
+              flush=True)
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:

@@ -63,6 +63,17 @@ class Backend(ABC):
     def close(self) -> None:  # noqa: B027 (optional hook)
         """Release resources (kill what still runs when the grid is interrupted)."""
 
+    stop_signal: int | None = None
+    """The stop signal the grid received (:meth:`request_stop`); no job starts after it."""
+
+    def request_stop(self, signum: int) -> None:
+        """Start no more jobs. Called from the grid's signal handler, so it only sets a flag; the backend
+        passes the stop on to running jobs at its next :meth:`wait`."""
+        self.stop_signal = signum
+
+    def stop_now(self, signum: int) -> None:  # noqa: B027 (optional hook)
+        """A second stop signal: pass it on, so running jobs stop at once (their last checkpoint stays)."""
+
 
 def _package_on_pythonpath() -> None:
     """Make ``sensorppo`` importable in worker processes started by other programs (submitit, Ray)."""
@@ -82,7 +93,25 @@ def _signal_name(code: int) -> str:
 # ---------------------------------------------------------------- local
 
 
-def _child_main(job: Job, gpu: str | None = None) -> None:
+def _watch_parent(parent: int) -> None:
+    """SIGTERM this process (a checkpointed stop) when the grid that started it is gone."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, daemon=True, name="grid-parent-watch").start()
+
+
+def _child_main(job: Job, gpu: str | None = None, parent: int | None = None) -> None:
+    # A process group of its own: Ctrl-C at the terminal reaches the grid only, which passes the stop on
+    # exactly once (a job that got the terminal's signal and the grid's would take them as two: stop at
+    # once, not after checkpointing). If the grid dies without passing it on, the watch stops the job.
+    os.setpgrp()
+    if parent is not None:
+        _watch_parent(parent)
     if gpu is not None:
         # Set before anything in this fresh process touches CUDA: the job then sees only this GPU, as
         # cuda:0. PCI bus order makes the ids those nvidia-smi prints (CUDA's default order differs).
@@ -105,6 +134,9 @@ class LocalBackend(Backend):
         self.ctx = mp.get_context("spawn")
         self.queue: deque[Job] = deque()
         self.running: dict[int, tuple[Job, mp.process.BaseProcess, str | None]] = {}
+        self.signalled: dict[int, int] = {}
+        """pid -> stop signals passed on to that job process (one per signal the grid received)."""
+        self.wanted = 0  # stop signals received by the grid
         # Ids index into an inherited CUDA_VISIBLE_DEVICES (a Slurm allocation, a container), not past it.
         self.slots = (GpuSlots(within_inherited_mask(gpus, os.environ.get("CUDA_VISIBLE_DEVICES")))
                       if gpus else None)
@@ -112,19 +144,45 @@ class LocalBackend(Backend):
     def submit(self, jobs: list[Job]) -> None:
         self.queue.extend(jobs)
 
+    def request_stop(self, signum: int) -> None:
+        super().request_stop(signum)
+        self.wanted = 1
+
+    def stop_now(self, signum: int) -> None:
+        self.stop_signal = signum
+        self.wanted = 2
+        self._pass_on()
+
+    def _pass_on(self) -> None:
+        """Send each running job process the stop signals it has not had yet (one per signal received)."""
+        if self.stop_signal is None:
+            return
+        for _, proc, _ in list(self.running.values()):
+            if proc.pid is not None and proc.is_alive():
+                while self.signalled.get(proc.pid, 0) < self.wanted:
+                    os.kill(proc.pid, self.stop_signal)
+                    self.signalled[proc.pid] = self.signalled.get(proc.pid, 0) + 1
+
     def _fill(self) -> None:
-        while self.queue and len(self.running) < self.workers:
+        while self.queue and len(self.running) < self.workers and self.stop_signal is None:
             job = self.queue.popleft()
             gpu = self.slots.acquire() if self.slots else None
-            proc = self.ctx.Process(target=_child_main, args=(job, gpu), name=f"grid:{job.name}")
+            proc = self.ctx.Process(target=_child_main, args=(job, gpu, os.getpid()), name=f"grid:{job.name}")
             proc.start()
             self.running[proc.sentinel] = (job, proc, gpu)
 
     def wait(self, timeout: float) -> list[Finished]:
         self._fill()
+        if self.stop_signal is not None:
+            self.queue.clear()  # stopping: the jobs not started stay as they are, for the next run
         if not self.running:
             return []
-        ready = mp.connection.wait(list(self.running), timeout=timeout)
+        deadline = time.monotonic() + timeout
+        while True:  # in short slices, so a stop signal reaches the jobs within 0.1 s
+            self._pass_on()
+            ready = mp.connection.wait(list(self.running), timeout=max(0.0, min(0.1, deadline - time.monotonic())))
+            if ready or time.monotonic() >= deadline:
+                break
         done = []
         for sentinel in ready:
             job, proc, gpu = self.running.pop(sentinel)
@@ -199,6 +257,7 @@ class RayBackend(Backend):
         self.remote = ray.remote(run_ray_job).options(num_cpus=cpus_per_job, num_gpus=gpus_per_job,
                                                   max_retries=int(retries), retry_exceptions=False)
         self.refs: dict[Any, Job] = {}
+        self.cancelled = False
 
     def _check_gpus(self, gpus_per_job: float) -> None:
         """Refuse GPU tasks a Ray instance of ours could never place (they would wait forever)."""
@@ -219,6 +278,12 @@ class RayBackend(Backend):
             self.refs[self.remote.remote(job, "ray")] = job
 
     def wait(self, timeout: float) -> list[Finished]:
+        if self.stop_signal is not None and not self.cancelled:
+            # Tasks not started never start; running ones get Ray's KeyboardInterrupt (SIGINT), which
+            # train takes as a stop signal: checkpoint, stop, job.json "stopped".
+            self.cancelled = True
+            for ref in self.refs:
+                self.ray.cancel(ref, force=False)
         if not self.refs:
             return []
         ready, _ = self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=timeout)
@@ -306,12 +371,21 @@ class SlurmBackend(Backend):
         self.window = None if cluster == "slurm" else max(1, workers or os.cpu_count() or 1)
         self.queue: deque[Job] = deque()
         self.jobs: list[tuple[Job, Any]] = []
+        self.cancelled_pending = False
 
     def submit(self, jobs: list[Job]) -> None:
         self.queue.extend(jobs)
         self._fill()
 
     def _fill(self) -> None:
+        if self.stop_signal is not None:  # stopping: nothing new is submitted, queued jobs never start
+            if not self.cancelled_pending:
+                self.cancelled_pending = True
+                self.queue.clear()
+                for _, handle in self.jobs:
+                    if _slurm_state(handle) == "PENDING":
+                        handle.cancel(check=False)
+            return
         free = len(self.queue) if self.window is None else self.window - len(self.jobs)
         batch = [self.queue.popleft() for _ in range(min(free, len(self.queue)))]
         if batch:
@@ -347,6 +421,13 @@ class SlurmBackend(Backend):
                 print(f"[grid] could not cancel submitit job {handle.job_id}: {err}", file=sys.stderr)
         self.jobs.clear()
         self.queue.clear()
+
+
+def _slurm_state(handle: Any) -> str:
+    try:
+        return str(handle.state)
+    except Exception:  # best effort: an unknown state is left alone
+        return "UNKNOWN"
 
 
 def _first_line(err: BaseException) -> str:

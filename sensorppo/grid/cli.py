@@ -1,7 +1,8 @@
 """``sensorppo grid``: run a study's grid of jobs on a local pool, Ray or Slurm.
 
 ``GridArgs`` is a tyro-ready dataclass; :func:`run_grid` returns the process exit code (0: every job
-done; 1: some job failed; 2: invalid spec or arguments; 130: interrupted).
+done; 1: some job failed; 2: invalid spec or arguments; 128 + signal number, 130 for SIGINT (Ctrl-C) and 143
+for SIGTERM: stopped, running jobs checkpointed and recorded ``stopped``, which a plain rerun resumes).
 """
 
 from __future__ import annotations
@@ -259,7 +260,7 @@ def run_grid(args: GridArgs) -> int:
         return 2
     summary = run_plan(plan, backend, out, len(jobs), poll_s=args.poll, progress_every_s=args.progress_every)
     print(summary.text())
-    if args.report and not summary.interrupted:
+    if args.report and not summary.interrupted and summary.stop_signal is None:
         _write_report(out)
     return summary.exit_code
 

@@ -4,7 +4,7 @@ A job trains the seeds of one (env, encoder, failure) cell in one process with
 :func:`sensorppo.train.train` and then evaluates them with :func:`sensorppo.analysis.evaluate.evaluate_run`.
 Its directory is an ordinary run directory plus:
 
-- ``job.json``: state (pending | running | done | failed), attempts, start/end times, error and
+- ``job.json``: state (pending | running | done | failed | stopped), attempts, start/end times, error and
   traceback (or the signal that killed the process), backend, host, pid, the ``CUDA_VISIBLE_DEVICES``
   the process was given, the step a resume started from, and a short history of earlier attempts.
 - ``job.log``: the job's stdout/stderr (training progress lines), one header per attempt.
@@ -27,18 +27,22 @@ import socket
 import threading
 import time
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from sensorppo import rundir
+from sensorppo.signals import STOP_SIGNALS, RunStopped
 from sensorppo.util import configure_threads, read_json, utc_timestamp
 
 JOB_FILE = rundir.JOB
 LOG_FILE = rundir.JOB_LOG
 FAIL_HOOK = "SENSORPPO_GRID_FAIL_JOB"
 KILL_HOOK = "SENSORPPO_GRID_KILL_JOB"
-STATES = ("pending", "running", "done", "failed")
+STATES = ("pending", "running", "done", "failed", "stopped")
+"""``stopped``: ended on a stop signal (the grid's Ctrl-C, SIGTERM) after checkpointing; a plain rerun
+resumes it (only ``failed`` waits for ``--retry-failed``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,8 +147,8 @@ def classify(job: Job) -> str:
     """What a (re)run should do with ``job``.
 
     done: finished, skip. busy: a live process holds it, skip. failed: failed before (rerun only when
-    asked). interrupted: started but its process is gone, or a checkpoint exists; resume it.
-    pending: never started.
+    asked). stopped: ended on a stop signal; resume it. interrupted: started but its process is gone, or a
+    checkpoint exists; resume it. pending: never started.
     """
     if is_complete(job):
         return "done"
@@ -152,9 +156,9 @@ def classify(job: Job) -> str:
     if is_live(run_dir):
         return "busy"
     state = (read_record(run_dir) or {}).get("state")
-    if state == "failed":
-        return "failed"
-    if state in ("running", "done", "stopped") or _has_checkpoint(run_dir):
+    if state in ("failed", "stopped"):
+        return state
+    if state in ("running", "done") or _has_checkpoint(run_dir):
         return "interrupted"
     return "pending"
 
@@ -239,8 +243,13 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
         with open(run_dir / LOG_FILE, "a", buffering=1) as log, \
                 contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
             try:
-                _run(job, run_dir, record, started)
+                with _stop_on_signal(backend):
+                    _run(job, run_dir, record, started)
                 record["state"] = "done"
+            except RunStopped as err:  # checkpointed by train (or stopped outside training): resumable
+                record["state"], record["signal"] = "stopped", err.signal_name
+                record["error"] = None
+                print(f"stopped by {err.signal_name}: {err}", flush=True)
             except Exception as err:
                 record["state"] = "failed"
                 record["error"] = f"{type(err).__name__}: {err}"
@@ -252,6 +261,26 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
         return record
     finally:
         rundir.lock.release(run_dir)
+
+
+@contextlib.contextmanager
+def _stop_on_signal(backend: str) -> Iterator[None]:
+    """In a local job process: SIGINT/SIGTERM outside training (during evaluation, between the two) stops the
+    job at once with :class:`RunStopped`; during training, train's own handler checkpoints first.
+    Other backends keep their schedulers' signal handling (Slurm's requeue, Ray's cancel)."""
+    if backend != "local" or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        raise RunStopped(signum)
+
+    previous = {sig: signal.signal(sig, stop) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> None:

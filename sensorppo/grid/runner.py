@@ -7,7 +7,9 @@ ones alone unless ``retry_failed``, and never starts a job a live process holds.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import signal
 import tempfile
 import time
 from collections.abc import Callable
@@ -19,6 +21,7 @@ from sensorppo.grid.backends import Backend, Finished
 from sensorppo.grid.gpus import MeasureDevice, measure_device
 from sensorppo.grid.jobs import Job, classify, read_json, read_record, update_record
 from sensorppo.rundir import METRICS, STATUS
+from sensorppo.signals import RunStopped, StopSignals
 from sensorppo.util import counted, fmt_duration, utc_timestamp
 
 # ---------------------------------------------------------------- planning
@@ -63,23 +66,42 @@ def _job_steps(job: Job) -> int:
 
 
 class Progress:
-    """Jobs done, aggregate steps/s over all workers (from each job's status.json), time left."""
+    """Jobs done, aggregate steps/s over all workers (from each job's status.json), time left.
+
+    The rate counts only steps trained since this grid started: each job's step count is compared with
+    the last one seen, and only increases add up. A resumed job first goes back to its checkpoint's step
+    (below what its status said when it stopped); that drop is not negative progress.
+    """
 
     def __init__(self, jobs: list[Job], total_jobs: int, already_done: int):
         self.jobs = jobs
         self.total_jobs = total_jobs
         self.already_done = already_done
         self.start = time.monotonic()
-        self.steps0 = sum(_job_steps(j) for j in jobs)
+        self.last = {j.name: _job_steps(j) for j in jobs}
+        self.trained = 0  # steps trained since the grid started, over all jobs
         self.steps_total = sum(j.total_steps for j in jobs)
 
-    def line(self, done: int, failed: int, running: int) -> str:
-        steps = sum(_job_steps(j) for j in self.jobs)
+    def sample(self) -> int:
+        """Read every job's steps, add the increases since the last sample; return the steps done in all."""
+        for job in self.jobs:
+            now = _job_steps(job)
+            self.trained += max(0, now - self.last[job.name])
+            self.last[job.name] = now
+        return sum(self.last.values())
+
+    def rate(self) -> float | None:
+        """Steps per second since the grid started; None until some step was trained."""
         elapsed = time.monotonic() - self.start
-        rate = (steps - self.steps0) / elapsed if elapsed > 0 else 0.0
-        left = f"~{fmt_duration((self.steps_total - steps) / rate)} left" if rate > 0 else "time left n/a"
+        return self.trained / elapsed if self.trained > 0 and elapsed > 0 else None
+
+    def line(self, done: int, failed: int, running: int) -> str:
+        steps = self.sample()
+        rate = self.rate()
+        speed = f"{rate:,.0f} steps/s" if rate is not None else "n/a steps/s"
+        left = f"~{fmt_duration((self.steps_total - steps) / rate)} left" if rate else "time left n/a"
         return (f"[grid] {self.already_done + done}/{self.total_jobs} jobs done, {failed} failed, "
-                f"{running} running | {rate:,.0f} steps/s (all workers) | "
+                f"{running} running | {speed} (all workers) | "
                 f"{steps:,}/{self.steps_total:,} steps | {left} (training steps only)")
 
 
@@ -109,10 +131,19 @@ class Summary:
     skipped: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     busy: list[str] = field(default_factory=list)
+    stopped: list[str] = field(default_factory=list)
+    """Jobs that ended on the grid's stop signal (checkpointed; a plain rerun resumes them)."""
+    not_started: int = 0
+    """Jobs left unstarted because the grid was stopped."""
+    stop_signal: int | None = None
+    """The signal that stopped the grid (SIGINT, SIGTERM), or None."""
     interrupted: bool = False
+    out: Path | None = None
 
     @property
     def exit_code(self) -> int:
+        if self.stop_signal is not None:
+            return 128 + self.stop_signal
         if self.interrupted:
             return 130
         return 1 if self.failed else 0
@@ -120,27 +151,35 @@ class Summary:
     def text(self) -> str:
         lines = [f"[grid] summary: {len(self.done)} done, {len(self.failed)} failed, "
                  f"{len(self.skipped)} skipped (already done)"
-                 + (f", {len(self.busy)} skipped (running elsewhere)" if self.busy else "")]
+                 + (f", {len(self.busy)} skipped (running elsewhere)" if self.busy else "")
+                 + (f", {len(self.stopped)} stopped, {self.not_started} not started"
+                    if self.stop_signal is not None else "")]
         for name, error in self.failed.items():
             lines.append(f"[grid]   FAILED {name}: {error}")
-        if self.interrupted:
+        if self.stop_signal is not None:
+            where = f" (--out {self.out})" if self.out is not None else ""
+            lines.append(f"[grid] stopped by {signal.Signals(self.stop_signal).name}: rerun the same sensorppo grid "
+                         f"command{where} to continue; stopped jobs resume from their checkpoints")
+        elif self.interrupted:
             lines.append("[grid] interrupted; rerun the same command to resume")
         elif self.failed:
             lines.append("[grid] see each job's job.json and job.log; --retry-failed runs them again")
         return "\n".join(lines)
 
 
-def _record_finish(fin: Finished, log: GridLog) -> tuple[str, str | None]:
+def _record_finish(fin: Finished, log: GridLog, stopping: bool = False) -> tuple[str, str | None]:
     """Settle a finished job's record; return (state, error)."""
     record = read_record(fin.job.run_dir) or {}
     result = fin.result or {}
     if result.get("state") == "busy":
         log(f"busy    {fin.job.name}: another process holds it; left alone")
         return "busy", None
-    if fin.error is not None and record.get("state") not in ("done", "failed"):
-        # The process died before the job could write its own end: say how.
-        record = update_record(fin.job.run_dir, state="failed", error=fin.error, signal=fin.signal,
-                               exit_code=fin.exit_code, ended=utc_timestamp(), traceback=None)
+    if fin.error is not None and record.get("state") not in ("done", "failed", "stopped"):
+        # The process died before the job could write its own end: say how. Ended by the grid itself after a
+        # second stop signal, it is stopped, not failed (its last checkpoint is whole).
+        state = "stopped" if stopping else "failed"
+        record = update_record(fin.job.run_dir, state=state, error=None if stopping else fin.error,
+                               signal=fin.signal, exit_code=fin.exit_code, ended=utc_timestamp(), traceback=None)
     state = record.get("state", "failed")
     error = record.get("error") or fin.error
     if state == "done":
@@ -149,6 +188,10 @@ def _record_finish(fin: Finished, log: GridLog) -> tuple[str, str | None]:
         log(f"done    {fin.job.name} in {fmt_duration(record.get('duration_s') or 0)}"
             f" (attempt {record.get('attempts')}{extra})")
         return "done", None
+    if state == "stopped":
+        log(f"stopped {fin.job.name} by {record.get('signal') or fin.signal} (resumes from its checkpoint "
+            "on the next run)")
+        return "stopped", None
     log(f"failed  {fin.job.name}: {error}")
     return "failed", error or "unknown error"
 
@@ -175,41 +218,76 @@ def run_plan(plan: Plan, backend: Backend, out: Path, total_jobs: int, *,
     progress = Progress(plan.run, total_jobs, len(plan.done))
     submitted_at = utc_timestamp()
     started: set[str] = set()
-    last_progress = time.monotonic()
-    done_count = 0
+    ended: set[str] = set()
+    summary.out = out
+    stop = StopSignals("starting no more jobs; running jobs checkpoint and stop", on_first=backend.request_stop)
     try:
-        backend.submit(plan.run)
-        while backend.outstanding():
-            finished = backend.wait(poll_s)
-            for fin in finished:
-                state, error = _record_finish(fin, log)
-                started.add(fin.job.name)
-                if state == "done":
-                    summary.done.append(fin.job.name)
-                    done_count += 1
-                elif state == "busy":
-                    summary.busy.append(fin.job.name)
-                else:
-                    summary.failed[fin.job.name] = error or "unknown error"
-            running = 0
-            for job in plan.run:  # log starts as job.json shows them, whatever the backend
-                record = read_record(job.run_dir) or {}
-                if record.get("state") == "running" and (record.get("started") or "") >= submitted_at:
-                    running += 1
-                    if job.name not in started:
-                        started.add(job.name)
-                        gpu = record.get("cuda_visible_devices")
-                        log(f"start   {job.name} attempt {record.get('attempts')} on {record.get('host')} "
-                            f"pid {record.get('pid')}{f' gpu {gpu}' if gpu else ''} ({record.get('backend')})")
-            if finished or time.monotonic() - last_progress >= progress_every_s:
-                echo(progress.line(done_count, len(summary.failed), running))
-                last_progress = time.monotonic()
-    except KeyboardInterrupt:
+        with stop:
+            backend.submit(plan.run)
+            try:
+                _poll(plan, backend, log, summary, progress, submitted_at, started, ended, poll_s,
+                      progress_every_s, echo, stop)
+            except RunStopped as second:  # a second signal: every job stops at once, keeping its checkpoint
+                log(f"stop    {second.signal_name} again: stopping running jobs at once")
+                backend.stop_now(second.signum)
+                deadline = time.monotonic() + SECOND_STOP_WAIT_S
+                with contextlib.suppress(RunStopped):  # a third signal: stop waiting, close() kills the rest
+                    while backend.outstanding() and time.monotonic() < deadline:
+                        _settle(backend.wait(0.5), log, summary, ended, True)
+        if stop.received is not None:
+            summary.stop_signal = stop.received
+            summary.not_started = sum(1 for j in plan.run if j.name not in started and j.name not in ended)
+            log(f"stopped by {signal.Signals(stop.received).name}: {len(summary.stopped)} stopped, "
+                f"{summary.not_started} not started")
+    except KeyboardInterrupt:  # where the handlers could not be installed (not the main thread)
         summary.interrupted = True
         log("interrupted; running jobs keep their checkpoints and resume on the next run")
     finally:
         backend.close()
     return summary
+
+
+SECOND_STOP_WAIT_S = 30.0
+"""After a second stop signal: how long the grid waits for its jobs to stop before it kills them."""
+
+
+def _settle(finished: list[Finished], log: GridLog, summary: Summary, ended: set[str], stopping: bool) -> None:
+    """Record each finished job in ``summary``."""
+    for fin in finished:
+        state, error = _record_finish(fin, log, stopping)
+        ended.add(fin.job.name)
+        if state == "done":
+            summary.done.append(fin.job.name)
+        elif state == "busy":
+            summary.busy.append(fin.job.name)
+        elif state == "stopped":
+            summary.stopped.append(fin.job.name)
+        else:
+            summary.failed[fin.job.name] = error or "unknown error"
+
+
+def _poll(plan: Plan, backend: Backend, log: GridLog, summary: Summary, progress: Progress, submitted_at: str,
+          started: set[str], ended: set[str], poll_s: float, progress_every_s: float,
+          echo: Callable[[str], None], stop: StopSignals) -> None:
+    """Wait for the jobs, logging starts, ends and progress."""
+    last_progress = time.monotonic()
+    while backend.outstanding():
+        finished = backend.wait(poll_s)
+        _settle(finished, log, summary, ended, stop.received is not None)
+        started.update(fin.job.name for fin in finished)
+        running = 0
+        for job in plan.run:  # log starts as job.json shows them, whatever the backend
+            record = read_record(job.run_dir) or {}
+            if record.get("state") == "running" and (record.get("started") or "") >= submitted_at:
+                running += 1
+                if job.name not in started:
+                    started.add(job.name)
+                    gpu = record.get("cuda_visible_devices")
+                    log(f"start   {job.name} attempt {record.get('attempts')} on {record.get('host')} "
+                        f"pid {record.get('pid')}{f' gpu {gpu}' if gpu else ''} ({record.get('backend')})")
+        if finished or time.monotonic() - last_progress >= progress_every_s:
+            echo(progress.line(len(summary.done), len(summary.failed), running))
+            last_progress = time.monotonic()
 
 
 # ---------------------------------------------------------------- dry-run estimate
