@@ -21,6 +21,8 @@ from typing import Literal
 import numpy as np
 from scipy import stats as sps
 
+from sensorppo.util import counted
+
 ReturnsBySeed = Sequence[Sequence[float]] | Mapping[object, Sequence[float]] | np.ndarray
 StatisticName = Literal["median", "iqm", "mean", "p10", "tail"]
 # The summary statistics of a cell; "p10" and "tail" (below) describe the low-return tail, computed on
@@ -220,7 +222,7 @@ def replicates_from_draws(arrays: list[np.ndarray], statistic: str, draws: np.nd
     data = _pad(arrays)
     n_resamples, n_seeds = draws.shape
     if n_seeds != data.shape[0]:
-        raise ValueError(f"draws pick among {n_seeds} seeds but the cell has {data.shape[0]}")
+        raise ValueError(f"draws pick among {counted(n_seeds, 'seed')} but the cell has {data.shape[0]}")
     fn = _statistic_fn(statistic, nan_aware=bool(np.isnan(data).any()))  # NaN only pads
     batch = max(1, _BATCH_ELEMENTS // data.size)
     out = np.empty(n_resamples)
@@ -427,7 +429,7 @@ def mean_retention(
     low, high = _percentile_ci(np.mean(reps, axis=0), confidence)
     return Estimate(
         estimate=float(np.mean(estimates)), low=low, high=high,
-        method=_retention_method(statistic, method, confidence, f"mean over {len(pairs)} envs of retention"),
+        method=_retention_method(statistic, method, confidence, f"mean over {counted(len(pairs), 'env')} of retention"),
         n_seeds=(seeds[0], seeds[1]), n_episodes=(int(episodes[0]), int(episodes[1])), confidence=confidence,
     )
 
