@@ -299,8 +299,8 @@ def test_cli_rejects_bad_values(capsys):
     assert "fault_scale must be a finite number >= 0, got -1.0" in capsys.readouterr().err
     assert main(["failure", "--preset", "paper+hodl"]) == 2
     assert "unknown modifier 'hodl'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["failure", "--fault", "bogus"])
+    assert main(["failure", "--fault", "bogus"]) == 2
+    assert "--fault: invalid choice 'bogus'" in capsys.readouterr().err
     assert main(["failure", "--preset", "paper+drift", "--drift-kind", "ramp"]) == 0
     assert '"drift_kind": "ramp"' in capsys.readouterr().out
 

@@ -29,9 +29,9 @@ def test_numeric_settings_are_checked_and_named_by_flag(field, value):
 @pytest.mark.parametrize(("flag", "value"), [("--reward-clip", "-1"), ("--obs-clip", "nan"),
                                              ("--learning-rate", "inf"), ("--init-log-std", "nan")])
 def test_the_train_command_names_the_flag(tmp_path, capsys, flag, value):
-    with pytest.raises(SystemExit) as exit_:
-        main(["train", "--run-dir", str(tmp_path / "r"), flag, value])
-    assert exit_.value.code == 2 and flag in capsys.readouterr().err.replace("\n", " ").replace("│", "")
+    assert main(["train", "--run-dir", str(tmp_path / "r"), flag, value]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "r").exists()
 
 
