@@ -53,11 +53,15 @@ def _grid(tmp_path: Path) -> tuple[list[str], Path]:
             "--no-report", "--poll", "0.2"], out
 
 
-def _start(cmd: list[str]) -> subprocess.Popen:
+def _start(cmd: list[str], sigint_ignored: bool = False) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def ignore_sigint() -> None:  # as a non-interactive shell starts `cmd &`
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     # A session of its own, as a shell gives a foreground job: killpg then reaches what Ctrl-C reaches.
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=ignore_sigint if sigint_ignored else None)
 
 
 def _wait_for_iteration(run_dir: Path, iteration: int, proc: subprocess.Popen, timeout: float = 240) -> None:
@@ -125,7 +129,7 @@ def test_sigterm_to_the_grid_process_alone_stops_it(tmp_path):
 
 def test_a_second_signal_stops_at_once_and_the_checkpoint_stays_whole(tmp_path):
     cmd, out = _grid(tmp_path)
-    proc = _start(cmd)
+    proc = _start(cmd, sigint_ignored=True)  # SIGINT to the grid alone, even started in the background
     _wait_for_iteration(out / FIRST, 2, proc)
     proc.send_signal(signal.SIGINT)
     time.sleep(0.3)  # the grid has passed the first one on
