@@ -180,4 +180,8 @@ def test_progress_rate_is_never_negative(tmp_path, monkeypatch, steps):
     progress = Progress([job], total_jobs=1, already_done=0)
     clock[0] += 5
     _set_steps(job, steps)
-    assert progress.rate() is None and "n/a steps/s" in progress.line(0, 0, 1)
+    assert "n/a steps/s" in progress.line(0, 0, 1) and progress.rate() is None
+    clock[0] += 5
+    _set_steps(job, steps + 100)
+    progress.sample()
+    assert progress.rate() == pytest.approx(100 / 10)  # the 100 steps after the drop, over the 10 s
