@@ -107,6 +107,8 @@ def test_ctrl_c_stops_the_grid_and_a_plain_rerun_resumes_from_the_checkpoint(tmp
     assert proc.returncode == 130, (stdout, stderr)
     assert "Traceback" not in stderr, stderr
     step = _assert_stopped_first_job_only(out, signal.SIGINT, stdout)
+    log = (out / FIRST / "job.log").read_text()  # the job had the stop once (not the terminal's and the grid's)
+    assert "after checkpointing its last iteration" in log and "second signal" not in log, log[-2000:]
 
     again = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
                            timeout=600)
@@ -137,6 +139,7 @@ def test_a_second_signal_stops_at_once_and_the_checkpoint_stays_whole(tmp_path):
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, (stdout, stderr)
     assert _record(out, FIRST)["state"] == "stopped"
+    assert "at once (second signal)" in (out / FIRST / "job.log").read_text()
     assert _record(out, SECOND)["attempts"] == 0
     load_checkpoint(out / FIRST / "checkpoints" / "last.pt")  # loads: never torn
 
