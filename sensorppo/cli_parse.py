@@ -81,7 +81,7 @@ def describe(event: Any, cls: type, prog: str) -> str:
         flags = [t for t in event.tokens if t.startswith("-")] or list(event.tokens)
         known = _known_flags(cls, prog)
         hints = [f"{t} (did you mean {', '.join(m)}?)" if (m := difflib.get_close_matches(t.split("=")[0], known,
-                                                                                           n=2, cutoff=0.7))
+                                                                                           n=2, cutoff=0.8))
                  else t for t in flags]
         return f"unrecognized argument{'s' if len(flags) != 1 else ''}: {', '.join(hints)}"
     if isinstance(event, e.InvalidChoice):

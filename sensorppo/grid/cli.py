@@ -98,9 +98,8 @@ class GridArgs:
     progress_every: float = 30.0
     """Seconds between progress lines (also printed whenever a job ends)."""
     trust_checkpoint: bool = False
-    """Let jobs admit the earlier checkpoint formats' numpy types in a checkpoint of any format when they
-    resume; loading stays torch.load(weights_only=True), so no setting runs code from a file
-    (docs/security.md)."""
+    """Let jobs resume from a checkpoint of any format that holds the earlier formats' numpy types;
+    loading stays torch.load(weights_only=True), so no setting runs code from a file (docs/security.md)."""
 
 
 def default_out(spec_name: str) -> Path:
