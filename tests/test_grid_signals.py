@@ -45,9 +45,10 @@ failures = ["none"]
 FIRST, SECOND = "Pendulum-v1/mlp/none/seeds-1-1", "Pendulum-v1/mlp/paper/seeds-1-1"
 
 
-def _grid(tmp_path: Path) -> tuple[list[str], Path]:
+def _grid(tmp_path: Path, num_steps: int = 64) -> tuple[list[str], Path]:
     spec = tmp_path / "tiny.toml"
-    spec.write_text(SPEC)
+    spec.write_text(SPEC.replace("num_steps = 64", f"num_steps = {num_steps}")
+                    .replace("total_steps = 6400", f"total_steps = {100 * num_steps}"))
     out = tmp_path / "out"
     return [sys.executable, "-m", "sensorppo.cli", "grid", "--spec", str(spec), "--out", str(out), "--workers", "1",
             "--no-report", "--poll", "0.2"], out
@@ -88,7 +89,7 @@ def _assert_stopped_first_job_only(out: Path, sig: signal.Signals, stdout: str) 
     status = json.loads((out / FIRST / "status.json").read_text())
     assert status["state"] == "stopped", status
     step = int(load_checkpoint(out / FIRST / "checkpoints" / "last.pt")["global_step"])
-    assert 0 < step < 6400
+    assert 0 < step < int(json.loads((out / FIRST / "config.json").read_text())["total_steps"])
     second = _record(out, SECOND)
     assert second["state"] == "pending" and second["attempts"] == 0, second  # never started
     assert not (out / SECOND / "status.json").exists()
@@ -130,7 +131,7 @@ def test_sigterm_to_the_grid_process_alone_stops_it(tmp_path):
 
 
 def test_a_second_signal_stops_at_once_and_the_checkpoint_stays_whole(tmp_path):
-    cmd, out = _grid(tmp_path)
+    cmd, out = _grid(tmp_path, num_steps=1024)  # iterations of about a second: the second signal lands in one
     proc = _start(cmd, sigint_ignored=True)  # SIGINT to the grid alone, even started in the background
     _wait_for_iteration(out / FIRST, 2, proc)
     proc.send_signal(signal.SIGINT)
