@@ -147,12 +147,9 @@ def _with_env(args: list[str]) -> list[str]:
 
 @pytest.mark.parametrize(("args", "message"), BAD_CONFIG)
 def test_bad_config_input_is_one_clear_message(tmp_path, capsys, args, message):
-    with pytest.raises(SystemExit) as exit_:
-        _train_cli(tmp_path / "run", *_with_env(args))
-    assert exit_.value.code == 2
-    shown = " ".join(line.strip(" │") for line in capsys.readouterr().err.splitlines())
-    assert message in " ".join(shown.split()), shown
-    # The message itself is one line (the error box wraps it to the terminal's width).
+    assert _train_cli(tmp_path / "run", *_with_env(args)) == 2
+    shown = capsys.readouterr().err.strip()
+    assert message in shown and "\n" not in shown, shown  # one line, in the CLI's error style
     flags = dict(zip(args[::2], args[1::2], strict=True))
     values = {"env": flags.get("--env", "MyRobot-v0"), "env_kwargs": flags.get("--env-kwargs"),
               "env_imports": (flags.get("--env-import", "my_robot_env"),)}
