@@ -250,7 +250,7 @@ def build_agent(cfg: TrainConfig, in_dim: int, act_dim: int) -> Agent:
     # UniTS splits its input into features and mask bits only when the mask is appended.
     arch = dataclasses.replace(cfg.arch, units_has_mask=cfg.mask_appended)
     return Agent(cfg.seeds, in_dim, act_dim, encoder=cfg.encoder, arch=arch, preset=cfg.preset,
-                 init_log_std=cfg.init_log_std, precision=cfg.precision)
+                 init_log_std=cfg.init_log_std, precision=cfg.precision, action_space=cfg.action_space)
 
 
 @dataclass
@@ -288,6 +288,10 @@ def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", tru
     require(data, path, RUN_KEYS)
     try:
         cfg = TrainConfig.from_record(data["config"])
+        kind = data.get("action_space", "box")  # absent in runs that predate discrete actions: box
+        if kind != cfg.action_space:
+            raise ValueError(f"the checkpoint's action_space {kind!r} differs from its config's "
+                             f"{cfg.action_space!r}")
         agent = build_agent(cfg, int(data["in_dim"]), int(data["act_dim"]))
         agent.load_state_dict(data["agent"])
     except (TypeError, ValueError, RuntimeError) as err:

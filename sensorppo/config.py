@@ -37,7 +37,8 @@ class TrainConfig(PPOConfig):
 
     # ---- run ----
     env: str = "Hopper-v4"
-    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and Box actions)."""
+    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and flat Box or
+    Discrete(n) actions)."""
     encoder: str = "mlp"
     """Encoder name (mlp, gru, lstm, lru, transformer, gtrxl, units, mamba, linoss)."""
     preset: Literal["paper", "cleanrl"] = "paper"
@@ -61,6 +62,10 @@ class TrainConfig(PPOConfig):
     failure_file: Annotated[dict | None, tyro.conf.Suppress] = None
     """The content of the condition file ``failure`` names (``{"source", "content"}``): read when the config
     is made, recorded in config.json, so the run never needs the file again. Not a flag."""
+    action_space: Annotated[Literal["box", "discrete"], tyro.conf.Suppress] = "box"
+    """The env's action-space kind, set from the env when training starts (not a flag): box (Gaussian
+    head) or discrete (categorical head). Recorded in config.json only when discrete, so runs that
+    predate it (all continuous) load unchanged."""
     fast_env: bool = True
     """Step the MuJoCo v4 locomotion tasks with the bit-identical fast path (docs/fast-envs.md)."""
     failure_start: Literal["stationary", "all_up"] = "stationary"
@@ -236,7 +241,8 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
-OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file")
+OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file",
+                   "action_space")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
 

@@ -21,7 +21,10 @@ parameters out and builds a one-seed agent with the same config. Example (``run_
     True
 
 Actions are the policy mean by default (``deterministic=False`` samples the Gaussian); like training,
-the policy does not clip them: clip to the env's action space before stepping.
+the policy does not clip them: clip to the env's action space before stepping. For a run on a
+``Discrete(n)`` action space (``policy.discrete``; ``act_dim`` is then n) ``act`` returns ``[n_streams]``
+int64 actions: the argmax of the logits, or a categorical sample with ``deterministic=False``;
+:meth:`Policy.logits` gives the logits themselves.
 """
 
 from __future__ import annotations
@@ -114,7 +117,8 @@ def policy_key(agent_key: str) -> str:
 class Policy:
     """One seed of a trained run: raw observations and masks in, actions (and values) out, on NumPy arrays.
 
-    Attributes: ``env_id``, ``encoder``, ``seed``, ``obs_dim`` (raw features d), ``act_dim``, ``in_dim``
+    Attributes: ``env_id``, ``encoder``, ``seed``, ``obs_dim`` (raw features d), ``act_dim`` (the number of
+    actions for a discrete run), ``action_space`` (box or discrete) and ``discrete``, ``in_dim``
     (what the agent sees: d, or 2d with the mask appended), ``append_mask``, ``obs_clip``, ``config``
     (the run's :class:`~sensorppo.config.TrainConfig`), ``agent`` (the one-seed agent),
     ``obs_mean``/``obs_var`` (this seed's frozen normalization statistics), ``state_shapes`` and
@@ -134,6 +138,8 @@ class Policy:
         self.seed_index = cfg.seeds.index(seed)
         self.env_id, self.encoder = cfg.env, cfg.encoder
         self.in_dim, self.act_dim = run.in_dim, run.act_dim
+        self.action_space = cfg.action_space  # box, or discrete (act_dim = number of actions)
+        self.discrete = self.action_space == "discrete"
         self.obs_dim = int(np.asarray(run.obs_rms["mean"]).shape[1])
         self.append_mask = cfg.mask_appended
         self.obs_clip = float(cfg.obs_clip)
@@ -158,7 +164,8 @@ class Policy:
 
     def __repr__(self) -> str:
         return (f"Policy(env={self.env_id}, encoder={self.encoder}, seed={self.seed}, obs_dim={self.obs_dim}, "
-                f"act_dim={self.act_dim}, mask_appended={self.append_mask}, run_dir={str(self.run_dir)!r})")
+                f"act_dim={self.act_dim}, action_space={self.action_space}, mask_appended={self.append_mask}, "
+                f"run_dir={str(self.run_dir)!r})")
 
     # ---- state ----
     def initial_state(self, n: int) -> NumpyState:
@@ -172,7 +179,8 @@ class Policy:
     def act(self, obs: np.ndarray, mask: np.ndarray | None = None, state: NumpyState | None = None,
             episode_start: np.ndarray | None = None, deterministic: bool = True,
             rng: np.random.Generator | torch.Generator | None = None) -> tuple[np.ndarray, NumpyState]:
-        """One step for ``n`` streams: ``(action [n, act_dim] float32, next state)``.
+        """One step for ``n`` streams: ``(action [n, act_dim] float32, next state)``; for a discrete run
+        ``action`` is ``[n]`` int64 in ``[0, act_dim)``.
 
         Args:
             obs: raw env observations ``[n, obs_dim]`` (any float dtype).
@@ -180,7 +188,8 @@ class Policy:
             state: memory from :meth:`initial_state` or the previous call; None = fresh memory.
             episode_start: ``[n]`` bool, True where ``obs`` is the first observation of an episode (that
                 stream's memory is reset first); None = no resets.
-            deterministic: the policy mean (as evaluation acts) if True, else a Gaussian sample.
+            deterministic: the policy mean (discrete: the argmax of the logits), as evaluation acts, if
+                True; else a Gaussian (discrete: categorical) sample.
             rng: numpy or torch generator for the sample (None: a fresh, unseeded numpy generator).
         """
         action, _, state = self._step(obs, mask, state, episode_start, deterministic, rng, want_value=False)
@@ -193,12 +202,32 @@ class Policy:
         """:meth:`act` plus the critic's value ``[n]`` float32 (in the run's normalized-reward units)."""
         return self._step(obs, mask, state, episode_start, deterministic, rng, want_value=True)
 
+    def logits(self, obs: np.ndarray, mask: np.ndarray | None = None, state: NumpyState | None = None,
+               episode_start: np.ndarray | None = None) -> tuple[np.ndarray, NumpyState]:
+        """The actor's raw output ``[n, act_dim]`` float32 and the next state: the logits of a discrete run
+        (the Gaussian mean of a continuous one)."""
+        out, _, state = self._forward(obs, mask, state, episode_start, want_value=False)
+        return out.cpu().numpy(), state
+
     def preprocess(self, obs: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """What the agent sees for raw ``obs`` and ``mask``: ``[n, in_dim]`` float32."""
         raw, m = self._check_obs(obs, mask)
         return self._observations.process(raw, m)
 
     def _step(self, obs, mask, state, episode_start, deterministic, rng, want_value):
+        mean, values, new_state = self._forward(obs, mask, state, episode_start, want_value)
+        n = mean.shape[0]
+        with torch.no_grad():
+            if deterministic:
+                action = self.agent.deterministic(mean)
+            elif self.discrete:
+                action = self.agent.sample(mean, self._uniform(n, rng))
+            else:
+                action = mean + self.agent.log_std[0].exp() * self._noise(n, rng)
+        return action.cpu().numpy(), values, new_state
+
+    def _forward(self, obs, mask, state, episode_start, want_value):
+        """The actor output ``[n, act_dim]`` (a tensor), the values ``[n]`` (or None) and the next state."""
         raw, m = self._check_obs(obs, mask)
         n = raw.shape[0]
         state = self.initial_state(n) if state is None else state
@@ -215,10 +244,22 @@ class Policy:
                 mean, new = self.agent.policy_mean(x, st, start_t)
                 value = None
             mean = mean.view(n, self.act_dim)
-            action = mean if deterministic else mean + self.agent.log_std[0].exp() * self._noise(n, rng)
         new_state = {pk: new[ak][0].cpu().numpy() for ak, pk in zip(self._agent_keys, self._keys, strict=True)}
         values = None if value is None else value.view(n).cpu().numpy()
-        return action.cpu().numpy(), values, new_state
+        return mean, values, new_state
+
+    def _uniform(self, n: int, rng: np.random.Generator | torch.Generator | None) -> torch.Tensor:
+        """``[n, act_dim]`` uniforms for a categorical sample (Gumbel-max, :meth:`Agent.sample`)."""
+        if rng is None:
+            rng = np.random.default_rng()
+        if isinstance(rng, np.random.Generator):
+            u = torch.as_tensor(rng.random((n, self.act_dim)), dtype=torch.float32)
+        elif isinstance(rng, torch.Generator):
+            u = torch.rand((n, self.act_dim), generator=rng, device=rng.device)
+        else:
+            raise ValueError(f"rng must be a numpy.random.Generator, a torch.Generator or None, "
+                             f"got {type(rng).__name__}")
+        return u.to(self.device)
 
     def _noise(self, n: int, rng: np.random.Generator | torch.Generator | None) -> torch.Tensor:
         if rng is None:

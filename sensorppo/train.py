@@ -7,6 +7,7 @@ Read top to bottom: validate -> prepare the run directory -> build env pipeline,
 from __future__ import annotations
 
 import copy
+import dataclasses
 import sys
 import time
 import traceback
@@ -20,7 +21,7 @@ from sensorppo.checkpoint import LAST, build_agent, load_resume_checkpoint, save
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders
-from sensorppo.envs.pipeline import EnvPipeline, NonFiniteError, make_env
+from sensorppo.envs.pipeline import EnvPipeline, NonFiniteError, action_space_kind, make_env
 from sensorppo.failure import FailureParams
 from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.ppo.gae import compute_gae
@@ -55,6 +56,14 @@ def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
     return params, obs_dim
 
 
+def with_env_action_space(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with ``action_space`` set from its env (box or discrete), as config.json records it."""
+    env = make_env(cfg.env)
+    kind = action_space_kind(env.action_space, cfg.env)
+    env.close()
+    return cfg if cfg.action_space == kind else dataclasses.replace(cfg, action_space=kind)
+
+
 def prepare_run_dir(cfg: TrainConfig) -> tuple[Path, bool]:
     """Check the run directory and prepare it (lock held); returns (path, resuming).
 
@@ -78,6 +87,8 @@ class Trainer:
         self.k = len(seeds)
         self.device = resolve_device(cfg.device)
         self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device, cfg.precision)
+        if cfg.action_space != self.pipeline.action_space:  # the env decides; config.json records it
+            cfg = self.cfg = dataclasses.replace(cfg, action_space=self.pipeline.action_space)
         self.agent = build_agent(cfg, self.pipeline.in_dim, self.pipeline.act_dim).to(self.device)
         # The rollout runs on a CPU copy of the weights when that is faster (small per-step ops), synced
         # after every update; otherwise it is the trained agent itself.
@@ -91,7 +102,8 @@ class Trainer:
         self.noise_gens = [noise_generator(s) for s in seeds]
         self.mb_rngs = [minibatch_rng(s) for s in seeds]
         self.buffer = RolloutBuffer(cfg.num_steps, self.k, self.pipeline.in_dim, self.pipeline.act_dim,
-                                    self.agent.initial_state(1), device=self.rollout_device)
+                                    self.agent.initial_state(1), device=self.rollout_device,
+                                    discrete=self.pipeline.discrete)
         self.iteration = 0
         self.global_step = 0
         self.saved_iteration: int | None = None  # the iteration the newest checkpoint on disk holds
@@ -104,6 +116,7 @@ class Trainer:
         return {
             "config": self.cfg.to_dict(), "iteration": self.iteration, "global_step": self.global_step,
             "in_dim": self.pipeline.in_dim, "act_dim": self.pipeline.act_dim,
+            **({"action_space": "discrete"} if self.pipeline.discrete else {}),
             "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "pipeline": self.pipeline.state_dict(),
             "noise_gens": [g.get_state() for g in self.noise_gens],
@@ -167,9 +180,9 @@ class Trainer:
         rdev = self.rollout_device
         agent.eval()  # no dropout in rollouts
         # Drawn on the CPU from per-seed generators whatever the device, so the noise never depends on it.
-        noise = torch.stack([torch.randn(cfg.num_steps, agent.act_dim, generator=g, device="cpu")
-                             for g in self.noise_gens], 1).to(rdev)
-        std = agent.log_std.detach().exp()
+        noise = torch.stack([agent.rollout_noise(cfg.num_steps, g) for g in self.noise_gens], 1).to(rdev)
+        std = None if agent.discrete else agent.log_std.detach().exp()
+        act_shape = (1, k, 1) if agent.discrete else (1, k, 1, -1)  # integer actions carry no action axis
         frozen = (~self.active).to(rdev)
         any_frozen = bool(frozen.any())  # a Python bool: no per-step reduction (or device sync) in the loop
         obs, start, state = self.next_obs, self.next_start, self.state
@@ -180,10 +193,11 @@ class Trainer:
                 state_in = state
                 mean, value, state = agent(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
                 mean = mean.view(k, -1)
-                action = mean + std * noise[t]
-                if any_frozen:  # a frozen seed's weights may be non-finite: its env gets zero actions
-                    action = action.masked_fill(frozen.view(k, 1), 0.0)  # no boolean indexing: no device sync
-                logprob = agent.log_prob(mean.view(1, k, 1, -1), action.view(1, k, 1, -1)).view(k)
+                action = agent.sample(mean, noise[t], std)
+                if any_frozen:  # a frozen seed's weights may be non-finite: its env gets zero actions (action 0)
+                    # no boolean indexing: no device sync
+                    action = action.masked_fill(frozen.view(k, *([1] * (action.dim() - 1))), 0)
+                logprob = agent.log_prob(mean.view(1, k, 1, -1), action.view(act_shape)).view(k)
                 if cfg.check_finite:
                     self._check_outputs(mean, value, action, t)
                 res = self.pipeline.step(action.cpu().numpy())
@@ -254,7 +268,8 @@ class Trainer:
 
     def _check_outputs(self, mean: torch.Tensor, value: torch.Tensor, action: torch.Tensor, t: int) -> None:
         """``--check-finite``: name the seeds whose policy mean, value or action is NaN/inf at this step."""
-        bad = ~(torch.isfinite(mean).all(-1) & torch.isfinite(value.view(self.k)) & torch.isfinite(action).all(-1))
+        action_ok = torch.isfinite(action.view(self.k, -1).float()).all(-1)  # integer actions are always finite
+        bad = ~(torch.isfinite(mean).all(-1) & torch.isfinite(value.view(self.k)) & action_ok)
         bad &= self.active.to(bad.device)
         if bad.any():
             self._freeze({int(k): f"rollout step {t}: the policy's mean, value or action is not finite"
@@ -305,6 +320,7 @@ def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
 
 
 def _train(cfg: TrainConfig, max_iterations: int | None) -> Path:
+    cfg = with_env_action_space(cfg)
     params, _ = check_config(cfg)
     run_dir, resuming = prepare_run_dir(cfg)
     trainer = Trainer(cfg, run_dir, params)

@@ -144,7 +144,9 @@ def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: in
     with torch.no_grad():
         while min(len(r) for i, r in enumerate(results) if i not in skip) < episodes:
             mean, state = agent.policy_mean(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
-            action = mean.view(k, -1).masked_fill(idle.view(k, 1), 0.0).cpu().numpy()
+            # The mean, or the argmax of the logits for a Discrete action space ([K] integers).
+            action = agent.deterministic(mean.view(k, -1))
+            action = action.masked_fill(idle.view(k, *([1] * (action.dim() - 1))), 0).cpu().numpy()
             res = pipe.step(action)
             if trace is not None:
                 trace.step(pipe, action, res)

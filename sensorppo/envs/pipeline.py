@@ -48,9 +48,20 @@ def make_env(env_id: str) -> gym.Env:
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise ValueError(f"{env_id}: observation space must be a flat Box, got {obs_space}")
-    if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
-        raise ValueError(f"{env_id}: action space must be a flat Box (continuous actions), got {act_space}")
+    action_space_kind(act_space, env_id)  # a flat Box or Discrete(n), else one clear error
     return env
+
+
+def action_space_kind(space: gym.Space, env_id: str = "the env") -> str:
+    """``box`` for a flat Box action space, ``discrete`` for ``Discrete(n)`` starting at 0; else an error."""
+    if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+        return "box"
+    if isinstance(space, gym.spaces.Discrete):
+        if int(space.start) != 0:
+            raise ValueError(f"{env_id}: a Discrete action space must start at 0, got {space}")
+        return "discrete"
+    raise ValueError(f"{env_id}: action space must be a flat Box (continuous actions) or Discrete(n), "
+                     f"got {space}")
 
 
 @dataclass
@@ -98,9 +109,13 @@ class EnvPipeline:
         # Bit-identical direct MuJoCo stepping where supported (None -> gymnasium's env.step).
         self._fast = [make_fast_stepper(e) if fast_env else None for e in self.envs]
         self.obs_dim = int(self.envs[0].observation_space.shape[0])
-        self.act_dim = int(self.envs[0].action_space.shape[0])
-        self.act_low = self.envs[0].action_space.low.astype(np.float64)
-        self.act_high = self.envs[0].action_space.high.astype(np.float64)
+        space = self.envs[0].action_space
+        self.action_space = action_space_kind(space, env_id)
+        self.discrete = self.action_space == "discrete"
+        # Discrete: act_dim is the number of actions (the logits' width); actions are integers, never clipped.
+        self.act_dim = int(space.n) if self.discrete else int(space.shape[0])
+        self.act_low = None if self.discrete else space.low.astype(np.float64)
+        self.act_high = None if self.discrete else space.high.astype(np.float64)
         if failure.pi_x == 1.0 and isinstance(failure.groups, int) and failure.groups > self.obs_dim:
             # Nothing can fail, so the group layout is irrelevant: fit it to small observations.
             failure = dataclasses.replace(failure, groups=self.obs_dim)
@@ -159,8 +174,9 @@ class EnvPipeline:
         return self._process(np.asarray(raws, dtype=np.float64), self.last_mask)
 
     def step(self, actions: np.ndarray) -> StepResult:
-        """Step all K envs with ``actions [K, A]`` (clipped to the action bounds here)."""
-        clipped = np.clip(actions, self.act_low, self.act_high)
+        """Step all K envs with ``actions [K, A]`` (clipped to the action bounds here), or for a Discrete
+        action space ``actions [K]`` integers in ``[0, n)`` (checked, not clipped)."""
+        clipped = self._discrete_actions(actions) if self.discrete else np.clip(actions, self.act_low, self.act_high)
         raws = np.empty((self.k, self.obs_dim))
         rewards = np.empty(self.k)
         term = np.zeros(self.k, dtype=bool)
@@ -190,6 +206,16 @@ class EnvPipeline:
                 self.last_mask[k] = self._start_failures(k)
             processed[done] = self._process(reset_raw, self.last_mask[done], done)
         return result
+
+    def _discrete_actions(self, actions: np.ndarray) -> np.ndarray:
+        """``[K]`` Python-int-ready actions; an out-of-range or non-integer action is an error, not clipped."""
+        a = np.asarray(actions).reshape(self.k)
+        if not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"{self.env_id}: Discrete({self.act_dim}) actions must be integers, got dtype {a.dtype}")
+        if ((a < 0) | (a >= self.act_dim)).any():
+            raise ValueError(f"{self.env_id}: Discrete({self.act_dim}) actions must lie in [0, {self.act_dim}), "
+                             f"got {a.tolist()}")
+        return a.astype(np.int64)
 
     def _check_finite(self, raws: np.ndarray, rewards: np.ndarray) -> dict[int, str]:
         """Name every env whose observation or reward is NaN/inf this step (and zero them, so the bad

@@ -38,12 +38,15 @@ class RolloutBuffer:
     FIELDS = ("obs", "actions", "logprobs", "rewards", "values", "starts", "advantages", "returns")
 
     def __init__(self, num_steps: int, k: int, in_dim: int, act_dim: int, state_template: State,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", discrete: bool = False):
+        """``discrete``: actions are integers ``[T, K]`` (int64; ``act_dim`` is then the number of
+        actions), otherwise float vectors ``[T, K, act_dim]``."""
         self.num_steps, self.k = num_steps, k
         self.device = torch.device(device)
         z = {"device": self.device}
         self.obs = torch.zeros(num_steps, k, in_dim, **z)
-        self.actions = torch.zeros(num_steps, k, act_dim, **z)
+        self.actions = (torch.zeros(num_steps, k, dtype=torch.int64, **z) if discrete
+                        else torch.zeros(num_steps, k, act_dim, **z))
         self.logprobs = torch.zeros(num_steps, k, **z)
         self.rewards = torch.zeros(num_steps, k, **z)
         self.values = torch.zeros(num_steps, k, **z)
@@ -65,7 +68,7 @@ class RolloutBuffer:
     def add(self, t: int, *, obs: Tensor, start: Tensor, state: State, action: Tensor, logprob: Tensor,
             value: Tensor, reward: Tensor) -> None:
         """Record rollout step ``t`` of every seed: what the policy saw (``obs [K, D]``, ``start [K]``, the
-        encoder ``state`` entering the step, each ``[K, 1, ...]``), what it did (``action [K, A]``,
+        encoder ``state`` entering the step, each ``[K, 1, ...]``), what it did (``action [K, A]``, or ``[K]`` integers,
         ``logprob [K]``, ``value [K]``) and the learning reward ``[K]`` it got."""
         self.obs[t] = obs
         self.starts[t] = start
