@@ -25,7 +25,6 @@ import math
 
 import torch
 from torch import Tensor, nn
-from torch.distributions import Categorical
 
 from sensorppo.devices import encoder_autocast, to_device
 from sensorppo.encoders import EncoderConfig, State, build_encoder
@@ -146,24 +145,26 @@ class Agent(nn.Module):
         _, value, new_state = self.forward(x, state, episode_start)
         return value, new_state
 
-    # ---- action distributions, without torch.distributions objects on the Gaussian hot path ----
+    # ---- action distributions, without torch.distributions objects on the hot path ----
     def std_view(self, mean: Tensor) -> Tensor:
         """log std ``[K, A]`` shaped to broadcast against ``mean [T, K, B, A]``."""
         return self.log_std.view(1, self.k, *([1] * (mean.dim() - 3)), self.act_dim)
 
     def log_prob(self, out: Tensor, action: Tensor) -> Tensor:
         """Log-probability of ``action`` under the actor output ``out [..., A]``: Gaussian for box
-        (``action [..., A]``), ``Categorical(logits=out)`` for discrete (``action [...]`` integers)."""
+        (``action [..., A]``), ``Categorical(logits=out)`` for discrete (``action [...]`` integers):
+        ``log_softmax(logits)[action]``."""
         if self.discrete:
-            return Categorical(logits=out, validate_args=False).log_prob(action)
+            return torch.log_softmax(out, -1).gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
         log_std = self.std_view(out)
         z = (action - out) * torch.exp(-log_std)
         return (-0.5 * z.pow(2) - log_std - 0.5 * LOG_2PI).sum(-1)
 
     def entropy(self, out: Tensor) -> Tensor:
         """Entropy of the policy at actor output ``out [..., A]`` -> ``[...]``."""
-        if self.discrete:
-            return Categorical(logits=out, validate_args=False).entropy()
+        if self.discrete:  # Categorical(logits).entropy(): -sum p log p, with p log p = 0 where p = 0
+            logp = torch.log_softmax(out, -1)
+            return -(logp.exp() * logp.clamp(min=torch.finfo(logp.dtype).min)).sum(-1)
         log_std = self.std_view(out)
         return (0.5 + 0.5 * LOG_2PI + log_std).sum(-1).expand(out.shape[:-1])
 

@@ -8,7 +8,8 @@ writes it to ``RUN_DIR/traces/<condition>.npz`` (:func:`save_trace`). Per step t
   policy is shown ones instead);
 - ``raw [T, d]``: the env's observation; ``features [T, d]``: it normalized with the frozen training
   statistics and clipped (what the fault modes act on); ``seen [T, D_in]``: what the policy received;
-- ``actions [T, A]``: the policy-mean action (before the pipeline clips it to the action bounds);
+- ``actions [T, A]``: the policy-mean action (before the pipeline clips it to the action bounds); for a
+  Discrete action space ``actions [T]``, the argmax integers;
 - ``rewards [T]``: the env's raw reward for that action.
 
 ``--video`` replays the recorded actions in an env that renders (the same env seed, so the same
@@ -59,7 +60,9 @@ class TraceRecorder:
         if self.done:
             return
         i = self.index
-        self.rows["actions"].append(np.asarray(action[i], dtype=np.float32).copy())
+        # Continuous actions as float32 [A]; a Discrete action space's integer actions as they are.
+        a = np.asarray(action[i])
+        self.rows["actions"].append(a.copy() if np.issubdtype(a.dtype, np.integer) else a.astype(np.float32))
         self.rows["rewards"].append(np.float64(pipe.last_reward[i]))
         ended = [ret for k, ret, _ in result.episodes if k == i]
         if ended:
@@ -161,18 +164,20 @@ def write_video(trace: dict[str, Any], path: str | Path, eval_env_seed: int, fps
     """Replay ``trace``'s actions in a rendering env reset with ``eval_env_seed`` and write the frames
     (each with :func:`failed_caption`) to ``path`` (GIF or MP4 by its suffix). Raises ``RuntimeError``
     when the replay leaves the recorded trajectory (the video would show another episode)."""
+    import gymnasium as gym
     import imageio.v3 as iio
 
     env = _render_env(str(trace["env"]), size)
     frames = []
     try:
         obs, _ = env.reset(seed=int(eval_env_seed))
-        low, high = env.action_space.low, env.action_space.high
+        discrete = isinstance(env.action_space, gym.spaces.Discrete)
+        low, high = (None, None) if discrete else (env.action_space.low, env.action_space.high)
         for t, action in enumerate(trace["actions"]):
             if not np.allclose(obs, trace["raw"][t], rtol=0.0, atol=1e-6):
                 raise RuntimeError(f"the replay of {trace['condition']!r} left the recorded trajectory at step {t}")
             frames.append(_annotate(env.render(), failed_caption(trace["mask"][t], t, str(trace["condition"]))))
-            obs, *_ = env.step(np.clip(action, low, high))
+            obs, *_ = env.step(int(action) if discrete else np.clip(action, low, high))
     finally:
         env.close()
     path = Path(path)

@@ -37,6 +37,16 @@ def _require_markov(cfg: Any, agent: Any, run_dir: str | Path) -> None:
         )
 
 
+def _require_box_actions(cfg: Any, run_dir: str | Path) -> None:
+    """The theorem's L_pi and L_Q are Lipschitz constants over a continuous action space."""
+    if getattr(cfg, "action_space", "box") != "box":
+        raise ValueError(
+            f"the bound needs a continuous (Box) action space: L_pi and L_Q are Lipschitz constants of the "
+            f"action and of Q in the action; run {run_dir} acts on a {cfg.env} Discrete action space "
+            f"(action_space={cfg.action_space!r}), so sensorppo bound does not estimate its constants"
+        )
+
+
 def _seed_fn(
     method: Callable[..., Any], agent: Any, k: int, n_seeds: int
 ) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -246,6 +256,7 @@ def open_run(run_dir: str | Path, args: BoundArgs | None = None, load: Callable[
     loaded = loader(run_dir, which=args.which) if args.device == "cpu" else loader(run_dir, which=args.which,
                                                                                     device=args.device)
     cfg, agent = loaded.config, loaded.agent
+    _require_box_actions(cfg, run_dir)
     _require_markov(cfg, agent, run_dir)
     mean, var = _obs_stats(loaded.obs_rms)
     n_seeds, obs_dim = mean.shape

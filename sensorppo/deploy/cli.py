@@ -15,7 +15,8 @@ class ExportArgs:
     """Export one seed of a trained run as a standalone ONNX or TorchScript model of one policy step.
 
     Inputs: obs [n, d] raw float32 observations, mask [n, d] (1 = working), episode_start [n] bool,
-    state_in.KEY; outputs: action [n, a] (the policy mean), value [n] with --value, state_out.KEY.
+    state_in.KEY; outputs: action [n, a] (the policy mean; for a Discrete(a) action space action [n] int64,
+    the argmax, then logits [n, a]), value [n] with --value, state_out.KEY.
     """
 
     run_dir: Annotated[str, tyro.conf.Positional]
@@ -62,7 +63,9 @@ def main_export(a: ExportArgs) -> int:
     d = policy.obs_dim
     print(f"inputs:  obs [n, {d}] float32 (raw), mask [n, {d}] float32, episode_start [n] bool"
           + "".join(f", state_in.{k} {v}" for k, v in shapes.items()))
-    print(f"outputs: action [n, {policy.act_dim}]" + (", value [n]" if a.value else "")
+    actions = (f"action [n] int64 (argmax), logits [n, {policy.act_dim}]" if policy.discrete
+               else f"action [n, {policy.act_dim}]")
+    print(f"outputs: {actions}" + (", value [n]" if a.value else "")
           + "".join(f", state_out.{k} {v}" for k, v in shapes.items()))
     if a.verify:
         try:
@@ -73,7 +76,7 @@ def main_export(a: ExportArgs) -> int:
         worst = compare_with_policy(policy, {a.format: runner}, steps=200)[a.format]
         print("verify: max |exported - policy| over 200 random steps: "
               + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()))
-        if worst["action"] > 1e-4:
+        if worst["action"] > 1e-4 or worst.get("logits", 0.0) > 1e-4:
             print("verify: the exported model departs from the policy by more than 1e-4")
             return 1
     return 0

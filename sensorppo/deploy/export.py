@@ -5,7 +5,9 @@ dynamic:
 
 - inputs ``obs`` [n, d] float32 raw observations, ``mask`` [n, d] float32 (1 = working),
   ``episode_start`` [n] bool and ``state_in.KEY`` for every key of ``policy.initial_state(n)``;
-- outputs ``action`` [n, a] (the policy mean), optionally ``value`` [n], and ``state_out.KEY``.
+- outputs ``action`` [n, a] (the policy mean), optionally ``value`` [n], and ``state_out.KEY``; for a
+  run on a ``Discrete(a)`` action space ``action`` is [n] int64 (the argmax of the logits) and ``logits``
+  [n, a] float32 follows it.
 
 Inside, exactly what :meth:`sensorppo.policy.Policy.act` does: normalize with this seed's frozen statistics
 in float64, cast to float32, clip to ``±obs_clip``, replace failed features by 0 (unless the run trained
@@ -46,7 +48,8 @@ INPUTS = ("obs", "mask", "episode_start")
 
 
 class PolicyStep(nn.Module):
-    """One step of a :class:`Policy` as tensors: ``(obs, mask, episode_start, *states) -> (action, [value], *states)``.
+    """One step of a :class:`Policy` as tensors: ``(obs, mask, episode_start, *states) -> (action, [logits],
+    [value], *states)`` (``logits`` for a discrete run only).
 
     ``states`` come in the order of ``state_keys`` (the keys of ``policy.initial_state(n)``).
     """
@@ -63,6 +66,7 @@ class PolicyStep(nn.Module):
         self.append_mask = policy.append_mask
         self.zero_failed = policy.zero_failed
         self.obs_dim, self.act_dim = policy.obs_dim, policy.act_dim
+        self.discrete = policy.discrete
         self.state_keys = list(policy.state_shapes)
         self.state_shapes = dict(policy.state_shapes)
         self.agent_keys = list(policy.agent.initial_state(1))
@@ -79,7 +83,8 @@ class PolicyStep(nn.Module):
 
     @property
     def output_names(self) -> list[str]:
-        return ["action", *(["value"] if self.with_value else []), *(f"state_out.{k}" for k in self.state_keys)]
+        return ["action", *(["logits"] if self.discrete else []), *(["value"] if self.with_value else []),
+                *(f"state_out.{k}" for k in self.state_keys)]
 
     def forward(self, obs: Tensor, mask: Tensor, episode_start: Tensor, *states: Tensor) -> tuple[Tensor, ...]:
         # The pipeline's arithmetic: float64 normalization, float32 cast, clip, failed features -> 0, mask appended.
@@ -94,7 +99,8 @@ class PolicyStep(nn.Module):
                  for key, s in zip(self.agent_keys, states, strict=True)}
         no_start = torch.zeros_like(episode_start).view(1, 1, -1)  # the memory is reset above
         mean, value, new_state = self.agent(x.unsqueeze(0).unsqueeze(0), state, no_start)
-        outs = [mean[0, 0]]
+        # Discrete: the argmax action (what Policy.act returns) and the logits it came from.
+        outs = [mean[0, 0].argmax(-1), mean[0, 0]] if self.discrete else [mean[0, 0]]
         if self.with_value:
             outs.append(value[0, 0])
         outs.extend(new_state[key][0] for key in self.agent_keys)
@@ -183,11 +189,14 @@ def metadata(policy: Policy, step: PolicyStep, fmt: str) -> dict[str, str]:
         "producer": "sensorppo", "format": fmt, "env": policy.env_id, "encoder": policy.encoder,
         "seed": str(policy.seed), "run_dir": str(policy.run_dir), "checkpoint": policy.which,
         "global_step": str(policy.global_step), "obs_dim": str(policy.obs_dim), "act_dim": str(policy.act_dim),
+        "action_space": policy.action_space,
         "mask_appended": str(policy.append_mask), "obs_clip": str(policy.obs_clip),
         "inputs": json.dumps(step.input_names), "outputs": json.dumps(step.output_names),
         "state_shapes": json.dumps({k: [*v] for k, v in step.state_shapes.items()}),
-        "note": "obs: raw float32 observations [n, obs_dim]; mask: 1 = sensor working; action: policy mean, "
-                "not clipped to the action space",
+        "note": ("obs: raw float32 observations [n, obs_dim]; mask: 1 = sensor working; action: int64 argmax of "
+                 "the logits [n, act_dim] (Discrete(act_dim) actions)") if policy.discrete else
+                ("obs: raw float32 observations [n, obs_dim]; mask: 1 = sensor working; action: policy mean, "
+                 "not clipped to the action space"),
     }
 
 
@@ -347,7 +356,9 @@ def compare_with_policy(policy: Policy, runners: dict[str, Runner], steps: int =
     Observations are drawn around the run's statistics (wide enough to reach the clip), masks are
     Bernoulli(``p_working``), and stream ``i`` starts an episode every ``start_every`` steps, offset by
     ``i``, so resets fall in the middle of a memory. Each runner carries its own state from its own outputs.
-    Returns ``{runner: {"action": ..., "state": ..., "value": ...}}`` (``value`` when the model outputs one).
+    Returns ``{runner: {"action": ..., "state": ..., "value": ...}}`` (``value`` when the model outputs one);
+    for a discrete run ``action`` is the largest |difference| of the integer actions (0: every action the
+    same) and ``logits`` the logits' difference.
     """
     rng = np.random.default_rng(seed)
     std = np.sqrt(policy.obs_var)
@@ -358,12 +369,14 @@ def compare_with_policy(policy: Policy, runners: dict[str, Runner], steps: int =
         obs = (policy.obs_mean + 2.0 * std * rng.standard_normal((n, policy.obs_dim))).astype(np.float32)
         mask = (rng.random((n, policy.obs_dim)) < p_working).astype(np.float32)
         start = np.array([(t + i) % start_every == 0 for i in range(n)])
-        action, value, state_p = policy.act_and_value(obs, mask, state_p, start)
+        action, value, state_p, logits = _policy_step(policy, obs, mask, state_p, start)
         for name, run in runners.items():
             outs = run(feeds_for(obs, mask, start, states[name]))
             states[name] = next_state(outs)
             w = worst[name]
-            w["action"] = max(w["action"], float(np.abs(outs["action"] - action).max()))
+            w["action"] = max(w["action"], float(np.abs(outs["action"].astype(np.float64) - action).max()))
+            if logits is not None:
+                w["logits"] = max(w.get("logits", 0.0), float(np.abs(outs["logits"] - logits).max()))
             if "value" in outs:
                 w["value"] = max(w.get("value", 0.0), float(np.abs(outs["value"] - value).max()))
             for key, v in state_p.items():
@@ -373,3 +386,13 @@ def compare_with_policy(policy: Policy, runners: dict[str, Runner], steps: int =
         if not all(math.isfinite(v) for v in w.values()):
             raise RuntimeError(f"non-finite difference between the {name} model and the policy: {w}")
     return worst
+
+
+def _policy_step(policy: Policy, obs: np.ndarray, mask: np.ndarray, state: dict[str, np.ndarray],
+                 start: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
+    """The policy's deterministic action, value and next state for one step, and its logits (discrete runs;
+    None for continuous ones) from the same forward."""
+    out, value, new_state = policy._forward(obs, mask, state, start, want_value=True)
+    action = policy.agent.deterministic(out).cpu().numpy()
+    logits = out.cpu().numpy() if policy.discrete else None
+    return action.astype(np.float64), value, new_state, logits

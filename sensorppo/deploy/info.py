@@ -76,7 +76,8 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
         metrics = _read_csv(run_dir / rundir.METRICS)
         steps_done = int(metrics[-1]["global_step"]) if metrics else 0
     info: dict[str, Any] = {
-        "run_dir": str(run_dir), "env": cfg.env, "encoder": cfg.encoder, "preset": cfg.preset,
+        "run_dir": str(run_dir), "env": cfg.env, "action_space": cfg.action_space, "encoder": cfg.encoder,
+        "preset": cfg.preset,
         "failure": describe_settings(cfg.failure_settings), "mask_appended": cfg.mask_appended,
         "seeds": cfg.seeds, "state": status.get("state", "unknown"),
         "steps_done": int(steps_done), "total_steps": cfg.total_steps,
@@ -98,7 +99,8 @@ def _fmt(x: float | None) -> str:
 def format_info(info: dict[str, Any]) -> str:
     """The summary in a few lines."""
     lines = [
-        f"{info['run_dir']}: {info['env']}, encoder {info['encoder']} (preset {info['preset']}, mask "
+        f"{info['run_dir']}: {info['env']} ({info['action_space']} actions), encoder {info['encoder']} "
+        f"(preset {info['preset']}, mask "
         f"{'appended' if info['mask_appended'] else 'not appended'}), trained under failure {info['failure']}",
         f"seeds {', '.join(map(str, info['seeds']))} | {info['state']} | {info['steps_done']:,}/"
         f"{info['total_steps']:,} steps per seed (iteration {info['iteration'] or 0}/{info['num_iterations']}) | "
