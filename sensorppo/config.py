@@ -124,6 +124,10 @@ class TrainConfig(PPOConfig):
     log-probs, advantages and optimizer state stay fp32)."""
 
     # ---- pipeline and policy ----
+    normalize: Literal["cleanrl-continuous", "none"] = "cleanrl-continuous"
+    """Observation and reward normalization: cleanrl-continuous (CleanRL ppo_continuous_action's running
+    observation and return normalization, clipped to +-obs_clip / +-reward_clip; kept for Discrete action
+    spaces too) or none (raw observations and rewards, as CleanRL's discrete ppo.py; still clipped)."""
     obs_clip: float = 10.0
     """Clip normalized observations to +-obs_clip."""
     reward_clip: float = 10.0
@@ -242,7 +246,7 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
 OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file",
-                   "action_space")
+                   "action_space", "normalize")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
 

@@ -83,7 +83,8 @@ class Trainer:
         env_seeds = [env_seed(s) for s in seeds]
         self.pipeline = EnvPipeline(cfg.env, env_seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
-                                    failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env)
+                                    failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env,
+                                    normalize=cfg.normalize)
         self.k = len(seeds)
         self.device = resolve_device(cfg.device)
         self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device, cfg.precision)

@@ -328,3 +328,24 @@ def test_a_continuous_run_saved_before_discrete_actions_loads_unchanged(tmp_path
     assert policy.action_space == "box" and not policy.discrete and policy.agent.log_std is not None
     action, _ = policy.act(np.zeros((2, policy.obs_dim)))
     assert action.shape == (2, 3) and action.dtype == np.float32
+
+
+def test_normalize_none_passes_raw_observations_and_rewards():
+    """--normalize none: CleanRL's discrete chain (raw values, still clipped); the default normalizes."""
+    raw_pipe = EnvPipeline("CartPole-v1", [1], get_preset("none"), append_mask=False, normalize="none")
+    norm_pipe = EnvPipeline("CartPole-v1", [1], get_preset("none"), append_mask=False)
+    env = gym.make("CartPole-v1")
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_allclose(raw_pipe.reset()[0], obs, rtol=1e-7)
+    assert not np.allclose(norm_pipe.reset()[0], obs)
+    for t in range(5):
+        res = raw_pipe.step(np.array([t % 2]))
+        obs, r, *_ = env.step(t % 2)
+        np.testing.assert_allclose(res.obs[0], obs, rtol=1e-7)
+        np.testing.assert_allclose(res.reward, [r], rtol=1e-7)
+        norm_pipe.step(np.array([t % 2]))
+    assert norm_pipe.obs_rms.count[0] > 5 and raw_pipe.obs_rms.count[0] < 1
+    with pytest.raises(ValueError, match="unknown normalize 'x'; known: cleanrl-continuous, none"):
+        EnvPipeline("CartPole-v1", [1], get_preset("none"), normalize="x")
+    cfg = TrainConfig(env="CartPole-v1", normalize="none")
+    assert cfg.to_dict()["normalize"] == "none" and "normalize" not in TrainConfig(env="CartPole-v1").to_dict()

@@ -32,6 +32,9 @@ from sensorppo.failure import FailureParams, MaskProcess, apply_mask, failure_rn
 from sensorppo.failure.faults import derived_fault_rng, fault_rng
 from sensorppo.failure.group_faults import make_fault_model
 
+NORMALIZATIONS = ("cleanrl-continuous", "none")
+"""Observation/reward normalization chains (``EnvPipeline(normalize=...)``, ``--normalize``)."""
+
 
 class NonFiniteError(RuntimeError):
     """An env (or, with ``check_finite``, the policy) produced NaN/inf; the message names where."""
@@ -98,10 +101,19 @@ class EnvPipeline:
         failure_seeds: list[int] | None = None,
         fast_env: bool = True,
         episode_failure_rng: Callable[[int, int], np.random.Generator] | None = None,
+        normalize: str = "cleanrl-continuous",
     ):
         """``episode_failure_rng(k, episode)``, when given, supplies a fresh failure generator for every
         episode of env ``k`` (evaluation: common random numbers across policies); without it each env's
-        failure process runs one stream from its (failure) seed, as in training."""
+        failure process runs one stream from its (failure) seed, as in training.
+
+        ``normalize``: ``cleanrl-continuous`` (CleanRL ``ppo_continuous_action``'s running observation and
+        return normalization, whatever the action space) or ``none`` (the statistics stay at mean 0, var 1,
+        so observations and rewards pass through raw, as in CleanRL's discrete ``ppo.py``; still clipped to
+        ``±obs_clip`` / ``±reward_clip``)."""
+        if normalize not in NORMALIZATIONS:
+            raise ValueError(f"unknown normalize {normalize!r}; known: {', '.join(NORMALIZATIONS)}")
+        self.normalize = normalize
         self.env_id = env_id
         self.seeds = list(seeds)
         self.k = len(seeds)
@@ -148,7 +160,7 @@ class EnvPipeline:
     # ---- observation processing ----
     def _process(self, raw: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Normalize (updating the statistics unless frozen), clip, zero failed features, append mask."""
-        if not self.frozen:
+        if not self.frozen and self.normalize != "none":
             self.obs_rms.update(raw, rows)
         mean = self.obs_rms.mean if rows is None else self.obs_rms.mean[rows]
         var = self.obs_rms.var if rows is None else self.obs_rms.var[rows]
@@ -248,7 +260,7 @@ class EnvPipeline:
     def _normalize_reward(self, rewards: np.ndarray, terminated: np.ndarray) -> np.ndarray:
         # gymnasium NormalizeReward: the discounted return accumulator restarts on termination only.
         self.discounted = self.discounted * self.gamma * (1.0 - terminated) + rewards
-        if not self.frozen:
+        if not self.frozen and self.normalize != "none":
             self.ret_rms.update(self.discounted)
         scaled = rewards / np.sqrt(self.ret_rms.var + 1e-8)
         return np.clip(scaled, -self.reward_clip, self.reward_clip)
