@@ -349,3 +349,16 @@ def test_normalize_none_passes_raw_observations_and_rewards():
         EnvPipeline("CartPole-v1", [1], get_preset("none"), normalize="x")
     cfg = TrainConfig(env="CartPole-v1", normalize="none")
     assert cfg.to_dict()["normalize"] == "none" and "normalize" not in TrainConfig(env="CartPole-v1").to_dict()
+
+
+def test_a_discrete_run_resumes(tmp_path):
+    """The CLI's config (action_space unset) matches the recorded one (discrete) when resuming."""
+    import dataclasses
+
+    cfg = _cfg(tmp_path / "r", "gru", num_seeds=1)
+    assert cfg.action_space == "box"  # what a flag-built config holds before training looks at the env
+    train(cfg, max_iterations=1)
+    assert json.loads((tmp_path / "r" / "status.json").read_text())["iteration"] == 1
+    train(dataclasses.replace(cfg, resume=True))
+    status = json.loads((tmp_path / "r" / "status.json").read_text())
+    assert status["state"] == "done" and status["iteration"] == 2
