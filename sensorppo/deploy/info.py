@@ -99,7 +99,8 @@ def _fmt(x: float | None) -> str:
 def format_info(info: dict[str, Any]) -> str:
     """The summary in a few lines."""
     lines = [
-        f"{info['run_dir']}: {info['env']} ({info['action_space']} actions), encoder {info['encoder']} "
+        f"{info['run_dir']}: {info['env']}{' (discrete actions)' if info['action_space'] == 'discrete' else ''}, "
+        f"encoder {info['encoder']} "
         f"(preset {info['preset']}, mask "
         f"{'appended' if info['mask_appended'] else 'not appended'}), trained under failure {info['failure']}",
         f"seeds {', '.join(map(str, info['seeds']))} | {info['state']} | {info['steps_done']:,}/"
