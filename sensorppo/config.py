@@ -38,8 +38,8 @@ class TrainConfig(PPOConfig):
 
     # ---- run ----
     env: str = "Hopper-v4"
-    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and Box actions), or
-    MODULE:ENV_ID for an env of your own (MODULE is imported first; docs/custom-envs.md)."""
+    """Gymnasium env id (MuJoCo v4 tasks by default; any env with a flat Box observation and flat Box or
+    Discrete(n) actions), or MODULE:ENV_ID for an env of your own (MODULE is imported first; docs/custom-envs.md)."""
     env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
                            tyro.conf.UseAppendAction] = ()
     """Module to import before the env is made, e.g. one that calls gymnasium.register (give the flag once per
@@ -70,6 +70,10 @@ class TrainConfig(PPOConfig):
     failure_file: Annotated[dict | None, tyro.conf.Suppress] = None
     """The content of the condition file ``failure`` names (``{"source", "content"}``): read when the config
     is made, recorded in config.json, so the run never needs the file again. Not a flag."""
+    action_space: Annotated[Literal["box", "discrete"], tyro.conf.Suppress] = "box"
+    """The env's action-space kind, set from the env when training starts (not a flag): box (Gaussian
+    head) or discrete (categorical head). Recorded in config.json only when discrete, so runs that
+    predate it (all continuous) load unchanged."""
     fast_env: bool = True
     """Step the MuJoCo v4 locomotion tasks with the bit-identical fast path (docs/fast-envs.md)."""
     failure_start: Literal["stationary", "all_up"] = "stationary"
@@ -128,6 +132,10 @@ class TrainConfig(PPOConfig):
     log-probs, advantages and optimizer state stay fp32)."""
 
     # ---- pipeline and policy ----
+    normalize: Literal["cleanrl-continuous", "none"] = "cleanrl-continuous"
+    """Observation and reward normalization: cleanrl-continuous (CleanRL ppo_continuous_action's running
+    observation and return normalization, clipped to +-obs_clip / +-reward_clip; kept for Discrete action
+    spaces too) or none (raw observations and rewards, as CleanRL's discrete ppo.py; still clipped)."""
     obs_clip: float = 10.0
     """Clip normalized observations to +-obs_clip."""
     reward_clip: float = 10.0
@@ -258,7 +266,7 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
 OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file",
-                   "env_imports", "env_kwargs")
+                   "env_imports", "env_kwargs", "action_space", "normalize")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
 

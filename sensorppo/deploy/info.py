@@ -78,7 +78,8 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
         metrics = _read_csv(run_dir / rundir.METRICS)
         steps_done = int(metrics[-1]["global_step"]) if metrics else 0
     info: dict[str, Any] = {
-        "run_dir": str(run_dir), "env": cfg.env, **record_fields(cfg.env_spec), "encoder": cfg.encoder,
+        "run_dir": str(run_dir), "env": cfg.env, **record_fields(cfg.env_spec), "action_space": cfg.action_space,
+        "encoder": cfg.encoder,
         "preset": cfg.preset,
         "failure": describe_settings(cfg.failure_settings), "mask_appended": cfg.mask_appended,
         "seeds": cfg.seeds, "state": status.get("state", "unknown"),
@@ -104,7 +105,8 @@ def format_info(info: dict[str, Any]) -> str:
     made += [f"kwargs {json.dumps(info['env_kwargs'])}"] if info.get("env_kwargs") else []
     env = f"{info['env']} ({'; '.join(made)})" if made else info["env"]
     lines = [
-        f"{info['run_dir']}: {env}, encoder {info['encoder']} (preset {info['preset']}, mask "
+        f"{info['run_dir']}: {env}{' (discrete actions)' if info['action_space'] == 'discrete' else ''}, "
+        f"encoder {info['encoder']} (preset {info['preset']}, mask "
         f"{'appended' if info['mask_appended'] else 'not appended'}), trained under failure {info['failure']}",
         f"seeds {', '.join(map(str, info['seeds']))} | {info['state']} | {info['steps_done']:,}/"
         f"{info['total_steps']:,} steps per seed (iteration {info['iteration'] or 0}/{info['num_iterations']}) | "
