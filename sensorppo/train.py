@@ -58,7 +58,7 @@ def check_config(cfg: TrainConfig) -> tuple[FailureParams, int]:
 
 def with_env_action_space(cfg: TrainConfig) -> TrainConfig:
     """``cfg`` with ``action_space`` set from its env (box or discrete), as config.json records it."""
-    env = make_env(cfg.env)
+    env = make_env(cfg.env_spec)  # with the run's env imports and kwargs
     kind = action_space_kind(env.action_space, cfg.env)
     env.close()
     return cfg if cfg.action_space == kind else dataclasses.replace(cfg, action_space=kind)
