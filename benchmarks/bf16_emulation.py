@@ -43,13 +43,16 @@ def _to_bf16(x: object) -> object:
 class EmulatedBf16(TorchFunctionMode):
     """While CPU autocast (bf16) is enabled, lower-precision ops run as fp32 kernels on bf16-rounded inputs."""
 
-    def __init__(self) -> None:
+    def __init__(self, real: frozenset = frozenset()) -> None:
+        """``real``: ops left to real autocast (e.g. ``{F.scaled_dot_product_attention}``, whose bf16 kernel's
+        forward and backward round differently from an fp32 kernel on rounded inputs)."""
         super().__init__()
         self.calls = 0
+        self.real = real
 
     def __torch_function__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, D105
         kwargs = kwargs or {}
-        if func in _LOWER_PRECISION and torch.is_autocast_enabled("cpu"):
+        if func in _LOWER_PRECISION and func not in self.real and torch.is_autocast_enabled("cpu"):
             self.calls += 1
             with torch.autocast("cpu", enabled=False):
                 out = func(*tree_map(_rounded, args), **tree_map(_rounded, kwargs))

@@ -14,6 +14,8 @@ Variants:
   values (benchmarks/bf16_emulation.py; real bf16 kernels are 5-7x slower on CPUs without bf16 hardware).
 - ``bf16-emulated-fp32-<stages>``: the same with the Transformer's ``fp32_stages`` (``+``-joined, e.g.
   ``bf16-emulated-fp32-input+pool``) kept in fp32.
+- ``bf16-emulated-real-sdpa``: emulated, except scaled_dot_product_attention, which runs real bf16 autocast
+  (its bf16 kernel, forward and backward, is the part the emulation does not reproduce).
 - ``bf16``: real bf16 autocast (slow without AMX / AVX512-BF16).
 """
 
@@ -30,6 +32,8 @@ import numpy as np
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch.nn.functional as F  # noqa: E402
 
 from benchmarks.bf16_emulation import EmulatedBf16  # noqa: E402
 from benchmarks.precision_learning import cpu_model  # noqa: E402
@@ -57,7 +61,7 @@ def config_for(variant: str, out: Path, steps: int, seeds: int):  # noqa: ANN201
     stages: tuple[str, ...] = ()
     if variant in ("fp32", "fp32-obs-bf16"):
         precision = "fp32"
-    elif variant in ("bf16", "bf16-emulated"):
+    elif variant in ("bf16", "bf16-emulated", "bf16-emulated-real-sdpa"):
         precision = "bf16"
     elif variant.startswith("bf16-emulated-fp32-"):
         precision, stages = "bf16", tuple(variant.removeprefix("bf16-emulated-fp32-").split("+"))
@@ -89,7 +93,8 @@ def run_one(variant: str, out: Path, steps: int, seeds: int) -> dict:
                 _round_encoder_inputs(self)
             agent_module.Agent.__init__ = init
         try:
-            with EmulatedBf16() if emulate else contextlib.nullcontext():
+            real = frozenset({F.scaled_dot_product_attention}) if variant.endswith("real-sdpa") else frozenset()
+            with EmulatedBf16(real) if emulate else contextlib.nullcontext():
                 train(cfg)
         finally:
             agent_module.Agent.__init__ = original_init
