@@ -43,6 +43,7 @@ from sensorppo.devices import resolve_device
 from sensorppo.envs.custom import EnvSpec
 from sensorppo.envs.pipeline import EnvPipeline, make_env
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
+from sensorppo.failure.group_faults import feature_faults
 
 NumpyState = dict[str, np.ndarray]
 CRITIC_PREFIX = "critic_"
@@ -59,11 +60,24 @@ def failed_seeds(run_dir: str | Path) -> dict[int, str]:
 class _ObservedReadings:
     """What failed sensors report for a run trained under a fault mode other than ``zero`` (hold, noise,
     drift): training simulated those readings; a deployed policy is given the real ones, in the caller's
-    observation, so they are shown as observed (normalized and clipped like every feature)."""
+    observation, so they are shown as observed (normalized and clipped like every feature). Features of
+    groups whose mode is ``zero`` (fault modes per group) read 0 when failed, as in training."""
 
-    @staticmethod
-    def readings(norm: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-        return norm
+    def __init__(self, zeroed: np.ndarray):
+        self.zeroed = zeroed  # [d] bool: the feature's failure mode is zero
+
+    def readings(self, norm: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        return np.where(self.zeroed, np.float32(0.0), norm)
+
+
+def failed_features_zeroed(params: object, obs_dim: int) -> np.ndarray:
+    """``[obs_dim]`` bool: which features read 0 when failed (their group's fault mode is ``zero``)."""
+    fault = getattr(params, "fault", None)
+    if fault is None or getattr(params, "zeroes_faults", fault.is_zero):
+        return np.ones(obs_dim, dtype=bool)
+    if not getattr(params, "group_faults", ()):
+        return np.full(obs_dim, fault.is_zero, dtype=bool)
+    return np.array([spec.is_zero for spec in feature_faults(params, obs_dim)], dtype=bool)
 
 
 class _FrozenObservations:
@@ -76,14 +90,15 @@ class _FrozenObservations:
     _process = EnvPipeline._process
 
     def __init__(self, obs_rms: dict[str, np.ndarray], row: int, obs_clip: float, append_mask: bool,
-                 zero_failed: bool = True):
+                 zeroed: np.ndarray | None = None):
         self.obs_rms = BatchedRunningMeanStd(1, (obs_rms["mean"].shape[1],))
         self.obs_rms.load_state_dict({key: np.asarray(obs_rms[key])[row : row + 1]
                                       for key in ("mean", "var", "count")})
         self.frozen = True
         self.obs_clip = obs_clip
         self.append_mask = append_mask
-        self.faults = None if zero_failed else _ObservedReadings()
+        # ``zeroed`` [d]: which failed features read 0 (None: all of them, the paper's model).
+        self.faults = None if zeroed is None or zeroed.all() else _ObservedReadings(zeroed)
 
     def process(self, raw: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """``raw`` [n, d] float64 and ``mask`` [n, d] float32 -> the agent's input [n, d or 2d] float32."""
@@ -126,7 +141,9 @@ class Policy:
     (the run's :class:`~sensorppo.config.TrainConfig`), ``agent`` (the one-seed agent),
     ``obs_mean``/``obs_var`` (this seed's frozen normalization statistics), ``state_shapes`` and
     ``zero_failed`` (failed features replaced by 0, the paper's model; False for a run trained under a fault
-    mode such as hold or drift, whose failed sensors' readings are shown as observed).
+    mode such as hold or drift, whose failed sensors' readings are shown as observed), ``zeroed_features``
+    (``[obs_dim]`` bool, which failed features read 0: all, none, or with fault modes per group those of the
+    zero-mode groups).
     """
 
     def __init__(self, run: LoadedRun, seed: int, which: str = "final", device: str = "cpu"):
@@ -148,12 +165,12 @@ class Policy:
         self.obs_clip = float(cfg.obs_clip)
         self.global_step = run.global_step
         params = cfg.failure_settings.resolve()
-        fault = getattr(params, "fault", None)
-        # Failed features are zeroed (the paper's model) unless the run trained under another fault mode (in
-        # any group: with modes per group every faulty reading is passed through).
-        self.zero_failed = fault is None or bool(getattr(params, "zeroes_faults", fault.is_zero))
+        # Failed features are zeroed (the paper's model) unless the run trained under another fault mode; with
+        # modes per group, only the features of zero-mode groups are zeroed and the others pass through.
+        self.zeroed_features = failed_features_zeroed(params, self.obs_dim)
+        self.zero_failed = bool(self.zeroed_features.all())
         self._observations = _FrozenObservations(run.obs_rms, self.seed_index, self.obs_clip, self.append_mask,
-                                                 self.zero_failed)
+                                                 self.zeroed_features)
         self.obs_mean = self._observations.obs_rms.mean[0].copy()
         self.obs_var = self._observations.obs_rms.var[0].copy()
         self.device = resolve_device(device)

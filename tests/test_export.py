@@ -255,6 +255,41 @@ def test_cli_export(runs, fmt, tmp_path, capsys):
         assert json.loads(extra["sensorppo.json"])["seed"] == "2"
 
 
+MIXED_MODES = """
+sensors = 11
+p_fail = 0.1
+p_recover = 0.5
+[[groups]]
+sensors = [0, 1, 2, 3, 4]
+p_group_fail = 0.1
+p_group_recover = 0.5
+[[groups]]
+sensors = [5, 6, 7, 8, 9, 10]
+p_group_fail = 0.1
+p_group_recover = 0.5
+fault = "hold"
+"""
+
+
+def test_modes_per_group_zero_only_the_zero_mode_groups(tmp_path):
+    """With a zero-mode group and a hold-mode group, a failed feature of the first reads 0 and one of the
+    second is shown as observed, in act and in the exported step alike."""
+    condition = tmp_path / "mixed.toml"
+    condition.write_text(MIXED_MODES)
+    policy = sensorppo.load(_train_tiny(tmp_path / "mixed", "gru", failure=str(condition)))
+    assert not policy.zero_failed
+    assert policy.zeroed_features.tolist() == [True] * 5 + [False] * 6
+    raw = policy.obs_mean[None] + np.sqrt(policy.obs_var)[None]
+    mask = np.ones((1, 11))
+    mask[0, [1, 7]] = 0
+    seen, full = policy.preprocess(raw, mask)[0], policy.preprocess(raw)[0]
+    assert seen[1] == 0.0 and full[1] != 0.0  # zero-mode group: failed -> 0
+    assert seen[7] == full[7] != 0.0  # hold-mode group: the reading as observed
+    np.testing.assert_array_equal(np.delete(seen[:11], [1]), np.delete(full[:11], [1]))
+    assert PolicyStep(policy).zeroed.tolist() == policy.zeroed_features.tolist()
+    _check_equal(policy, "torchscript", tmp_path, steps=100)  # random masks: both groups fail and recover
+
+
 def test_fault_mode_run_shows_failed_readings(tmp_path):
     """Under a fault mode other than zero the failed features are shown as observed, in act and export."""
     try:

@@ -66,6 +66,9 @@ class PolicyStep(nn.Module):
         self.obs_clip = policy.obs_clip
         self.append_mask = policy.append_mask
         self.zero_failed = policy.zero_failed
+        # Which failed features read 0 (all, for the paper's model; some, with fault modes per group).
+        self.register_buffer("zeroed", torch.from_numpy(np.asarray(policy.zeroed_features, dtype=bool).copy()))
+        self.some_zeroed = bool(np.asarray(policy.zeroed_features).any())
         self.obs_dim, self.act_dim = policy.obs_dim, policy.act_dim
         self.discrete = policy.discrete
         self.state_keys = list(policy.state_shapes)
@@ -92,7 +95,12 @@ class PolicyStep(nn.Module):
         norm = ((obs.to(torch.float64) - self.obs_mean) / self.obs_std).to(torch.float32)
         norm = norm.clamp(-self.obs_clip, self.obs_clip)
         mask = mask.to(torch.float32)
-        x = torch.where(mask > 0, norm, torch.zeros_like(norm)) if self.zero_failed else norm
+        if self.zero_failed:
+            x = torch.where(mask > 0, norm, torch.zeros_like(norm))
+        elif self.some_zeroed:
+            x = torch.where((mask > 0) | ~self.zeroed, norm, torch.zeros_like(norm))
+        else:
+            x = norm
         if self.append_mask:
             x = torch.cat([x, mask], dim=-1)
         keep = (~episode_start).to(torch.float32)
