@@ -280,28 +280,26 @@ class Policy:
 
     def _uniform(self, n: int, rng: np.random.Generator | torch.Generator | None) -> torch.Tensor:
         """``[n, act_dim]`` uniforms for a categorical sample (Gumbel-max, :meth:`Agent.sample`)."""
-        if rng is None:
-            rng = np.random.default_rng()
-        if isinstance(rng, np.random.Generator):
-            u = torch.as_tensor(rng.random((n, self.act_dim)), dtype=torch.float32)
-        elif isinstance(rng, torch.Generator):
-            u = torch.rand((n, self.act_dim), generator=rng, device=rng.device)
-        else:
-            raise ValueError(f"rng must be a numpy.random.Generator, a torch.Generator or None, "
-                             f"got {type(rng).__name__}")
-        return u.to(self.device)
+        return self._draw(n, rng, "uniform")
 
     def _noise(self, n: int, rng: np.random.Generator | torch.Generator | None) -> torch.Tensor:
+        """``[n, act_dim]`` standard normals for a Gaussian sample."""
+        return self._draw(n, rng, "normal")
+
+    def _draw(self, n: int, rng: np.random.Generator | torch.Generator | None, kind: str) -> torch.Tensor:
+        shape = (n, self.act_dim)
         if rng is None:
             rng = np.random.default_rng()
         if isinstance(rng, np.random.Generator):
-            noise = torch.as_tensor(rng.standard_normal((n, self.act_dim)), dtype=torch.float32)
+            values = rng.random(shape) if kind == "uniform" else rng.standard_normal(shape)
+            out = torch.as_tensor(values, dtype=torch.float32)
         elif isinstance(rng, torch.Generator):
-            noise = torch.randn((n, self.act_dim), generator=rng, device=rng.device)
+            draw = torch.rand if kind == "uniform" else torch.randn
+            out = draw(shape, generator=rng, device=rng.device)
         else:
             raise ValueError(f"rng must be a numpy.random.Generator, a torch.Generator or None, "
                              f"got {type(rng).__name__}")
-        return noise.to(self.device)
+        return out.to(self.device)
 
     # ---- checks: every message names the wrong value and what is allowed ----
     def _check_obs(self, obs: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

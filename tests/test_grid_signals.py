@@ -14,6 +14,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from run_status import wait_for_iteration
 
 from sensorppo.checkpoint import load_checkpoint
 from sensorppo.grid import runner
@@ -66,17 +67,7 @@ def _start(cmd: list[str], sigint_ignored: bool = False) -> subprocess.Popen:
 
 
 def _wait_for_iteration(run_dir: Path, iteration: int, proc: subprocess.Popen, timeout: float = 240) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            if json.loads((run_dir / "status.json").read_text()).get("iteration", 0) >= iteration:
-                return
-        except (FileNotFoundError, json.JSONDecodeError):
-            pass
-        if proc.poll() is not None:
-            raise AssertionError(f"grid ended early: {proc.communicate()}")
-        time.sleep(0.05)
-    raise AssertionError("the first job did not reach the iteration in time")
+    wait_for_iteration(run_dir, iteration, proc, timeout, "grid")
 
 
 def _record(out: Path, name: str) -> dict:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from run_status import wait_for_iteration
 
 from sensorppo.checkpoint import load_checkpoint
 from sensorppo.config import TrainConfig
@@ -29,17 +30,7 @@ def _start(run_dir: Path) -> subprocess.Popen:
 
 
 def _wait_for_iteration(run_dir: Path, iteration: int, proc: subprocess.Popen, timeout: float = 120) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            if json.loads((run_dir / "status.json").read_text()).get("iteration", 0) >= iteration:
-                return
-        except (FileNotFoundError, json.JSONDecodeError):
-            pass
-        if proc.poll() is not None:
-            raise AssertionError(f"training ended early: {proc.communicate()}")
-        time.sleep(0.05)
-    raise AssertionError("training did not reach the iteration in time")
+    wait_for_iteration(run_dir, iteration, proc, timeout, "training")
 
 
 def _cfg_from(run_dir: Path, **kw) -> TrainConfig:
