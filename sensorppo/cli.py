@@ -158,7 +158,7 @@ def _evaluate(args: list[str]) -> int:
 
 
 def _video_possible(run_dir: str) -> bool:
-    """Whether MuJoCo renders the run's env offscreen here; says why not on stderr (the evaluation goes on)."""
+    """Whether the run's env renders offscreen here; says why not on stderr (the evaluation goes on)."""
     from sensorppo.analysis.traces import render_unavailable
     from sensorppo.rundir import read_config
 

@@ -245,6 +245,21 @@ def test_video_is_skipped_with_the_reason_where_mujoco_cannot_render(run_dir, mo
     traces.render_unavailable.cache_clear()
 
 
+def test_a_non_mujoco_env_is_not_refused_for_mujoco_reasons(monkeypatch):
+    # CartPole renders with pygame, not MuJoCo: no display and no MUJOCO_GL must not stop it, and where it
+    # cannot render the reason is its own (pygame missing), not MuJoCo's.
+    _no_display(monkeypatch)
+    assert traces.is_mujoco_env("Hopper-v4") and not traces.is_mujoco_env("CartPole-v1")
+    reason = traces.render_unavailable("CartPole-v1")
+    try:
+        import pygame  # noqa: F401
+    except ImportError:
+        assert reason is not None and "pygame" in reason and "MUJOCO_GL" not in reason, reason
+    else:
+        assert reason is None, reason
+    traces.render_unavailable.cache_clear()
+
+
 class _BlankRenderer(gym.Wrapper):
     """Hopper that 'renders' grey frames: the video path without an OpenGL context."""
 

@@ -14,8 +14,8 @@ writes it to ``RUN_DIR/traces/<condition>.npz`` (:func:`save_trace`). Per step t
 
 ``--video`` replays the recorded actions in an env that renders (the same env seed, so the same
 trajectory; :func:`write_video`) and writes a GIF, or an MP4 where imageio has an FFmpeg backend, with the
-failed sensors listed on every frame. Where MuJoCo cannot render offscreen (no ``MUJOCO_GL=egl`` or
-``osmesa`` and no display) it is skipped with the reason (:func:`render_unavailable`).
+failed sensors listed on every frame. Where the env cannot render (MuJoCo without ``MUJOCO_GL=egl`` or
+``osmesa`` and no display; CartPole without pygame) it is skipped with the reason (:func:`render_unavailable`).
 """
 
 from __future__ import annotations
@@ -29,9 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
-from sensorppo.envs.custom import EnvSpec, make_gym_env
+from sensorppo.envs.custom import EnvSpec, make_gym_env, resolve_env
 from sensorppo.rundir import TRACES
 
 TRACE_DIR = TRACES
@@ -120,12 +121,15 @@ def load_trace(path: str | Path) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=8)
 def render_unavailable(env_id: str | EnvSpec = "Hopper-v4") -> str | None:
-    """Why MuJoCo cannot render ``env_id`` (an id or a run's :class:`EnvSpec`) offscreen here, or None when it
-    can (one frame is tried)."""
+    """Why ``env_id`` (an id or a run's :class:`EnvSpec`) cannot render offscreen here, or None when it can
+    (one frame is tried). MuJoCo envs need an offscreen backend or a display; other envs (CartPole's pygame
+    renderer, a user's own) are simply tried."""
+    mujoco = is_mujoco_env(env_id)
     backend = os.environ.get("MUJOCO_GL", "")
-    if backend not in OFFSCREEN_BACKENDS and not os.environ.get("DISPLAY"):
+    if mujoco and backend not in OFFSCREEN_BACKENDS and not os.environ.get("DISPLAY"):
         return (f"MuJoCo cannot render offscreen here (MUJOCO_GL={backend or 'unset'}, no DISPLAY); set "
                 "MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (software) before starting")
+    name = EnvSpec.of(env_id).id
     try:
         env = _render_env(env_id)
         try:
@@ -134,17 +138,29 @@ def render_unavailable(env_id: str | EnvSpec = "Hopper-v4") -> str | None:
         finally:
             env.close()
     except Exception as exc:  # any backend failure means no video, never a failed evaluation
-        return f"MuJoCo could not render {env_id} with MUJOCO_GL={backend or 'unset'}: {type(exc).__name__}: {exc}"
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        where = f"MuJoCo could not render {name} with MUJOCO_GL={backend or 'unset'}" if mujoco \
+            else f"{name} could not render an rgb_array frame"
+        return f"{where}: {type(exc).__name__}: {first}"
     if not isinstance(frame, np.ndarray) or frame.ndim != 3:
-        return f"rendering {env_id} returned {type(frame).__name__}, not an RGB frame"
+        return f"rendering {name} returned {type(frame).__name__}, not an RGB frame"
     return None
+
+
+def is_mujoco_env(env_id: str | EnvSpec) -> bool:
+    """Whether ``env_id``'s registered entry point is one of gymnasium's MuJoCo envs (or otherwise names
+    mujoco), after the env's own imports."""
+    spec = gym.spec(resolve_env(env_id))
+    entry = spec.entry_point if isinstance(spec.entry_point, str) else getattr(spec.entry_point, "__module__", "")
+    return "mujoco" in (entry or "").lower()
 
 
 def _render_env(env_id: str | EnvSpec, size: int = 320) -> Any:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the v4 deprecation chatter
-        # A run's own env comes with its imports and kwargs (MuJoCo envs take width and height).
-        return make_gym_env(env_id, render_mode="rgb_array", width=size, height=size)
+        # A run's own env comes with its imports and kwargs; only MuJoCo envs take a frame size.
+        extra = {"width": size, "height": size} if is_mujoco_env(env_id) else {}
+        return make_gym_env(env_id, render_mode="rgb_array", **extra)
 
 
 def video_suffix() -> str:
