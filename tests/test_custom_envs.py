@@ -261,3 +261,20 @@ def test_grid_job_in_a_worker_process_makes_the_custom_env(tmp_path, monkeypatch
     assert record["state"] == "done" and record["pid"] != os.getpid()  # trained and evaluated in a worker
     assert json.loads((job / "config.json").read_text())["env_kwargs"] == {"mass": 3.0}
     assert set(pd.read_csv(job / "eval.csv").env) == {"MyRobot-v0"}
+
+
+def test_report_groups_one_env_however_it_was_named(tmp_path):
+    # `my_robot_env:MyRobot-v0` and `--env-import my_robot_env --env MyRobot-v0` make the same env: one
+    # report row; the same id with other constructor kwargs is another env.
+    from sensorppo.analysis.report import collect_runs
+
+    configs = {
+        "a": {"env": "my_robot_env:MyRobot-v0"},
+        "b": {"env": "MyRobot-v0", "env_imports": ["my_robot_env"]},
+        "c": {"env": "MyRobot-v0", "env_imports": ["my_robot_env"], "env_kwargs": {"mass": 2.0}},
+    }
+    for name, cfg in configs.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps({"encoder": "mlp", "failure": "none", **cfg}))
+    envs = {rec.name: rec.env for rec in collect_runs(tmp_path)}
+    assert envs == {"a": "MyRobot-v0", "b": "MyRobot-v0", "c": 'MyRobot-v0 {"mass": 2.0}'}

@@ -36,6 +36,7 @@ from sensorppo.analysis.tables import (
     probability_of_improvement_table,
     retention_table,
 )
+from sensorppo.envs.custom import EnvSpec
 from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.rundir import publish, read_table
 from sensorppo.runlog import METRIC_COLUMNS
@@ -115,7 +116,7 @@ def read_run(path: Path, root: Path) -> RunRecord:
     encoder, preset = config.get("encoder"), config.get("preset", "paper")
     # A CleanRL-preset agent is a different agent from the paper's encoder of the same name.
     agent = encoder if preset == "paper" else f"{encoder}-{preset}"
-    rec = RunRecord(path, name, "no-status", env=config.get("env"), encoder=agent,
+    rec = RunRecord(path, name, "no-status", env=env_label(config), encoder=agent,
                     failure=config.get("failure"), seeds=list(range(seed, seed + num_seeds)),
                     total_steps=config.get("total_steps"), config=config)
     overrides = {k: config[k] for k in FAILURE_OVERRIDES if config.get(k) is not None}
@@ -128,10 +129,24 @@ def read_run(path: Path, root: Path) -> RunRecord:
         rec.metrics = rec.metrics.assign(env=rec.env, encoder=agent, train_failure=rec.failure, run=name)
     rec.eval = _drop_failed_seeds(rec, _read_table(rec, "eval.csv", EVAL_COLUMNS), "eval.csv")
     if rec.eval is not None:
-        rec.eval = rec.eval.assign(encoder=agent, run=name)
+        rec.eval = rec.eval.assign(env=rec.env, encoder=agent, run=name)
     if rec.state == "bad-data":  # a damaged table: the whole run is left out, not half of it
         rec.metrics = rec.eval = None
     return rec
+
+
+def env_label(config: dict[str, Any]) -> str | None:
+    """The env a run's ``config.json`` names, as the report groups it: the registered id (``MyRobot-v0``
+    whether it was named ``my_robot_env:MyRobot-v0`` or imported with ``--env-import``), with its
+    ``env_kwargs`` appended when it has any (other kwargs, another env)."""
+    env = config.get("env")
+    if not isinstance(env, str):
+        return env
+    label = EnvSpec(env).registered_id
+    kwargs = config.get("env_kwargs")
+    if isinstance(kwargs, dict) and kwargs:
+        label += " " + json.dumps(kwargs, sort_keys=True)
+    return label
 
 
 def _read_status(rec: RunRecord) -> None:
