@@ -54,7 +54,7 @@ def test_every_stage_in_fp32_is_the_fp32_model_exactly():
     assert torch.equal(_steps(all_fp32), _steps(_agent("fp32")))
 
 
-@pytest.mark.parametrize("stage", ["input", "layers", "pool"])
+@pytest.mark.parametrize("stage", ["input", "attention", "layers", "pool"])
 def test_each_stage_kept_in_fp32_changes_the_bf16_result(stage):
     plain = _sequence(_agent("bf16"))
     kept = _sequence(_agent("bf16", stage))
@@ -64,11 +64,40 @@ def test_each_stage_kept_in_fp32_changes_the_bf16_result(stage):
     assert (kept - reference).norm() / reference.norm() < 2e-2
 
 
-@pytest.mark.parametrize("stages", ["", "input", "pool", "input,pool", "layers"])
+@pytest.mark.parametrize("stages", ["", "input", "attention", "pool", "input,pool", "input,attention,pool",
+                                    "layers"])
 def test_sequence_and_step_paths_agree_within_bf16_rounding(stages):
     agent = _agent("bf16", stages)
     seq, step = _sequence(agent), _steps(agent)
     assert (seq - step).norm() / step.norm() < 2e-2
+
+
+@pytest.mark.parametrize("dropout", [0.0, 0.1])
+def test_the_attention_stage_runs_the_attention_itself_in_fp32(monkeypatch, dropout):
+    # Its projections stay in bf16: only what lies between them (SDPA, or the written-out attention with
+    # dropout in training) sees fp32 q, k, v; without the stage it sees bf16 ones.
+    seen: list[torch.dtype] = []
+    real_sdpa, real_softmax = F.scaled_dot_product_attention, torch.softmax
+
+    def sdpa(q, *args, **kwargs):  # autocast would cast fp32 inputs to bf16 inside the op
+        seen.append(torch.bfloat16 if torch.is_autocast_enabled("cpu") else q.dtype)
+        return real_sdpa(q, *args, **kwargs)
+
+    def softmax(x, *args, **kwargs):
+        if x.dim() == 3 and x.shape[-1] == x.shape[-2]:  # the attention's [B, L, L] scores, not the pooling's
+            seen.append(x.dtype)
+        return real_softmax(x, *args, **kwargs)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", sdpa)
+    monkeypatch.setattr(torch, "softmax", softmax)
+    for stages, dtype in (("attention", torch.float32), ("", torch.bfloat16)):
+        torch.manual_seed(0)
+        arch = EncoderConfig(hidden_size=16, num_layers=2, window=4, dropout=dropout, transformer_fp32_stages=stages)
+        agent = Agent([1, 2], D, 1, encoder="transformer", arch=arch, precision="bf16")
+        agent.train(dropout > 0)
+        seen.clear()
+        _sequence(agent)
+        assert seen and set(seen) == {dtype}, (stages, seen)
 
 
 def test_fp32_stages_do_nothing_in_fp32():
@@ -76,7 +105,7 @@ def test_fp32_stages_do_nothing_in_fp32():
 
 
 def test_an_unknown_stage_is_refused_with_the_known_ones():
-    with pytest.raises(ValueError, match=r"unknown stage\(s\) \['heads'\]; known: input, layers, pool"):
+    with pytest.raises(ValueError, match=r"unknown stage\(s\) \['heads'\]; known: input, attention, layers, pool"):
         EncoderConfig(transformer_fp32_stages="input,heads").check()
 
 

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
+from sensorppo.devices import autocast_off
 from sensorppo.encoders.base import State
 from sensorppo.nn.dropout import Dropout, dropout_mask
 from sensorppo.nn.ensemble import (
@@ -229,6 +230,10 @@ class EnsembleMultiheadAttention(nn.Module):
         self.out_proj = EnsembleLinear(seed_init, dim, dim, weight_init=torch_default_linear(dim),
                                        bias_init=constant(0.0))
 
+    fp32_core = False
+    """Under autocast, compute the attention itself (scores, softmax, weighted sum, and their backward) in
+    fp32 from the projected q, k, v; the projections stay under autocast. Set by the encoder that owns it."""
+
     def forward(self, x: Tensor, mask: Tensor | None = None, qkv: Tensor | None = None) -> Tensor:
         """Self-attention over axis -2 of ``x [K, N, L, dim]``; ``mask``: SDPA bool mask (True = attend)
         of shape ``[K*N, 1, 1, L]`` (from :func:`fold_mask`). ``qkv``: ``in_proj(x)`` when the caller has it
@@ -236,14 +241,23 @@ class EnsembleMultiheadAttention(nn.Module):
         k, n, length, _ = x.shape
         if qkv is None:
             qkv = self.in_proj(x)
+        if self.fp32_core:  # autocast off, or it would cast q, k, v back to bf16 for SDPA and the bmm's
+            with autocast_off(qkv.device.type):
+                out = self._attend(qkv.float(), mask, k, n, length)
+        else:
+            out = self._attend(qkv, mask, k, n, length)
+        return self.out_proj(out)
+
+    def _attend(self, qkv: Tensor, mask: Tensor | None, k: int, n: int, length: int) -> Tensor:
+        """The heads' attention of ``qkv [K, N, L, 3 dim]``, side by side: ``[K, N, L, dim]``."""
         if self.drop.active:
             key_valid = None if mask is None else mask.view(k * n, length)
-            out = attention_with_dropout(qkv.view(k * n, length, 3 * self.dim), self.num_heads, key_valid,
+            out = attention_with_dropout(qkv.reshape(k * n, length, 3 * self.dim), self.num_heads, key_valid,
                                          self.drop)
-            return self.out_proj(out.view(k, n, length, self.dim))
-        q, key, value = qkv.view(k * n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+            return out.view(k, n, length, self.dim)
+        q, key, value = qkv.reshape(k * n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         out = F.scaled_dot_product_attention(q, key, value, attn_mask=mask)
-        return self.out_proj(out.transpose(1, 2).reshape(k, n, length, self.dim))
+        return out.transpose(1, 2).reshape(k, n, length, self.dim)
 
 
 class EnsembleTransformerEncoderLayer(nn.Module):

@@ -34,7 +34,7 @@ from sensorppo.encoders.base import Encoder, State, WindowConfig, default, regis
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, torch_default_linear
 
 ALIGNMENTS = ("right", "left")
-PRECISION_STAGES = ("input", "layers", "pool")
+PRECISION_STAGES = ("input", "attention", "layers", "pool")
 _NEG = -1e9  # finite fill for masked pooling scores (never -inf: no NaN even if misused)
 
 
@@ -47,7 +47,8 @@ class TransformerConfig(WindowConfig):
     rolled buffer)."""
     transformer_fp32_stages: str = ""
     """Under --precision bf16, the Transformer stages computed in fp32 (comma-separated; empty: all under
-    autocast): input (input projection + positional encoding), layers (the encoder layers), pool (the
+    autocast): input (input projection + positional encoding), attention (each layer's attention itself:
+    scores, softmax and weighted sum, from bf16 projections), layers (the encoder layers whole), pool (the
     attention pooling, whose output feeds the fp32 heads). No effect in fp32."""
 
     def check(self) -> None:
@@ -97,6 +98,8 @@ class TransformerEncoder(Encoder):
         self.register_buffer("pe", sinusoid_table(cfg.window, hidden), persistent=False)
         self.out_dim = hidden
         self.fp32_stages = frozenset(fp32_stage_set(cfg.transformer_fp32_stages))
+        for layer in self.layers:
+            layer.self_attn.fp32_core = "attention" in self.fp32_stages
 
     def _stage(self, name: str, device: torch.device) -> contextlib.AbstractContextManager:
         """Autocast switched off for a stage kept in fp32 (a no-op in fp32 runs and for the other stages)."""
