@@ -6,7 +6,13 @@ once in fp32 and once under bf16 autocast (each stage fed the previous stage's b
 and the relative error of every stage is printed, for the values and for their differences between
 consecutive steps (a velocity inferred from positions lives in those differences). Prints the CPU model.
 
-    python benchmarks/bf16_stages.py [--steps 1024] [--seeds 2]
+``--gradients`` also compares the *gradients* a PPO-shaped loss gives every parameter group under real bf16
+autocast, under its fp32-kernel emulation (benchmarks/bf16_emulation.py), under the emulation with only
+``scaled_dot_product_attention`` left to its real bf16 kernel, and under real bf16 with the Transformer's
+``attention`` fp32 stage, each against fp32 on the same weights and windows: which part of bf16 distorts the
+update, not only the forward.
+
+    python benchmarks/bf16_stages.py [--steps 1024] [--seeds 2] [--gradients]
 """
 
 from __future__ import annotations
@@ -14,10 +20,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import platform
+import sys
 import tempfile
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def rel(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -37,6 +46,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=1024)
     p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--gradients", action="store_true", help="also compare the loss gradients (module docstring)")
     args = p.parse_args()
     from sensorppo.config import TrainConfig
     from sensorppo.encoders import EncoderConfig
@@ -97,7 +107,68 @@ def main() -> None:
     rounded = win.to(torch.bfloat16).float()
     print(f"| (observations rounded to bf16) | {rel(rounded, win):.2e} | "
           f"{rel(rounded.diff(dim=2), win.diff(dim=2)):.2e} |")
+    if args.gradients:
+        gradient_errors(agent, enc, win, valid, buf.actions[length - 1:].transpose(0, 1))
     trainer.pipeline.close()
+
+
+def _groups(enc: torch.nn.Module) -> dict[str, list[torch.nn.Parameter]]:
+    """The encoder's parameters by block (names are the module's own prefixes)."""
+    out: dict[str, list[torch.nn.Parameter]] = {}
+    for name, param in enc.named_parameters():
+        parts = name.split(".")
+        key = ".".join(parts[:3]) if parts[0] == "layers" else parts[0]
+        out.setdefault(key, []).append(param)
+    return out
+
+
+def gradient_errors(agent, enc, win: torch.Tensor, valid: torch.Tensor, act: torch.Tensor) -> None:  # noqa: ANN001
+    """Print each parameter group's gradient error (and cosine to fp32) under the bf16 variants."""
+    import torch.nn.functional as F
+
+    from benchmarks.bf16_emulation import EmulatedBf16
+    from sensorppo.encoders._window import fold_mask
+
+    gen = torch.Generator().manual_seed(0)
+    # A PPO-shaped loss at ratio 1: normalized advantages times the log-prob, plus the value error to
+    # targets one unit away; fixed draws, the same in every variant.
+    adv = torch.randn(win.shape[:2], generator=gen)
+    target_noise = torch.randn(win.shape[:2], generator=gen)
+    mask = fold_mask(valid)
+
+    def grads(autocast: bool, emulate: frozenset | None, stages: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
+        agent.zero_grad(set_to_none=True)
+        for layer in enc.layers:  # the attention stage is a flag on each layer's attention
+            layer.self_attn.fp32_core = "attention" in stages
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if autocast else contextlib.nullcontext()
+        emu = EmulatedBf16(emulate) if emulate is not None else contextlib.nullcontext()
+        with emu, ctx:
+            h = enc.w_in(win) + enc.positions(valid)
+            for layer in enc.layers:
+                h = layer(h, mask)
+            feat = enc.pool_windows(h, valid).float()
+            mean = agent.actor_head(feat)
+            value = agent.critic_head(feat).squeeze(-1)
+            logp = agent.log_prob(mean.unsqueeze(0), act.unsqueeze(0)).reshape(adv.shape)
+            loss = -(adv * logp).mean() + 0.5 * (value.float() - (value.detach().float() + target_noise)).pow(2).mean()
+            loss.backward()
+        for layer in enc.layers:
+            layer.self_attn.fp32_core = False
+        return {g: torch.cat([p.grad.flatten() for p in ps]) for g, ps in _groups(enc).items()}
+
+    ref = grads(False, None)
+    variants = {
+        "real bf16 autocast": grads(True, None),
+        "emulated (fp32 kernels on bf16-rounded values)": grads(True, frozenset()),
+        "emulated, real bf16 attention kernel": grads(True, frozenset({F.scaled_dot_product_attention})),
+        "real bf16, attention stage in fp32": grads(True, None, ("attention",)),
+    }
+    print("\nGradient of a PPO-shaped loss, rel. error against fp32 (cosine in brackets), per encoder block:")
+    print("| block | " + " | ".join(variants) + " |")
+    print("|---|" + "---:|" * len(variants))
+    for g in ref:
+        cells = [f"{rel(v[g], ref[g]):.2e} ({F.cosine_similarity(v[g], ref[g], dim=0):.4f})" for v in variants.values()]
+        print(f"| {g} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
