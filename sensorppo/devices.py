@@ -56,11 +56,16 @@ def resolve_rollout_device(choice: str, encoder: str, device: torch.device,
 
 @contextlib.contextmanager
 def encoder_autocast(precision: str, device: torch.device) -> Iterator[None]:
-    """bf16 autocast for ``precision="bf16"`` (the encoders only); a no-op for fp32."""
+    """bf16 autocast for ``precision="bf16"`` (the encoders only); a no-op for fp32.
+
+    Autocast's cache of bf16 weight copies is off: it lives until the *outermost* autocast region ends,
+    and the update holds one (autocast off) around all its optimizer steps, so with the cache every
+    minibatch after the first would compute with the first minibatch's weights (docs/devices.md).
+    """
     if precision == "fp32":
         yield
     elif precision == "bf16":
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, cache_enabled=False):
             yield
     else:
         raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")

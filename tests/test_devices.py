@@ -112,6 +112,69 @@ def test_bf16_keeps_the_first_minibatch_ratio_near_one(tmp_path, encoder):
     assert all(v.dtype == torch.float32 for v in params.values())  # weights and optimizer state stay fp32
 
 
+@pytest.mark.parametrize("encoder", ["mlp", "gru", "transformer", "gtrxl", "units"])
+def test_bf16_forward_and_backward_see_weights_changed_in_place(encoder):
+    """Inside one long region (the update holds autocast off around all its optimizer steps), a bf16
+    forward after an in-place weight change computes with the new weights, and so does its backward:
+    autocast's cache of bf16 weight copies would otherwise keep the first minibatch's weights."""
+    from sensorppo.agent import Agent
+
+    torch.manual_seed(0)
+    agent = Agent([1, 2], in_dim=6, act_dim=2, encoder=encoder, arch=TINY, precision="bf16")
+    x = torch.randn(4, 2, 3, 6)
+    starts = torch.zeros(4, 2, 3, dtype=torch.bool)
+    starts[0] = True
+
+    def forward_and_grads():
+        agent.zero_grad(set_to_none=True)
+        mean, value, _ = agent(x, agent.initial_state(3), starts)
+        (mean.square().sum() + value.sum()).backward()
+        return mean.detach(), {n: p.grad.clone() for n, p in agent.named_parameters() if p.grad is not None}
+
+    with torch.autocast("cpu", enabled=False):  # as Trainer.update holds it
+        before, _ = forward_and_grads()
+        with torch.no_grad():  # an optimizer step
+            for p in agent.actor_encoder.parameters():
+                p.add_(0.05 * torch.randn_like(p))
+        inside, inside_grads = forward_and_grads()
+    fresh, fresh_grads = forward_and_grads()  # a new region: nothing cached from before the step
+    assert not torch.equal(before, fresh)
+    assert torch.equal(inside, fresh)
+    assert inside_grads.keys() == fresh_grads.keys()
+    for name, grad in inside_grads.items():
+        assert torch.equal(grad, fresh_grads[name]), name
+
+
+def test_bf16_update_computes_every_minibatch_at_its_current_weights(tmp_path, monkeypatch):
+    """Every minibatch loss of a bf16 update equals the loss recomputed afresh at the same weights."""
+    import sensorppo.ppo.update as update_mod
+    from sensorppo.train import Trainer, check_config
+
+    losses = []
+    original = update_mod.minibatch_loss
+
+    def spy(agent, buf, cfg, idx):
+        terms = original(agent, buf, cfg, idx)
+        torch.clear_autocast_cache()  # what a fresh region would see
+        with torch.no_grad():
+            again = original(agent, buf, cfg, idx)
+        losses.append((terms.loss.detach().clone(), again.loss.clone()))
+        return terms
+
+    cfg = _cfg(tmp_path, "bf16-fresh", encoder="transformer", precision="bf16", num_seeds=1, update_epochs=2,
+               arch=TINY)
+    params, _ = check_config(cfg)
+    (tmp_path / "bf16-fresh").mkdir()
+    trainer = Trainer(cfg, tmp_path / "bf16-fresh", params)
+    trainer.rollout()
+    monkeypatch.setattr(update_mod, "minibatch_loss", spy)
+    trainer.update()
+    trainer.pipeline.close()
+    assert len(losses) == 8
+    for i, (seen, fresh) in enumerate(losses):
+        assert torch.equal(seen, fresh), (i, seen, fresh)
+
+
 # ---------------------------------------------------------------- CUDA only
 
 

@@ -199,7 +199,8 @@ class _FeedForward(torch.autograd.Function):
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:  # noqa: D102
         x, w1, y, w2 = ctx.saved_tensors
         with (contextlib.nullcontext() if ctx.autocast is None
-              else torch.autocast(ctx.autocast[0], dtype=ctx.autocast[1], enabled=ctx.autocast[2])):
+              else torch.autocast(ctx.autocast[0], dtype=ctx.autocast[1], enabled=ctx.autocast[2],
+                                  cache_enabled=False)):  # no stale weight copies (devices.encoder_autocast)
             scaled = grad * ctx.scale if ctx.scale != 1.0 else grad
             d_a = torch.ops.aten.threshold_backward(torch.bmm(scaled, w2.transpose(1, 2)).to(y.dtype), y, 0)
             needs = ctx.needs_input_grad
