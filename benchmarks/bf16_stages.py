@@ -50,7 +50,6 @@ def main() -> None:
     args = p.parse_args()
     from sensorppo.config import TrainConfig
     from sensorppo.encoders import EncoderConfig
-    from sensorppo.encoders._window import fold_mask
     from sensorppo.envs import PENDULUM_NO_VEL
     from sensorppo.train import Trainer, check_config
 
@@ -75,23 +74,12 @@ def main() -> None:
     win = obs.unfold(0, length, 1).permute(1, 0, 3, 2).contiguous()  # [K, N, L, D]
     valid = torch.ones(win.shape[:3], dtype=torch.bool)
 
+    act = buf.actions[length - 1:].transpose(0, 1)  # [K, N, A]
+
     def stages(bf16: bool) -> dict[str, torch.Tensor]:
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
-        out: dict[str, torch.Tensor] = {}
         with torch.no_grad(), ctx:
-            out["input projection"] = a = enc.w_in(win)
-            out["+ positional encoding"] = h = a + enc.positions(valid)
-            mask = fold_mask(valid)
-            for i, layer in enumerate(enc.layers):
-                out[f"layer {i + 1}"] = h = layer(h, mask)
-            out["attention pooling"] = z = enc.pool_windows(h, valid)
-            feat = z.float()
-            mean = agent.actor_head(feat)
-            value = agent.critic_head(feat).squeeze(-1)
-            out["actor head (mean)"], out["critic head"] = mean, value
-            act = buf.actions[length - 1:].transpose(0, 1)  # [K, N, A]
-            out["log-prob"] = agent.log_prob(mean.unsqueeze(0), act.unsqueeze(0))  # [1, K, N]
-        return out
+            return replay(agent, enc, win, valid, act)
 
     ref, low = stages(False), stages(True)
     print(f"{win.shape[1]} windows x {k} seeds, L = {length}, hidden {enc.out_dim}")
@@ -108,8 +96,26 @@ def main() -> None:
     print(f"| (observations rounded to bf16) | {rel(rounded, win):.2e} | "
           f"{rel(rounded.diff(dim=2), win.diff(dim=2)):.2e} |")
     if args.gradients:
-        gradient_errors(agent, enc, win, valid, buf.actions[length - 1:].transpose(0, 1))
+        gradient_errors(agent, enc, win, valid, act)
     trainer.pipeline.close()
+
+
+def replay(agent, enc, win: torch.Tensor, valid: torch.Tensor, act: torch.Tensor) -> dict[str, torch.Tensor]:  # noqa: ANN001
+    """The Transformer's forward on windows ``[K, N, L, D]``, stage by stage, under the ambient autocast."""
+    from sensorppo.encoders._window import fold_mask
+
+    out: dict[str, torch.Tensor] = {}
+    out["input projection"] = a = enc.w_in(win)
+    out["+ positional encoding"] = h = a + enc.positions(valid)
+    mask = fold_mask(valid)
+    for i, layer in enumerate(enc.layers):
+        out[f"layer {i + 1}"] = h = layer(h, mask)
+    out["attention pooling"] = z = enc.pool_windows(h, valid)
+    feat = z.float()
+    out["actor head (mean)"] = mean = agent.actor_head(feat)
+    out["critic head"] = agent.critic_head(feat).squeeze(-1)
+    out["log-prob"] = agent.log_prob(mean.unsqueeze(0), act.unsqueeze(0))  # [1, K, N]
+    return out
 
 
 def _groups(enc: torch.nn.Module) -> dict[str, list[torch.nn.Parameter]]:
@@ -127,14 +133,12 @@ def gradient_errors(agent, enc, win: torch.Tensor, valid: torch.Tensor, act: tor
     import torch.nn.functional as F
 
     from benchmarks.bf16_emulation import EmulatedBf16
-    from sensorppo.encoders._window import fold_mask
 
     gen = torch.Generator().manual_seed(0)
     # A PPO-shaped loss at ratio 1: normalized advantages times the log-prob, plus the value error to
     # targets one unit away; fixed draws, the same in every variant.
     adv = torch.randn(win.shape[:2], generator=gen)
     target_noise = torch.randn(win.shape[:2], generator=gen)
-    mask = fold_mask(valid)
 
     def grads(autocast: bool, emulate: frozenset | None, stages: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
         agent.zero_grad(set_to_none=True)
@@ -143,13 +147,8 @@ def gradient_errors(agent, enc, win: torch.Tensor, valid: torch.Tensor, act: tor
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if autocast else contextlib.nullcontext()
         emu = EmulatedBf16(emulate) if emulate is not None else contextlib.nullcontext()
         with emu, ctx:
-            h = enc.w_in(win) + enc.positions(valid)
-            for layer in enc.layers:
-                h = layer(h, mask)
-            feat = enc.pool_windows(h, valid).float()
-            mean = agent.actor_head(feat)
-            value = agent.critic_head(feat).squeeze(-1)
-            logp = agent.log_prob(mean.unsqueeze(0), act.unsqueeze(0)).reshape(adv.shape)
+            out = replay(agent, enc, win, valid, act)
+            value, logp = out["critic head"], out["log-prob"].reshape(adv.shape)
             loss = -(adv * logp).mean() + 0.5 * (value.float() - (value.detach().float() + target_noise)).pow(2).mean()
             loss.backward()
         for layer in enc.layers:
