@@ -421,3 +421,45 @@ def test_retention_of_full_trained_agents_under_every_condition_they_were_evalua
     assert set(got) == {"paper", "paper+unannounced"}
     assert abs(got["paper"].estimate - 0.5) < 0.01 and abs(got["paper+unannounced"].estimate - 0.3) < 0.01
     assert got["paper"].high - got["paper"].low < 0.02  # paired: the same seeds' draws in both cells
+
+
+@pytest.mark.parametrize(("unannounced", "verdict"), [(0.3, CONTRADICTED), (0.7, SUPPORTED)])
+def test_mask_input_difference_is_paired_and_judged_against_zero(unannounced, verdict):
+    """Agents trained under none lose half their return under paper; fed the mask as all ones they keep 0.3
+    (they use the bits: contradicted) or 0.7 (the 0 bits hurt them: supported). The difference is paired,
+    so seeds that differ a lot from each other still give a narrow interval."""
+    from sensorppo.analysis.tables import mask_input_table
+
+    full = _eval_frame({("Hopper-v4", "gru", "none"): 1000.0}, seed_sd=200.0)
+    rows = [full]
+    for cond, factor in (("paper", 0.5), ("paper+unannounced", unannounced)):
+        part = full.copy()
+        part["eval_failure"], part["return"] = cond, part["return"] * factor
+        rows.append(part)
+    table = mask_input_table(pd.concat(rows), n_resamples=300)
+    assert len(table) == 1
+    row = table.iloc[0]
+    assert (row.trained, row.condition, row.announced) == ("none", "paper+unannounced", "paper")
+    assert abs(row.retention_announced - 0.5) < 0.01 and abs(row.retention_unannounced - unannounced) < 0.01
+    assert abs(row.estimate - (unannounced - 0.5)) < 0.01 and row.high - row.low < 0.05
+    assert row.verdict == verdict
+    assert (row.seeds_hiding_helped, row.n_seeds) == ((4, 4) if unannounced > 0.5 else (0, 4))
+
+
+def test_report_has_the_mask_input_section_only_when_agents_were_evaluated_both_ways(tree):
+    report.write_report(tree, n_resamples=100)
+    assert "## Mask input" not in (tree / "report.md").read_text()
+    run = tree / "Hopper-v4" / "gru-none"  # evaluated under none and paper (0.6 of none) by the fixture
+    df = pd.read_csv(run / "eval.csv")
+    hidden = df[df.eval_failure == "none"].assign(eval_failure="paper+unannounced")
+    hidden["return"] *= 0.8
+    pd.concat([df, hidden]).to_csv(run / "eval.csv", index=False)
+    report.write_report(tree, n_resamples=100)
+    md = (tree / "report.md").read_text()
+    section = md.split("## Mask input: failures announced or unannounced", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| Hopper-v4 |")]
+    assert len(rows) == 1 and rows[0].startswith("| Hopper-v4 | gru | none | paper+unannounced |")
+    table = pd.read_csv(tree / "tables" / "mask_input.csv")
+    assert abs(table["retention_unannounced"].iloc[0] - 0.8) < 0.02
+    assert abs(table["retention_announced"].iloc[0] - 0.6) < 0.05
+    assert md.index("## Retention") < md.index("## Mask input") < md.index("## Probability of improvement")

@@ -30,9 +30,11 @@ from sensorppo.analysis.report_missing import missing_evaluations, summary_line
 from sensorppo.analysis.report_render import Block, render_html, render_markdown
 from sensorppo.analysis.tables import (
     CELL,
+    MASK_INPUT_METHOD,
     cell_resampler,
     check_pooling,
     evaluation_summary,
+    mask_input_table,
     probability_of_improvement_table,
     retention_table,
 )
@@ -298,16 +300,19 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
     summary = evaluation_summary(eval_df, n_resamples, seed)
     cells = cell_resampler(eval_df, n_resamples, seed)  # one bootstrap for retention and every claim
     retention = retention_table(eval_df, resampler=cells)
+    mask_input = mask_input_table(eval_df, resampler=cells)
     poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
     claims = check_claims(eval_df, resampler=cells)
     curves, auc = robustness.curve_table(sweep_df, n_resamples, seed), robustness.auc_table(sweep_df, n_resamples, seed)
     matrix = robustness.matrix_table(summary)
     for name, table in (("runs", runs), ("failed", failed), ("evaluation", summary), ("retention", retention),
-                        ("poi", poi), ("curves", curves), ("auc", auc), ("fault_matrix", matrix),
-                        ("claims", claims_table(claims))):
+                        ("mask_input", mask_input), ("poi", poi), ("curves", curves), ("auc", auc),
+                        ("fault_matrix", matrix), ("claims", claims_table(claims))):
         table.to_csv(out / "tables" / f"{name}.csv", index=False)
     figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics, n_resamples, seed)
     blocks = _blocks(root, records, runs, failed, summary, retention, poi, claims, figs)
+    at = next(i for i, b in enumerate(blocks) if b.kind == "h2" and b.content == PROBABILITY_HEADING)
+    blocks[at:at] = _mask_input_blocks(mask_input)
     blocks.insert(1, Block("p", scale_of(records, eval_df)))  # the Scale line opens every report
     traces = robustness.collect_traces([(r.name, r.path) for r in records])
     blocks += [Block(*s) for s in robustness.sections(out / "figures", curves, auc, matrix, traces)]
@@ -348,6 +353,30 @@ def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics, n_resampl
         except ValueError as exc:  # e.g. metrics without a finished episode
             out[name] = str(exc)
     return out
+
+
+PROBABILITY_HEADING = "Probability of improvement under partial observability"
+
+
+def _mask_input_blocks(table: pd.DataFrame) -> list[Block]:
+    """The announced-against-unannounced section, or nothing when no agent was evaluated both ways."""
+    if table.empty:
+        return []
+    view = table[["env", "encoder", "trained", "condition"]].copy()
+    view["retention announced"] = table["retention_announced"].map(lambda v: f"{v:.3f}")
+    view["retention unannounced"] = table["retention_unannounced"].map(lambda v: f"{v:.3f}")
+    view["unannounced − announced [CI]"] = _ci(table, "estimate", "low", "high", 3)
+    view["verdict"] = table["verdict"]
+    view["detectable"] = table["detectable"].map(lambda v: f"±{v:.3f}")
+    view["seeds where hiding helped"] = [f"{k} of {n}" for k, n in zip(table["seeds_hiding_helped"],
+                                                                       table["n_seeds"], strict=True)]
+    return [Block("h2", "Mask input: failures announced or unannounced"),
+            Block("p", "The same agents evaluated under a condition with the mask bits shown and with the bits fed as "
+                       "all ones (unannounced: failed features zeroed, the policy told every sensor is healthy). "
+                       "Above 0, they do better when told nothing failed: the 0 bits themselves hurt them (for "
+                       "agents trained under none, an input never seen in training). Below 0, they use the bits; "
+                       f"what they lose is the missing information. Method: {MASK_INPUT_METHOD}."),
+            Block("table", view)]
 
 
 def _ci(df: pd.DataFrame, est: str, low: str, high: str, digits: int = 1) -> pd.Series:
@@ -411,7 +440,7 @@ def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) 
         b += [Block("p", f"Method: {retention['method'].iloc[0]}. trained = matched: agents trained under "
                          "the partial condition; full: agents trained under full observability."),
               Block("table", view)]
-    b.append(Block("h2", "Probability of improvement under partial observability"))
+    b.append(Block("h2", PROBABILITY_HEADING))
     if poi.empty:
         b.append(Block("p", "Needs at least two encoders evaluated under a partial condition."))
     else:

@@ -12,14 +12,21 @@ import numpy as np
 import pandas as pd
 
 from sensorppo.analysis import effects, stats
+from sensorppo.analysis.conditions import split_unannounced
 from sensorppo.analysis.names import FULL, condition_order, encoder_label, encoder_order, env_order
-from sensorppo.analysis.verdicts import BELOW
+from sensorppo.analysis.verdicts import ABOVE, BELOW
 
 CELL = ["env", "encoder", "train_failure", "eval_failure"]
 # One trained policy: the same key found in two run directories would pool one seed twice.
 AGENT_SEED = ["env", "encoder", "train_failure", "seed"]
 RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
                      "n_seeds_partial", "n_seeds_full"]
+MASK_INPUT_COLUMNS = ["env", "encoder", "trained", "condition", "announced", "retention_announced",
+                      "retention_unannounced", "estimate", "low", "high", "detectable", "verdict",
+                      "seeds_hiding_helped", "n_seeds"]
+MASK_INPUT_METHOD = ("retention unannounced − retention announced (both over the same full-observability cell), "
+                     "stratified bootstrap over seeds, paired (the same agents in both), percentile 95%; verdict "
+                     "against 0 for 'hiding the failures raises the return'")
 RETENTION_METHOD = ("retention of median (partial / full), stratified bootstrap over seeds (each cell's seeds "
                     "drawn with replacement; cells of the same seeds drawn alike, i.e. paired), percentile 95%")
 
@@ -149,6 +156,52 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
                              "estimate": e.estimate, "low": e.low, "high": e.high, "method": RETENTION_METHOD,
                              "n_seeds_partial": e.cells[0][1], "n_seeds_full": e.cells[1][1]})
     return sort_rows(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
+
+
+def mask_input_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
+                     resampler: effects.Resampler | None = None) -> pd.DataFrame:
+    """Announced against unannounced: for agents evaluated under a condition with the mask bits shown and
+    under the same condition with the bits fed as all ones (``X+unannounced``), the difference of their
+    retentions, unannounced − announced, per env x encoder x training condition x condition.
+
+    Both retentions divide by the same full cell (trained and evaluated under none), so the difference is
+    the return the announcement costs or buys, in units of full-observability return. Above 0 the agents do
+    better when told nothing failed: the 0 bits themselves hurt them (for agents trained under none, inputs
+    they never saw in training). Below 0 they use the bits. The verdict is judged against 0 for "hiding
+    the failures raises the return" (:func:`sensorppo.analysis.verdicts.judge`); ``seeds_hiding_helped``
+    counts the seeds whose own median is higher unannounced (the same policy under both).
+    """
+    rs = resampler or cell_resampler(eval_df, n_resamples, seed)
+    rows = []
+    for (env, enc, trained), g in eval_df.groupby(["env", "encoder", "train_failure"], sort=False):
+        if (env, enc, FULL, FULL) not in rs:
+            continue
+        labels = set(g["eval_failure"])
+        for cond in condition_order(labels):
+            try:
+                announced, unannounced = split_unannounced(str(cond))
+            except ValueError:
+                continue
+            if not unannounced or announced not in labels:
+                continue
+            cells = {"unannounced": rs.stat((env, enc, trained, cond)),
+                     "announced": rs.stat((env, enc, trained, announced)),
+                     "full": rs.stat((env, enc, FULL, FULL))}
+            e = effects.effect(cells, lambda v: effects.ratio(v["unannounced"], v["full"])
+                               - effects.ratio(v["announced"], v["full"]),
+                               f"{encoder_label(enc)}: retention {cond} − retention {announced}", 0.0, ABOVE,
+                               digits=3)
+            per_seed = (g[g["eval_failure"].isin([cond, announced])]
+                        .groupby(["run", "seed", "eval_failure"])["return"].median().unstack().dropna())
+            full_point = cells["full"].point
+            rows.append({"env": env, "encoder": enc, "trained": trained, "condition": cond, "announced": announced,
+                         "retention_announced": float(effects.ratio(cells["announced"].point, full_point)),
+                         "retention_unannounced": float(effects.ratio(cells["unannounced"].point, full_point)),
+                         "estimate": e.estimate, "low": e.low, "high": e.high, "detectable": e.detectable,
+                         "verdict": e.verdict, "seeds_hiding_helped": int((per_seed[cond] > per_seed[announced]).sum()),
+                         "n_seeds": len(per_seed)})
+    df = pd.DataFrame(rows, columns=MASK_INPUT_COLUMNS)
+    return sort_rows(df.rename(columns={"trained": "train_failure"})).rename(columns={"train_failure": "trained"})
 
 
 def probability_of_improvement_table(eval_df: pd.DataFrame, summary: pd.DataFrame, n_resamples: int = 2000,
