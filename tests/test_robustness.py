@@ -372,3 +372,33 @@ def test_split_sweep_reads_files_with_and_without_availability():
     mixed = pd.concat([old, pd.DataFrame(_rows("mlp", "paper", "paper@0.5", 1.0, availability=0.5))])
     named, swept = robustness.split_sweep(mixed)
     assert set(named["eval_failure"]) == {"paper"} and set(swept["eval_failure"]) == {"paper@0.5"}
+
+
+def test_curve_retention_is_paired_with_the_same_agents_full_observability_return(tmp_path):
+    """A GRU trained under none whose two seeds differ twofold: seed s returns 400 s L at level L and 400 s
+    under none. Retention at L is L for either seed, so the paired bootstrap (the sweep cells and the full
+    cell hold the same agents, drawn alike) gives an interval of width ~0, where independent draws would
+    reach L / 2 … 2 L. The paper-trained MLP has no full cell of its own and gets no retention."""
+    rng = np.random.default_rng(3)
+
+    def rows(cond, level):
+        return [{"env": "Hopper-v4", "encoder": "gru", "train_failure": "none", "eval_failure": cond, "seed": s,
+                 "episode": e, "return": 400.0 * s * level * (1 + 1e-4 * rng.normal()), "length": 100,
+                 "availability": level if "@" in cond else np.nan} for s in (1, 2) for e in range(6)]
+
+    gru = rows("none", 1.0) + [r for lv in LEVELS for r in rows(f"paper@{lv!r}", lv)]
+    _write_run(tmp_path / "gru-none", "gru", "none", gru)
+    _write_run(tmp_path / "mlp-paper", "mlp", "paper",
+               [r for lv in LEVELS for r in _rows("mlp", "paper", f"paper@{lv!r}", 300 * lv, availability=lv)])
+    report.write_report(tmp_path, n_resamples=300)
+    curves = pd.read_csv(tmp_path / "tables" / "curves.csv")
+    gru = curves[curves["encoder"] == "gru"].set_index("availability")
+    for level in LEVELS:
+        r = gru.loc[level]
+        assert r.retention == pytest.approx(level, abs=0.01)
+        assert r.retention_low <= r.retention <= r.retention_high and r.retention_high - r.retention_low < 0.01
+    assert curves.loc[curves["encoder"] == "mlp", "retention"].isna().all()
+    md = (tmp_path / "report.md").read_text()
+    section = md.split("### Retention along the sweep", 1)[1].split("\n### ", 1)[0]
+    (row,) = [line for line in section.splitlines() if line.startswith("| Hopper-v4 |")]
+    assert row.startswith("| Hopper-v4 | none | paper | gru | 1.00 [1.00, 1.00] | 0.90 [0.90, 0.90] |")

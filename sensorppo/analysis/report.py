@@ -303,7 +303,8 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
     mask_input = mask_input_table(eval_df, resampler=cells)
     poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
     claims = check_claims(eval_df, resampler=cells)
-    curves, auc = robustness.curve_table(sweep_df, n_resamples, seed), robustness.auc_table(sweep_df, n_resamples, seed)
+    curves = robustness.curve_table(sweep_df, n_resamples, seed, full_df=eval_df)
+    auc = robustness.auc_table(sweep_df, n_resamples, seed)
     matrix = robustness.matrix_table(summary)
     for name, table in (("runs", runs), ("failed", failed), ("evaluation", summary), ("retention", retention),
                         ("mask_input", mask_input), ("poi", poi), ("curves", curves), ("auc", auc),

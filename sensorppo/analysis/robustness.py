@@ -21,13 +21,14 @@ import pandas as pd
 
 from sensorppo.analysis import stats
 from sensorppo.analysis.conditions import VISIBILITIES, matrix_cell, matrix_preset, sweep_of
-from sensorppo.analysis.names import condition_order, encoder_order, env_order
+from sensorppo.analysis.names import FULL, condition_order, encoder_order, env_order
 from sensorppo.analysis.traces import TRACE_DIR, load_trace
 from sensorppo.failure.faults import FAULT_KINDS
 from sensorppo.util import counted
 
 CURVE_KEYS = ["env", "train_failure", "swept", "encoder"]
-CURVE_COLUMNS = [*CURVE_KEYS, "availability", "median", "low", "high", "n_seeds", "n_episodes", "method"]
+CURVE_COLUMNS = [*CURVE_KEYS, "availability", "median", "low", "high", "n_seeds", "n_episodes", "method",
+                 "retention", "retention_low", "retention_high"]
 AUC_COLUMNS = [*CURVE_KEYS, "levels", "auc", "low", "high", "n_seeds", "method", "note"]
 MATRIX_COLUMNS = ["env", "train_failure", "encoder", "eval_failure", "fault", "visibility", "column", "column_rank",
                   "median", "low", "high", "n_seeds"]
@@ -57,19 +58,45 @@ def _seed_keys(df: pd.DataFrame) -> list[str]:
     return ["run", "seed"] if "run" in df.columns else ["seed"]
 
 
-def curve_table(sweep_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
+def curve_table(sweep_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
+                full_df: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per env x training condition x swept chains x encoder x availability: the pooled median and its
-    stratified-over-seeds CI."""
+    stratified-over-seeds CI; with ``full_df`` (eval rows with the runs trained and evaluated under none)
+    also the retention of the median against that full cell, level / full, in the claims' paired
+    bootstrap (:func:`sensorppo.analysis.tables.retention_effect`), NaN where the encoder has no full cell."""
     if sweep_df.empty:
         return pd.DataFrame(columns=CURVE_COLUMNS)
     rows = []
-    for key, cell in _with_swept(sweep_df).groupby([*CURVE_KEYS, "availability"], sort=False):
+    retention = _sweep_retention(sweep_df, full_df, n_resamples, seed)
+    for key, cell in _with_swept(sweep_df).groupby([*CURVE_KEYS, "availability", "eval_failure"], sort=False):
         groups = [g["return"].to_numpy(float) for _, g in cell.groupby(_seed_keys(cell))]
         est = stats.stratified_bootstrap_ci(groups, "median", n_resamples=n_resamples, seed=seed)
-        rows.append({**dict(zip([*CURVE_KEYS, "availability"], key, strict=True)), "median": est.estimate,
-                     "low": est.low, "high": est.high, "n_seeds": est.n_seeds, "n_episodes": est.n_episodes,
-                     "method": est.method})
+        row = dict(zip([*CURVE_KEYS, "availability"], key[:-1], strict=True))
+        ret = retention(row["env"], row["encoder"], row["train_failure"], key[-1])
+        rows.append({**row, "median": est.estimate, "low": est.low, "high": est.high, "n_seeds": est.n_seeds,
+                     "n_episodes": est.n_episodes, "method": est.method, "retention": ret[0],
+                     "retention_low": ret[1], "retention_high": ret[2]})
     return _ordered(pd.DataFrame(rows, columns=CURVE_COLUMNS), ascending_availability=False)
+
+
+def _sweep_retention(sweep_df: pd.DataFrame, full_df: pd.DataFrame | None, n_resamples: int,
+                     seed: int) -> Callable[[str, str, str, str], tuple[float, float, float]]:
+    """(env, encoder, trained, level label) -> retention (estimate, low, high) of that sweep cell."""
+    from sensorppo.analysis import tables
+
+    nan = (float("nan"),) * 3
+    if full_df is None or full_df.empty or "run" not in sweep_df.columns:
+        return lambda *_: nan
+    full = full_df[(full_df["train_failure"] == FULL) & (full_df["eval_failure"] == FULL)]
+    rs = tables.cell_resampler(pd.concat([full, sweep_df], ignore_index=True), n_resamples, seed)
+
+    def retention(env: str, encoder: str, trained: str, label: str) -> tuple[float, float, float]:
+        if (env, encoder, FULL, FULL) not in rs:
+            return nan
+        e = tables.retention_effect(rs, env, encoder, trained, label)
+        return e.estimate, e.low, e.high
+
+    return retention
 
 
 def auc_table(sweep_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
@@ -108,6 +135,24 @@ def _ordered(df: pd.DataFrame, ascending_availability: bool = True) -> pd.DataFr
     order = [True] * len(ranks) + ([ascending_availability] if "availability" in df.columns else [])
     return df.sort_values(keys, ascending=order,
                           key=lambda col: col.map(maps[col.name]) if col.name in maps else col).reset_index(drop=True)
+
+
+def curve_retention_view(curves: pd.DataFrame) -> pd.DataFrame:
+    """The curves' retention as a table: one row per env x training condition x swept chains x encoder,
+    one column per availability level (most available first), each cell ``retention [CI]``; empty when no
+    curve has a full-observability reference."""
+    if curves.empty or "retention" not in curves.columns or curves["retention"].isna().all():
+        return pd.DataFrame()
+    c = curves.dropna(subset=["retention"])
+    c = c.assign(cell=[f"{v:.2f} [{lo:.2f}, {hi:.2f}]" for v, lo, hi in
+                       zip(c["retention"], c["retention_low"], c["retention_high"], strict=True)],
+                 level=[f"pi_x {a:g}" for a in c["availability"]])
+    order = c.sort_values("availability", ascending=False).drop_duplicates("level")["level"].tolist()
+    wide = c.pivot_table(index=CURVE_KEYS, columns="level", values="cell", aggfunc="first")
+    wide = _ordered(wide.reindex(columns=order).reset_index())
+    wide = wide.rename(columns={"train_failure": "trained"})
+    wide.columns.name = None
+    return wide.fillna("")
 
 
 # ------------------------------------------------------------------------------------------- matrix
@@ -211,6 +256,13 @@ def sections(fig_dir: Path, curves: pd.DataFrame, auc: pd.DataFrame, matrix: pd.
                 _figure(lambda p: fr.robustness_curves_figure(curves, p), fig_dir / "robustness_curves",
                         "Median return against sensor availability pi_x, one line per encoder; band: stratified "
                         "bootstrap over seeds, 95%. Columns: training condition and the chains swept.")]
+        retention = curve_retention_view(curves)
+        if not retention.empty:
+            out += [("h3", "Retention along the sweep", ""),
+                    ("p", "Median at each level / median of the same encoder trained and evaluated under none, in "
+                          "the claims' one bootstrap (a run trained under none: the same agents, paired); "
+                          "percentile 95% interval.", ""),
+                    ("table", retention, "")]
         view = auc[["env", "train_failure", "swept", "encoder", "levels"]].rename(columns={"train_failure": "trained"})
         view["AUC [CI]"] = [f"{a:.1f} [{lo:.1f}, {hi:.1f}]" for a, lo, hi in zip(auc["auc"], auc["low"], auc["high"],
                                                                                     strict=True)]
@@ -264,5 +316,5 @@ def _figure(draw: Callable[[Path], list[Path]], path: Path, caption: str) -> Sec
         return ("p", f"{caption.split(';')[0]}: not drawn ({exc}).", "")
 
 
-__all__ = ["AUC_COLUMNS", "CURVE_COLUMNS", "MATRIX_COLUMNS", "auc_table", "collect_traces", "curve_table",
-           "matrix_column", "matrix_table", "matrix_view", "sections", "split_sweep"]
+__all__ = ["AUC_COLUMNS", "CURVE_COLUMNS", "MATRIX_COLUMNS", "auc_table", "collect_traces", "curve_retention_view",
+           "curve_table", "matrix_column", "matrix_table", "matrix_view", "sections", "split_sweep"]
