@@ -3,7 +3,9 @@
 ``python benchmarks/precision_learning.py --out runs/precision`` trains each (encoder, precision) on
 ``sensorppo/PendulumNoVel-v1`` with the settings of tests/test_memory_learning.py (2 seeds x 150k steps,
 hidden 64, 1 layer, window 8, gamma 0.95, 1024-step rollouts, no failures) and prints a markdown table:
-the mean return of each seed's last 50 training episodes, and the training speed.
+the mean return of each seed's last 50 training episodes, and the training speed; then, per encoder, bf16
+minus fp32 paired by seed (the same seed starts from the same weights and env seeds in both precisions)
+with a percentile bootstrap interval over seeds, beside the fp32 seeds' own range.
 """
 
 from __future__ import annotations
@@ -76,7 +78,28 @@ def main(argv: list[str] | None = None) -> None:
     for r in rows:
         print(f"| {r['encoder']} | {r['precision']} | {', '.join(map(str, r['per_seed']))} | {r['mean']:.1f} | "
               f"{r['steps_per_s']:.0f} | {r['update_s']:.2f} |")
+    for enc in args.encoders:
+        print(paired_difference(*(r for r in rows if r["encoder"] == enc)))
     (args.out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
+
+
+def paired_difference(fp32: dict, bf16: dict, confidence: float = 0.95) -> str:
+    """One line: bf16 − fp32 of the last-50-episode return, mean over seeds paired by seed, with a
+    percentile bootstrap interval (scipy), and whether bf16's mean lies within the fp32 seeds' range."""
+    from scipy import stats
+
+    diff = np.asarray(bf16["per_seed"]) - np.asarray(fp32["per_seed"])
+    lo, hi = float("nan"), float("nan")
+    if diff.size >= 2:
+        ci = stats.bootstrap((diff,), np.mean, confidence_level=confidence, method="percentile",
+                             n_resamples=10_000, random_state=0).confidence_interval
+        lo, hi = ci.low, ci.high
+    spread = (min(fp32["per_seed"]), max(fp32["per_seed"]))
+    inside = spread[0] <= bf16["mean"] <= spread[1]
+    return (f"{fp32['encoder']}: bf16 − fp32 = {diff.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] (mean over {diff.size} "
+            f"seeds, paired, percentile bootstrap {confidence:.0%}); per seed {', '.join(f'{d:+.1f}' for d in diff)}; "
+            f"fp32 seeds range {spread[0]:.1f} … {spread[1]:.1f}, bf16 mean {bf16['mean']:.1f} "
+            f"{'inside' if inside else 'outside'} it")
 
 
 if __name__ == "__main__":
