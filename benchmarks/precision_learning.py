@@ -30,7 +30,7 @@ def cpu_model() -> str:
         return platform.processor() or "unknown CPU"
 
 
-def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int) -> dict:
+def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int, device: str = "cpu") -> dict:
     """Train one (encoder, precision) cell (resuming if it was interrupted) and summarize it."""
     from sensorppo.config import TrainConfig
     from sensorppo.encoders import EncoderConfig
@@ -41,7 +41,7 @@ def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int) -> 
     cfg = TrainConfig(env=PENDULUM_NO_VEL, encoder=encoder, failure="none", append_mask=False, seed=1,
                       num_seeds=seeds, total_steps=steps, num_steps=1024, num_minibatches=16, gamma=0.95,
                       arch=EncoderConfig(hidden_size=64, num_layers=1, window=8, dropout=0.0),
-                      precision=precision, run_dir=str(run_dir), progress=False, tensorboard=False,
+                      precision=precision, device=device, run_dir=str(run_dir), progress=False, tensorboard=False,
                       resume=(run_dir / "config.json").exists())
     status = run_dir / "status.json"
     if not (status.exists() and json.loads(status.read_text()).get("state") == "done"):
@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--encoders", nargs="+", default=["gru", "transformer"])
     p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the update's device)")
     args = p.parse_args(argv)
     import torch
 
@@ -69,10 +70,12 @@ def main(argv: list[str] | None = None) -> None:
     threads = configure_threads()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    rows = [run_one(args.out, enc, prec, args.steps, args.seeds)
+    rows = [run_one(args.out, enc, prec, args.steps, args.seeds, args.device)
             for enc in args.encoders for prec in ("fp32", "bf16")]
     plural = "s" if threads > 1 else ""
-    print(f"CPU: {cpu_model()}; torch {torch.__version__}, {threads} thread{plural}; {time.time() - t0:.0f} s in all")
+    where = torch.cuda.get_device_name(0) if args.device != "cpu" and torch.cuda.is_available() else "no GPU"
+    print(f"CPU: {cpu_model()}; device {args.device} ({where}); torch {torch.__version__}, {threads} thread{plural}; "
+          f"{time.time() - t0:.0f} s in all")
     print("| encoder | precision | last-50-episode return per seed | mean | steps/s | update s/iter |")
     print("|---|---|---|---:|---:|---:|")
     for r in rows:

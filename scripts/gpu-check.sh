@@ -8,20 +8,32 @@
 # on a machine with PyPI access) into a temporary directory, and fails with one line naming whatever is
 # still missing; the project runs from this source tree, so nothing is installed into the machine's Python.
 # `bash scripts/gpu-check.sh --dry-run` lists what the machine has, what would be brought and what would run.
+# `bash scripts/gpu-check.sh --bf16-learning` runs, instead of the tests and the benchmark, the memory task's
+# fp32-vs-bf16 learning comparison on the GPU (benchmarks/precision_learning.py: Transformer and GRU, 4 seeds
+# x 150k steps) and writes docs/results/gpu-bf16-learning.md (and $OUT/gpu-bf16-learning.md).
 set -uo pipefail
+MODE=check
+case "${1:-}" in
+    --dry-run) MODE=dry-run ;;
+    --bf16-learning) MODE=bf16-learning ;;
+    "") ;;
+    *) echo "gpu-check: unknown option ${1}; allowed: --dry-run, --bf16-learning" >&2; exit 2 ;;
+esac
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 WHEELS=${WHEELS:-.whl}
 SITE=${SITE:-/tmp/sensorppo-site}
 TESTS="timeout 240 $PY -m pytest -q -p no:cacheprovider -o addopts= -m gpu tests/test_devices.py tests/test_explicit_devices.py"
+LEARN="timeout 540 $PY benchmarks/precision_learning.py --device cuda --encoders transformer gru --seeds 4 --steps 150000 --out bench-gpu/precision"
 BENCH="timeout 420 $PY benchmarks/throughput.py --device cuda --encoders mlp gru transformer gtrxl units --seeds 1 8 --precision fp32 bf16 --num-steps 512 --repeats 1 --no-peers --no-ceiling --out bench-gpu"
-if [ "${1:-}" = "--dry-run" ]; then
+if [ "$MODE" = dry-run ]; then
     # What this machine has, what would be brought from $WHEELS, and what would run; nothing is installed.
     "$PY" scripts/gpu_needs.py --report "$WHEELS"
     "$PY" -c 'import torch; print(f"torch {torch.__version__}, CUDA available: {torch.cuda.is_available()}")' \
         2>/dev/null || echo "torch: not importable"
     echo "would run: $TESTS"
     echo "would run: $BENCH"
+    echo "with --bf16-learning, instead: $LEARN"
     echo "would write: ${OUT:-docs/results}/gpu-check.md"
     exit 0
 fi
@@ -44,6 +56,19 @@ print(f"torch {torch.__version__}, CUDA {torch.version.cuda}, {torch.cuda.get_de
 PYEOF
 out=${OUT:-docs/results}
 mkdir -p "$out" bench-gpu
+if [ "$MODE" = bf16-learning ]; then
+    $LEARN 2>&1 | tee "$out/gpu-bf16-learning.log"
+    status=${PIPESTATUS[0]}
+    {
+        echo "# bf16 learning on a GPU"
+        echo
+        echo "Command: \`bash scripts/gpu-check.sh --bf16-learning\` ($(date -u +%Y-%m-%d), exit $status)."
+        echo
+        tail -n 12 "$out/gpu-bf16-learning.log"
+    } > "$out/gpu-bf16-learning.md"
+    cat "$out/gpu-bf16-learning.md"
+    exit "$status"
+fi
 status=0
 # -o addopts= drops the project's "not slow" default so -m selects exactly the gpu tests.
 $TESTS 2>&1 | tee "$out/gpu-tests.log" || status=1
