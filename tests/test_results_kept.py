@@ -101,3 +101,25 @@ def test_a_report_that_fails_leaves_the_previous_one(tmp_path, runs, monkeypatch
         write_report(root, n_resamples=20)
     after = {p: p.read_bytes() for p in root.rglob("*") if p.is_file() and "mlp-" not in str(p)}
     assert after == before and not list(root.glob(".staging-*"))
+
+
+def test_publish_cleanup_removes_only_its_own_staging_directory(tmp_path):
+    """publish() deletes its staging directory (made by mkdtemp inside the target) with whatever the build
+    left there, and nothing else: a symlink the build left pointing outside is removed as a link, the
+    directory it points at and its files stay, and so do the target's other files."""
+    from sensorppo.rundir import publish
+
+    outside = tmp_path / "user-data"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("mine")
+    target = tmp_path / "report"
+    target.mkdir()
+    (target / "notes.txt").write_text("also mine")
+
+    def build(staging: Path) -> None:
+        (staging / "out.md").write_text("new")
+        (staging / "link").symlink_to(outside, target_is_directory=True)
+
+    publish(target, ["out.md"], build)
+    assert (outside / "keep.txt").read_text() == "mine" and (target / "notes.txt").read_text() == "also mine"
+    assert (target / "out.md").read_text() == "new" and not list(target.glob(".staging-*"))

@@ -311,9 +311,7 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
                         ("fault_matrix", matrix), ("claims", claims_table(claims))):
         table.to_csv(out / "tables" / f"{name}.csv", index=False)
     figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics, n_resamples, seed)
-    blocks = _blocks(root, records, runs, failed, summary, retention, poi, claims, figs)
-    at = next(i for i, b in enumerate(blocks) if b.kind == "h2" and b.content == PROBABILITY_HEADING)
-    blocks[at:at] = _mask_input_blocks(mask_input)
+    blocks = _blocks(root, records, runs, failed, summary, retention, mask_input, poi, claims, figs)
     blocks.insert(1, Block("p", scale_of(records, eval_df)))  # the Scale line opens every report
     traces = robustness.collect_traces([(r.name, r.path) for r in records])
     blocks += [Block(*s) for s in robustness.sections(out / "figures", curves, auc, matrix, traces)]
@@ -354,9 +352,6 @@ def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics, n_resampl
         except ValueError as exc:  # e.g. metrics without a finished episode
             out[name] = str(exc)
     return out
-
-
-PROBABILITY_HEADING = "Probability of improvement under partial observability"
 
 
 def _mask_input_blocks(table: pd.DataFrame) -> list[Block]:
@@ -402,7 +397,7 @@ def _methods(summary: pd.DataFrame) -> str:
             f"(likewise {r['iqm_method']}; {r['mean_method']}). See docs/statistics.md.")
 
 
-def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) -> list[Block]:
+def _blocks(root, records, runs, failed, summary, retention, mask_input, poi, claims, figs) -> list[Block]:
     states = runs["state"].value_counts().to_dict() if not runs.empty else {}
     n_failed_seeds = sum(len(r.failed_seeds) for r in records)
     seed_note = f"; {counted(n_failed_seeds, 'failed seed')} inside them" if n_failed_seeds else ""
@@ -441,7 +436,8 @@ def _blocks(root, records, runs, failed, summary, retention, poi, claims, figs) 
         b += [Block("p", f"Method: {retention['method'].iloc[0]}. trained = matched: agents trained under "
                          "the partial condition; full: agents trained under full observability."),
               Block("table", view)]
-    b.append(Block("h2", PROBABILITY_HEADING))
+    b += _mask_input_blocks(mask_input)
+    b.append(Block("h2", "Probability of improvement under partial observability"))
     if poi.empty:
         b.append(Block("p", "Needs at least two encoders evaluated under a partial condition."))
     else:
