@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the update's device)")
+    p.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32", "bf16"],
+                   help="train only these (run one precision per process to use two cores; a last call with "
+                        "both trains nothing new and prints the table)")
     args = p.parse_args(argv)
     import torch
 
@@ -71,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     rows = [run_one(args.out, enc, prec, args.steps, args.seeds, args.device)
-            for enc in args.encoders for prec in ("fp32", "bf16")]
+            for enc in args.encoders for prec in args.precisions]
     plural = "s" if threads > 1 else ""
     where = torch.cuda.get_device_name(0) if args.device != "cpu" and torch.cuda.is_available() else "no GPU"
     print(f"CPU: {cpu_model()}; device {args.device} ({where}); torch {torch.__version__}, {threads} thread{plural}; "
@@ -82,7 +85,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {r['encoder']} | {r['precision']} | {', '.join(map(str, r['per_seed']))} | {r['mean']:.1f} | "
               f"{r['steps_per_s']:.0f} | {r['update_s']:.2f} |")
     for enc in args.encoders:
-        print(paired_difference(*(r for r in rows if r["encoder"] == enc)))
+        pair = [r for r in rows if r["encoder"] == enc]
+        if len(pair) == 2:
+            print(paired_difference(*pair))
     (args.out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
 
 
