@@ -30,8 +30,13 @@ def cpu_model() -> str:
         return platform.processor() or "unknown CPU"
 
 
-def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int, device: str = "cpu") -> dict:
-    """Train one (encoder, precision) cell (resuming if it was interrupted) and summarize it."""
+def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int, device: str = "cpu",
+            up_to_step: int | None = None) -> dict:
+    """Train one (encoder, precision) cell (resuming if it was interrupted) and summarize it.
+
+    With ``up_to_step`` nothing is trained: the run as it stands is summarized over the episodes that ended
+    by that step, so two runs stopped at different points compare at a step both reached.
+    """
     from sensorppo.config import TrainConfig
     from sensorppo.encoders import EncoderConfig
     from sensorppo.envs import PENDULUM_NO_VEL
@@ -44,9 +49,14 @@ def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int, dev
                       precision=precision, device=device, run_dir=str(run_dir), progress=False, tensorboard=False,
                       resume=(run_dir / "config.json").exists())
     status = run_dir / "status.json"
-    if not (status.exists() and json.loads(status.read_text()).get("state") == "done"):
+    if up_to_step is None and not (status.exists() and json.loads(status.read_text()).get("state") == "done"):
         train(cfg)
     episodes = pd.read_csv(run_dir / "episodes.csv")
+    if up_to_step is not None:
+        reached = int(episodes.groupby("seed").global_step.max().min())
+        if reached < up_to_step:
+            raise SystemExit(f"{run_dir}: a seed reached only step {reached:,}, short of --up-to-step {up_to_step:,}")
+        episodes = episodes[episodes.global_step <= up_to_step]
     last = episodes.groupby("seed").tail(50).groupby("seed")["return"].mean()
     metrics = pd.read_csv(run_dir / "metrics.csv")
     return {"encoder": encoder, "precision": precision,
@@ -65,6 +75,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=["fp32", "bf16"],
                    help="train only these (run one precision per process to use two cores; a last call with "
                         "both trains nothing new and prints the table)")
+    p.add_argument("--up-to-step", type=int, default=None,
+                   help="train nothing; summarize each run over the episodes ended by this step (runs stopped early)")
     args = p.parse_args(argv)
     import torch
 
@@ -73,12 +85,13 @@ def main(argv: list[str] | None = None) -> None:
     threads = configure_threads()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    rows = [run_one(args.out, enc, prec, args.steps, args.seeds, args.device)
+    rows = [run_one(args.out, enc, prec, args.steps, args.seeds, args.device, args.up_to_step)
             for enc in args.encoders for prec in args.precisions]
     plural = "s" if threads > 1 else ""
     where = torch.cuda.get_device_name(0) if args.device != "cpu" and torch.cuda.is_available() else "no GPU"
     print(f"CPU: {cpu_model()}; device {args.device} ({where}); torch {torch.__version__}, {threads} thread{plural}; "
-          f"{time.time() - t0:.0f} s in all")
+          f"{time.time() - t0:.0f} s in all"
+          + (f"; episodes ended by step {args.up_to_step:,}" if args.up_to_step is not None else ""))
     print("| encoder | precision | last-50-episode return per seed | mean | steps/s | update s/iter |")
     print("|---|---|---|---:|---:|---:|")
     for r in rows:
@@ -88,7 +101,8 @@ def main(argv: list[str] | None = None) -> None:
         pair = [r for r in rows if r["encoder"] == enc]
         if len(pair) == 2:
             print(paired_difference(*pair))
-    (args.out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
+    name = "summary.json" if args.up_to_step is None else f"summary-to-{args.up_to_step}.json"
+    (args.out / name).write_text(json.dumps(rows, indent=2) + "\n")
 
 
 def paired_difference(fp32: dict, bf16: dict, confidence: float = 0.95) -> str:
