@@ -6,6 +6,11 @@ hidden 64, 1 layer, window 8, gamma 0.95, 1024-step rollouts, no failures) and p
 the mean return of each seed's last 50 training episodes, and the training speed; then, per encoder, bf16
 minus fp32 paired by seed (the same seed starts from the same weights and env seeds in both precisions)
 with a percentile bootstrap interval over seeds, beside the fp32 seeds' own range.
+
+``--task hopper`` trains instead on Hopper-v4 under the paper's failures with the Hopper study's settings
+(docs/results/specs/study-hopper-200k.toml: the paper's PPO and architecture tables, Adam ``foreach``), e.g.
+``--task hopper --encoders transformer --seeds 2 --steps 100000``; the summary is the same (training
+episodes run under the failures, so their return is the return under partial observability).
 """
 
 from __future__ import annotations
@@ -30,24 +35,34 @@ def cpu_model() -> str:
         return platform.processor() or "unknown CPU"
 
 
+def task_config(task: str, encoder: str, precision: str, steps: int, seeds: int, device: str, run_dir: Path):
+    """The TrainConfig of one (task, encoder, precision) cell; ``task`` is ``memory`` or ``hopper``."""
+    from sensorppo.config import TrainConfig
+    from sensorppo.encoders import EncoderConfig
+    from sensorppo.envs import PENDULUM_NO_VEL
+
+    common = dict(encoder=encoder, seed=1, num_seeds=seeds, total_steps=steps, precision=precision, device=device,
+                  run_dir=str(run_dir), progress=False, tensorboard=False, resume=(run_dir / "config.json").exists())
+    if task == "memory":
+        return TrainConfig(env=PENDULUM_NO_VEL, failure="none", append_mask=False, num_steps=1024,
+                           num_minibatches=16, gamma=0.95,
+                           arch=EncoderConfig(hidden_size=64, num_layers=1, window=8, dropout=0.0), **common)
+    if task == "hopper":
+        return TrainConfig(env="Hopper-v4", failure="paper", adam_kernel="foreach", **common)
+    raise ValueError(f"unknown task {task!r}; allowed: memory, hopper")
+
+
 def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int, device: str = "cpu",
-            up_to_step: int | None = None) -> dict:
+            up_to_step: int | None = None, task: str = "memory") -> dict:
     """Train one (encoder, precision) cell (resuming if it was interrupted) and summarize it.
 
     With ``up_to_step`` nothing is trained: the run as it stands is summarized over the episodes that ended
     by that step, so two runs stopped at different points compare at a step both reached.
     """
-    from sensorppo.config import TrainConfig
-    from sensorppo.encoders import EncoderConfig
-    from sensorppo.envs import PENDULUM_NO_VEL
     from sensorppo.train import train
 
     run_dir = out / f"{encoder}-{precision}"
-    cfg = TrainConfig(env=PENDULUM_NO_VEL, encoder=encoder, failure="none", append_mask=False, seed=1,
-                      num_seeds=seeds, total_steps=steps, num_steps=1024, num_minibatches=16, gamma=0.95,
-                      arch=EncoderConfig(hidden_size=64, num_layers=1, window=8, dropout=0.0),
-                      precision=precision, device=device, run_dir=str(run_dir), progress=False, tensorboard=False,
-                      resume=(run_dir / "config.json").exists())
+    cfg = task_config(task, encoder, precision, steps, seeds, device, run_dir)
     status = run_dir / "status.json"
     if up_to_step is None and not (status.exists() and json.loads(status.read_text()).get("state") == "done"):
         train(cfg)
@@ -68,6 +83,8 @@ def run_one(out: Path, encoder: str, precision: str, steps: int, seeds: int, dev
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("runs/precision"))
+    p.add_argument("--task", choices=["memory", "hopper"], default="memory",
+                   help="memory: PendulumNoVel, no failures (default); hopper: Hopper-v4 under `paper`, study settings")
     p.add_argument("--encoders", nargs="+", default=["gru", "transformer"])
     p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--seeds", type=int, default=2)
@@ -85,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     threads = configure_threads()
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    rows = [run_one(args.out, enc, prec, args.steps, args.seeds, args.device, args.up_to_step)
+    rows = [run_one(args.out, enc, prec, args.steps, args.seeds, args.device, args.up_to_step, args.task)
             for enc in args.encoders for prec in args.precisions]
     plural = "s" if threads > 1 else ""
     where = torch.cuda.get_device_name(0) if args.device != "cpu" and torch.cuda.is_available() else "no GPU"

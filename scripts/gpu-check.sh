@@ -11,19 +11,25 @@
 # `bash scripts/gpu-check.sh --bf16-learning` runs, instead of the tests and the benchmark, the memory task's
 # fp32-vs-bf16 learning comparison on the GPU (benchmarks/precision_learning.py: Transformer and GRU, 4 seeds
 # x 150k steps) and writes docs/results/gpu-bf16-learning.md (and $OUT/gpu-bf16-learning.md).
+# `bash scripts/gpu-check.sh --bf16-hopper` runs the Hopper-v4 check instead: Transformer under `paper`, 2 seeds x 100k
+# steps, fp32 and bf16 (PRECISIONS="bf16" for one of them per call), and writes gpu-bf16-hopper.md; its runs are
+# kept under $OUT/precision-hopper (or bench-gpu/), and a second call with the same runs there resumes them.
 set -uo pipefail
 MODE=check
 case "${1:-}" in
     --dry-run) MODE=dry-run ;;
     --bf16-learning) MODE=bf16-learning ;;
+    --bf16-hopper) MODE=bf16-hopper ;;
     "") ;;
-    *) echo "gpu-check: unknown option ${1}; allowed: --dry-run, --bf16-learning" >&2; exit 2 ;;
+    *) echo "gpu-check: unknown option ${1}; allowed: --dry-run, --bf16-learning, --bf16-hopper" >&2; exit 2 ;;
 esac
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 WHEELS=${WHEELS:-.whl}
 SITE=${SITE:-/tmp/sensorppo-site}
 TESTS="timeout 240 $PY -m pytest -q -p no:cacheprovider -o addopts= -m gpu tests/test_devices.py tests/test_explicit_devices.py"
+PRECISIONS=${PRECISIONS:-fp32 bf16}
+HOPPER="timeout 540 $PY benchmarks/precision_learning.py --device cuda --task hopper --encoders transformer --seeds 2 --steps 100000 --precisions $PRECISIONS --out ${OUT:-bench-gpu}/precision-hopper"
 LEARN="timeout 540 $PY benchmarks/precision_learning.py --device cuda --encoders transformer gru --seeds 4 --steps 150000 --out bench-gpu/precision"
 BENCH="timeout 420 $PY benchmarks/throughput.py --device cuda --encoders mlp gru transformer gtrxl units --seeds 1 8 --precision fp32 bf16 --num-steps 512 --repeats 1 --no-peers --no-ceiling --out bench-gpu"
 if [ "$MODE" = dry-run ]; then
@@ -34,6 +40,7 @@ if [ "$MODE" = dry-run ]; then
     echo "would run: $TESTS"
     echo "would run: $BENCH"
     echo "with --bf16-learning, instead: $LEARN"
+    echo "with --bf16-hopper, instead: $HOPPER"
     echo "would write: ${OUT:-docs/results}/gpu-check.md"
     exit 0
 fi
@@ -56,17 +63,19 @@ print(f"torch {torch.__version__}, CUDA {torch.version.cuda}, {torch.cuda.get_de
 PYEOF
 out=${OUT:-docs/results}
 mkdir -p "$out" bench-gpu
-if [ "$MODE" = bf16-learning ]; then
-    $LEARN 2>&1 | tee "$out/gpu-bf16-learning.log"
+if [ "$MODE" = bf16-learning ] || [ "$MODE" = bf16-hopper ]; then
+    if [ "$MODE" = bf16-learning ]; then cmd=$LEARN; title="bf16 learning on a GPU: the memory task"
+    else cmd=$HOPPER; title="bf16 learning on a GPU: Hopper-v4 under paper, Transformer"; fi
+    $cmd 2>&1 | tee "$out/gpu-$MODE.log"
     status=${PIPESTATUS[0]}
     {
-        echo "# bf16 learning on a GPU"
+        echo "# $title"
         echo
-        echo "Command: \`bash scripts/gpu-check.sh --bf16-learning\` ($(date -u +%Y-%m-%d), exit $status)."
+        echo "Command: \`bash scripts/gpu-check.sh --$MODE\` ($(date -u +%Y-%m-%d), exit $status)."
         echo
-        tail -n 12 "$out/gpu-bf16-learning.log"
-    } > "$out/gpu-bf16-learning.md"
-    cat "$out/gpu-bf16-learning.md"
+        tail -n 12 "$out/gpu-$MODE.log"
+    } > "$out/gpu-$MODE.md"
+    cat "$out/gpu-$MODE.md"
     exit "$status"
 fi
 status=0
