@@ -8,6 +8,8 @@ the definitions.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pandas as pd
 
@@ -158,6 +160,40 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
     return sort_rows(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
 
 
+@dataclass(frozen=True)
+class RetentionDifference:
+    """Retention under one condition minus under a baseline, for the same agents (see
+    :func:`paired_retention_difference`)."""
+
+    effect: effects.Effect
+    retention: float
+    retention_baseline: float
+    seeds_higher: int
+    n_seeds: int
+
+
+def paired_retention_difference(rs: effects.Resampler, eval_df: pd.DataFrame, agents: tuple[str, str, str],
+                                condition: str, baseline: str, what: str) -> RetentionDifference:
+    """Retention under ``condition`` minus retention under ``baseline`` for one (env, encoder, trained) set
+    of agents, both divided by the same full cell, in one stratified bootstrap; the effect is judged
+    against 0, claimed above. ``seeds_higher`` counts the seeds whose own median is higher under
+    ``condition`` (``eval_df`` holds those agents' episodes, with a ``run`` column)."""
+    env, enc, trained = agents
+    cells = {"condition": rs.stat((env, enc, trained, condition)),
+             "baseline": rs.stat((env, enc, trained, baseline)),
+             "full": rs.stat((env, enc, FULL, FULL))}
+    e = effects.effect(cells, lambda v: effects.ratio(v["condition"], v["full"])
+                       - effects.ratio(v["baseline"], v["full"]), what, 0.0, ABOVE, digits=3)
+    mine = eval_df[(eval_df["env"] == env) & (eval_df["encoder"] == enc) & (eval_df["train_failure"] == trained)]
+    per_seed = (mine[mine["eval_failure"].isin([condition, baseline])]
+                .groupby(["run", "seed", "eval_failure"])["return"].median().unstack().dropna())
+    full_point = cells["full"].point
+    return RetentionDifference(effect=e, retention=float(effects.ratio(cells["condition"].point, full_point)),
+                               retention_baseline=float(effects.ratio(cells["baseline"].point, full_point)),
+                               seeds_higher=int((per_seed[condition] > per_seed[baseline]).sum()),
+                               n_seeds=len(per_seed))
+
+
 def mask_input_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
                      resampler: effects.Resampler | None = None) -> pd.DataFrame:
     """Announced against unannounced: for agents evaluated under a condition with the mask bits shown and
@@ -184,22 +220,13 @@ def mask_input_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int =
                 continue
             if not unannounced or announced not in labels:
                 continue
-            cells = {"unannounced": rs.stat((env, enc, trained, cond)),
-                     "announced": rs.stat((env, enc, trained, announced)),
-                     "full": rs.stat((env, enc, FULL, FULL))}
-            e = effects.effect(cells, lambda v: effects.ratio(v["unannounced"], v["full"])
-                               - effects.ratio(v["announced"], v["full"]),
-                               f"{encoder_label(enc)}: retention {cond} − retention {announced}", 0.0, ABOVE,
-                               digits=3)
-            per_seed = (g[g["eval_failure"].isin([cond, announced])]
-                        .groupby(["run", "seed", "eval_failure"])["return"].median().unstack().dropna())
-            full_point = cells["full"].point
+            d = paired_retention_difference(rs, g, (env, enc, trained), cond, announced,
+                                            f"{encoder_label(enc)}: retention {cond} − retention {announced}")
+            e = d.effect
             rows.append({"env": env, "encoder": enc, "trained": trained, "condition": cond, "announced": announced,
-                         "retention_announced": float(effects.ratio(cells["announced"].point, full_point)),
-                         "retention_unannounced": float(effects.ratio(cells["unannounced"].point, full_point)),
+                         "retention_announced": d.retention_baseline, "retention_unannounced": d.retention,
                          "estimate": e.estimate, "low": e.low, "high": e.high, "detectable": e.detectable,
-                         "verdict": e.verdict, "seeds_hiding_helped": int((per_seed[cond] > per_seed[announced]).sum()),
-                         "n_seeds": len(per_seed)})
+                         "verdict": e.verdict, "seeds_hiding_helped": d.seeds_higher, "n_seeds": d.n_seeds})
     df = pd.DataFrame(rows, columns=MASK_INPUT_COLUMNS)
     return sort_rows(df.rename(columns={"trained": "train_failure"})).rename(columns={"train_failure": "trained"})
 
