@@ -136,8 +136,11 @@ def _train(args: list[str]) -> int:
     from sensorppo.train import train
 
     cfg = parse(TrainConfig, args, "sensorppo train")
-    run_dir = train(cfg)
-    print(f"results in {Path(run_dir).resolve()}  (config.json, metrics.csv, episodes.csv, tb/, model.pt)")
+    run_dir = Path(train(cfg)).resolve()
+    # Name what this run wrote: tb/ only with TensorBoard on, model.pt only once training finished.
+    candidates = ("config.json", "metrics.csv", "episodes.csv", "tb", "model.pt")
+    names = [f"{n}/" if (run_dir / n).is_dir() else n for n in candidates if (run_dir / n).exists()]
+    print(f"results in {run_dir}  ({', '.join(names)})")
     return 0
 
 

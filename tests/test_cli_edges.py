@@ -199,6 +199,16 @@ def test_a_one_seed_run_says_one_seed(tmp_path, capsys):
         assert says in err and "1 seeds" not in err, err
 
 
+def test_train_names_only_the_files_it_wrote(tmp_path, capsys):
+    args = ["train", "--env", "Hopper-v4", "--encoder", "mlp", "--total-steps", "256", "--num-steps", "128",
+            "--num-minibatches", "2", "--update-epochs", "1", "--no-progress"]
+    assert main([*args, "--no-tensorboard", "--run-dir", str(tmp_path / "quiet")]) == 0
+    said = capsys.readouterr().out.strip().splitlines()[-1]
+    assert said.endswith("(config.json, metrics.csv, episodes.csv, model.pt)"), said
+    assert main([*args, "--run-dir", str(tmp_path / "tb")]) == 0
+    assert "episodes.csv, tb/, model.pt)" in capsys.readouterr().out
+
+
 def test_no_message_writes_a_count_before_a_fixed_plural():
     # f-strings such as f"{n} seeds" print "1 seeds"; counted(n, "seed") gets both right.
     pattern = re.compile(r"\{(len\([^)]*\)|n_\w+|\w*num_seeds\w*|\w*\[['\"]num_seeds['\"]\]|dropped)(:[^}]*)?\} "
