@@ -33,7 +33,7 @@ import torch
 from sensorppo.agent import Agent
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, to_cpu
-from sensorppo.rundir import CHECKPOINTS, LAST, MODEL, PREVIOUS
+from sensorppo.rundir import CHECKPOINTS, LAST, MODEL, PREVIOUS, SNAPSHOTS, snapshot_name
 from sensorppo.util import atomic_write
 
 FORMAT_VERSION = 3
@@ -271,27 +271,58 @@ class RunFileMissing(FileNotFoundError):
     """A run lacks ``model.pt`` (or its last checkpoint). The message says how to read the latest checkpoint
     in Python (``which='last'``); ``cli_message`` says it as a command-line flag (``--which last``)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, why: str | None = None):
         self.path = path
+        if why is not None:  # a snapshot asked for with at=STEP
+            super().__init__(f"{path} does not exist: {why}")
+            self.cli_message = str(self)
+            return
         super().__init__(f"{path} does not exist (is the run finished? try which='last')")
         self.cli_message = f"{path} does not exist (is the run finished? --which last reads its latest checkpoint)"
 
 
-def run_file(run_dir: str | Path, which: str) -> Path:
-    """``RUN_DIR/model.pt`` (``which="final"``) or ``RUN_DIR/checkpoints/last.pt`` (``"last"``)."""
+def kept_snapshots(run_dir: str | Path) -> list[int]:
+    """The steps of the models a run kept along training (``snapshots/model-STEP.pt``), increasing."""
+    folder = Path(run_dir) / SNAPSHOTS
+    if not folder.is_dir() or folder.is_symlink():
+        return []
+    steps = []
+    for name in os.listdir(folder):
+        stem = name.removeprefix("model-").removesuffix(".pt")
+        if name.startswith("model-") and name.endswith(".pt") and stem.isdigit():
+            steps.append(int(stem))
+    return sorted(steps)
+
+
+def run_file(run_dir: str | Path, which: str, at: int | None = None) -> Path:
+    """``RUN_DIR/model.pt`` (``which="final"``), ``RUN_DIR/checkpoints/last.pt`` (``"last"``), or with ``at``
+    the model kept at that step (``RUN_DIR/snapshots/model-STEP.pt``, ``--keep-models-at``)."""
     if which not in ("final", "last"):
         raise ValueError(f"which must be 'final' or 'last', got {which!r}")
+    if at is not None:
+        if which != "final":
+            raise ValueError("give either at=STEP (a kept snapshot) or which='last', not both")
+        if isinstance(at, bool) or not isinstance(at, int) or at < 1:
+            raise ValueError(f"at must be a step count >= 1 (one of the run's --keep-models-at), got {at!r}")
+        path = Path(run_dir) / snapshot_name(at)
+        if not path.exists():
+            kept = kept_snapshots(run_dir)
+            raise RunFileMissing(path, f"the run kept models at {', '.join(map(str, kept))}" if kept
+                                 else "the run kept no snapshots (train with --keep-models-at)")
+        return path
     return Path(run_dir) / (MODEL if which == "final" else f"{CHECKPOINTS}/{LAST}")
 
 
-def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", trust: bool = False) -> LoadedRun:
-    """Load ``model.pt`` (``which="final"``) or ``checkpoints/last.pt`` (``"last"``) of a run directory,
-    with the agent on ``device`` (cpu, cuda, cuda:N, auto) whatever device trained it.
+def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", trust: bool = False,
+             at: int | None = None) -> LoadedRun:
+    """Load ``model.pt`` (``which="final"``), ``checkpoints/last.pt`` (``"last"``) or, with ``at``, the model
+    kept at that step (``snapshots/model-STEP.pt``) of a run directory, with the agent on ``device`` (cpu,
+    cuda, cuda:N, auto) whatever device trained it.
 
     ``trust``: admit the earlier formats' numpy types in a file of any format; loading stays weights-only
     (see :func:`load_checkpoint`)."""
     run_dir = Path(run_dir)
-    path = run_file(run_dir, which)
+    path = run_file(run_dir, which, at)
     if not path.exists():
         raise RunFileMissing(path)
     data = load_checkpoint(path, trust=trust)

@@ -66,6 +66,9 @@ class EvaluateArgs:
     """Base of the evaluation seeds (training seed s is evaluated on eval_seed + s)."""
     which: str = "final"
     """final (model.pt) or last (latest checkpoint, for unfinished runs)."""
+    at: int | None = None
+    """Evaluate the model the run kept at this step (train --keep-models-at) instead of model.pt; rows go to
+    RUN_DIR/eval-at-STEP.csv."""
     device: str = "cpu"
     """Where the policy runs: cpu, cuda, cuda:N or auto (CUDA when present); MuJoCo stays on the CPU."""
     trust_checkpoint: bool = False
@@ -152,9 +155,11 @@ def _evaluate(args: list[str]) -> int:
     table = evaluate_run(a.run_dir, list(a.failure) or None, episodes=a.episodes, eval_seed=a.eval_seed,
                          which=a.which, device=a.device, sweep_availability=a.sweep_availability,
                          fault_matrix=a.fault_matrix, trace=a.trace or a.video, video=video,
-                         trust=a.trust_checkpoint)
+                         trust=a.trust_checkpoint, at=a.at)
     print(summarize(table).to_string(index=False))
-    print(f"per-episode returns in {(Path(a.run_dir) / 'eval.csv').resolve()}")
+    from sensorppo.rundir import eval_name
+
+    print(f"per-episode returns in {(Path(a.run_dir) / eval_name(a.at)).resolve()}")
     if a.trace or a.video:
         print(f"traces in {(Path(a.run_dir) / 'traces').resolve()}")
     return 0

@@ -114,6 +114,10 @@ class TrainConfig(PPOConfig):
     recorded in config.json."""
     checkpoint_every: int = 5
     """Write a checkpoint every this many iterations (and at the end)."""
+    keep_models_at: tuple[int, ...] = ()
+    """Also keep the model (weights and normalization statistics, no optimizer state) at these steps, e.g.
+    --keep-models-at 200000 500000: written to RUN_DIR/snapshots/model-STEP.pt at the end of the first
+    iteration whose step count reaches STEP; read with evaluate/export --at STEP and sensorppo.load(at=STEP)."""
     progress: bool = True
     """Print a progress line (steps, steps/s, recent return, time left) each iteration."""
     tensorboard: bool = True
@@ -155,6 +159,10 @@ class TrainConfig(PPOConfig):
             object.__setattr__(self, "env_kwargs", None)
         if isinstance(self.env_imports, list | tuple):
             object.__setattr__(self, "env_imports", tuple(self.env_imports))
+        if isinstance(self.keep_models_at, str):  # "200000,500000" from Python or a spec
+            object.__setattr__(self, "keep_models_at", parse_steps(self.keep_models_at, "keep_models_at"))
+        if isinstance(self.keep_models_at, list):
+            object.__setattr__(self, "keep_models_at", tuple(self.keep_models_at))
         if self.failure_file is None and is_condition_file(self.failure.split("+")[0]):
             object.__setattr__(self, "failure_file", read_condition_file(self.failure.split("+")[0]).to_record())
         validate(self)
@@ -266,9 +274,30 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
 OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file",
-                   "env_imports", "env_kwargs", "action_space", "normalize")
+                   "env_imports", "env_kwargs", "action_space", "normalize", "keep_models_at")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
+
+
+def parse_steps(text: str, name: str) -> tuple[int, ...]:
+    """``"200000,500000"`` (commas or spaces) as a tuple of step counts; an error names ``name``."""
+    parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
+    try:
+        return tuple(int(p.replace("_", "")) for p in parts)
+    except ValueError:
+        raise ValueError(f"{name} must be step counts separated by commas, e.g. 200000,500000; "
+                         f"got {text!r}") from None
+
+
+def check_snapshot_steps(steps: tuple[int, ...], total_steps: int) -> None:
+    """``keep_models_at``: integers in [1, total_steps), strictly increasing (each names one snapshot)."""
+    _check(isinstance(steps, tuple) and all(isinstance(s, int) and not isinstance(s, bool) for s in steps),
+           f"keep_models_at (--keep-models-at) must be a list of step counts, got {steps!r}")
+    for s in steps:
+        _check(1 <= s < total_steps, f"keep_models_at (--keep-models-at) step {s} must be in [1, total_steps) = "
+                                     f"[1, {total_steps}); the final model is model.pt")
+    _check(list(steps) == sorted(set(steps)),
+           f"keep_models_at (--keep-models-at) must list each step once, increasing; got {list(steps)}")
 
 
 def _check(ok: bool, message: str) -> None:
@@ -296,6 +325,7 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.rollout_device in ("auto", "cpu", "device"),
            f"rollout_device must be auto, cpu or device, got {cfg.rollout_device!r}")
     _check(cfg.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {cfg.checkpoint_every}")
+    check_snapshot_steps(cfg.keep_models_at, cfg.total_steps)
     for name, low in (("obs_clip", 0.0), ("reward_clip", 0.0)):
         value = getattr(cfg, name)
         _check(math.isfinite(value) and value > low,

@@ -348,7 +348,7 @@ class Policy:
 
 
 def load(run_dir: str | Path, seed: int | None = None, which: str = "final", device: str = "cpu",
-         trust: bool = False) -> Policy:
+         trust: bool = False, at: int | None = None) -> Policy:
     """Load one seed of a trained run as a :class:`Policy`.
 
     The model file is read with ``torch.load(weights_only=True)``: loading never runs code from it, and a
@@ -361,8 +361,9 @@ def load(run_dir: str | Path, seed: int | None = None, which: str = "final", dev
         device: where the network runs (cpu, cuda, cuda:N, auto).
         trust: admit the earlier formats' numpy types in a file of any format; loading stays
             weights-only, so no file runs code (docs/security.md).
+        at: the model the run kept at this step (``--keep-models-at``) instead of ``model.pt``.
     """
-    run = load_run(run_dir, which, device="cpu", trust=trust)  # slice on the CPU, then move the one-seed agent
+    run = load_run(run_dir, which, device="cpu", trust=trust, at=at)  # slice on the CPU, then move the one-seed agent
     seeds = run.config.seeds
     seed = seeds[0] if seed is None else seed
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed not in seeds:
@@ -372,7 +373,7 @@ def load(run_dir: str | Path, seed: int | None = None, which: str = "final", dev
         healthy = [s for s in seeds if s not in failed]
         raise ValueError(f"seed {seed} of {run_dir} failed in training ({failed[int(seed)]}); healthy seeds: "
                          f"{', '.join(map(str, healthy)) or 'none'}")
-    return Policy(run, int(seed), which=which, device=device)
+    return Policy(run, int(seed), which=which if at is None else f"at {at}", device=device)
 
 
 __all__ = ["Policy", "load", "single_seed_agent"]

@@ -126,6 +126,22 @@ class Trainer:
             "failed_seeds": dict(self.failed_seeds),
         }
 
+    def model_payload(self) -> dict:
+        """What ``model.pt`` and a snapshot keep: weights, normalization statistics and the step, no
+        optimizer state or random streams (a model is for evaluation and export, not for resuming)."""
+        full = self.payload()
+        keep = ("config", "iteration", "global_step", "in_dim", "act_dim", "action_space", "agent", "pipeline",
+                "failed_seeds")
+        return {k: full[k] for k in keep if k in full}
+
+    def save_snapshots(self, previous_step: int) -> None:
+        """Keep the model at each ``keep_models_at`` step this iteration reached (from ``previous_step``).
+
+        A resumed run that redoes the iteration rewrites the same file with the same bytes' content."""
+        for step in self.cfg.keep_models_at:
+            if previous_step < step <= self.global_step:
+                save_checkpoint(self.run_dir / rundir.snapshot_name(step), self.model_payload())
+
     def restore(self, data: dict) -> None:
         self.iteration, self.global_step = int(data["iteration"]), int(data["global_step"])
         self.saved_iteration = None  # a fallback may have restored prev.pt: the next checkpoint rewrites both
@@ -238,6 +254,7 @@ class Trainer:
                 group["lr"] = lr
             episodes, rollout_time = self.rollout()
             self.iteration += 1
+            previous_step = self.global_step
             self.global_step += cfg.num_steps
             t1 = time.perf_counter()
             stats = self.update()
@@ -251,6 +268,7 @@ class Trainer:
             logger.log_iteration(self.iteration, num_iterations, self.global_step,
                                  self._per_seed_rows(episodes, stats, lr, rollout_time, update_time, wall))
             done_here += 1
+            self.save_snapshots(previous_step)  # before the checkpoint: a resume past it finds the snapshot
             if self.iteration % cfg.checkpoint_every == 0 or self.iteration == num_iterations:
                 self.checkpoint()
             write_status(self.run_dir, "running", iteration=self.iteration, num_iterations=num_iterations,
@@ -359,7 +377,7 @@ def _train(cfg: TrainConfig, max_iterations: int | None) -> Path:
                      global_step=trainer.global_step, failed_seeds=trainer._failed_json())
         raise err
     if trainer.iteration >= cfg.num_iterations:
-        save_checkpoint(run_dir / rundir.MODEL, trainer.payload())
+        save_checkpoint(run_dir / rundir.MODEL, trainer.model_payload())
         write_status(run_dir, "done", iteration=trainer.iteration, global_step=trainer.global_step,
                      failed_seeds=trainer._failed_json())
         if cfg.progress:

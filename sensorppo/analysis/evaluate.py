@@ -173,6 +173,7 @@ def evaluate_run(
     trace: bool = False,
     video: bool = False,
     trust: bool = False,
+    at: int | None = None,
 ) -> pd.DataFrame:
     """Evaluate a trained run under each failure condition; writes and returns the tidy eval table.
 
@@ -188,7 +189,9 @@ def evaluate_run(
       ``RUN_DIR/traces/<condition>.npz``; ``video`` (implies ``trace``) also writes it as a GIF/MP4 where
       MuJoCo can render offscreen, and warns with the reason where it cannot;
     - ``trust``: admit the earlier formats' numpy types in a file of any format (never the full
-      unpickler; docs/security.md).
+      unpickler; docs/security.md);
+    - ``at``: evaluate the model the run kept at that step (``--keep-models-at``) instead of model.pt; its
+      rows go to ``RUN_DIR/eval-at-STEP.csv`` (eval.csv's columns).
     """
     run_dir = Path(run_dir)
     if episodes < 1:
@@ -200,12 +203,13 @@ def evaluate_run(
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir} is not a directory (a run directory written by sensorppo train)")
     with rundir.writing(run_dir, "evaluate", create=False):
-        old = existing_eval(run_dir / rundir.EVAL)  # checked before any episode is played
-        run = load_run(run_dir, which, device=device, trust=trust)
+        target = run_dir / rundir.eval_name(at)
+        old = existing_eval(target)  # checked before any episode is played
+        run = load_run(run_dir, which, device=device, trust=trust, at=at)
         table, labels = _evaluate(run, names, episodes, eval_seed, sweep_availability, fault_matrix, trace, video)
         if old is not None:
             table = pd.concat([old[~old.eval_failure.isin(labels)], table], ignore_index=True)
-        atomic_write(run_dir / rundir.EVAL, lambda tmp: table.to_csv(tmp, index=False))
+        atomic_write(target, lambda tmp: table.to_csv(tmp, index=False))
     return table
 
 

@@ -31,6 +31,8 @@ class ExportArgs:
     """Also output the critic's value (normalized-reward units)."""
     which: Literal["final", "last"] = "final"
     """final (model.pt) or last (the latest checkpoint, for unfinished runs)."""
+    at: int | None = None
+    """Export the model the run kept at this step (train --keep-models-at) instead of model.pt."""
     verify: bool = True
     """Run the exported model against the policy on 200 random steps and print the largest difference."""
     force: bool = False
@@ -55,7 +57,7 @@ def main_export(a: ExportArgs) -> int:
     import sensorppo
     from sensorppo.deploy.export import PolicyStep, compare_with_policy, export_policy, load_exported
 
-    policy = sensorppo.load(a.run_dir, seed=a.seed, which=a.which, trust=a.trust_checkpoint)
+    policy = sensorppo.load(a.run_dir, seed=a.seed, which=a.which, trust=a.trust_checkpoint, at=a.at)
     path = export_policy(policy, a.out, a.format, value=a.value, force=a.force)
     step = PolicyStep(policy, with_value=a.value)
     print(f"wrote {Path(path).resolve()} ({a.format}): {policy.env_id} {policy.encoder}, seed {policy.seed}")

@@ -57,6 +57,13 @@ class Job:
     eval_failures: tuple[str, ...] = ("none", "paper")
     eval_episodes: int = 100
     eval_seed: int = 1_000_000
+    eval_sweep: tuple[float, ...] = ()
+    """Availability levels the final model is also evaluated at (rows ``CONDITION@LEVEL`` in eval.csv)."""
+    eval_at_steps: tuple[int, ...] = ()
+    """Steps of kept snapshots evaluated too (``eval-at-STEP.csv``), ``eval_at_episodes`` each under
+    ``eval_at_failures``."""
+    eval_at_episodes: int = 50
+    eval_at_failures: tuple[str, ...] = ("none", "paper")
     trust_checkpoint: bool = False
     """Admit the earlier formats' numpy types in checkpoints of any format (``sensorppo grid --trust-checkpoint``)."""
 
@@ -133,7 +140,8 @@ def is_complete(job: Job) -> bool:
     """
     record = read_record(job.run_dir) or {}
     run_dir = Path(job.run_dir)
-    evaluated = job.eval_episodes == 0 or (run_dir / rundir.EVAL).exists()
+    evaluated = job.eval_episodes == 0 or ((run_dir / rundir.EVAL).exists() and all(
+        (run_dir / rundir.eval_name(at)).exists() for at in job.eval_at_steps))
     if record.get("state") != "done" or not evaluated:
         return False
     if training_finished(job):
@@ -317,5 +325,9 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
             stop_watch.set()
     if job.eval_episodes > 0:
 
+        # Snapshots first: they are cheaper, and eval.csv's presence is what marks the final evaluation done.
+        for at in job.eval_at_steps:
+            evaluate_run(run_dir, eval_failures=list(job.eval_at_failures), episodes=job.eval_at_episodes,
+                         eval_seed=job.eval_seed, at=at)
         evaluate_run(run_dir, eval_failures=list(job.eval_failures), episodes=job.eval_episodes,
-                     eval_seed=job.eval_seed)
+                     eval_seed=job.eval_seed, sweep_availability=job.eval_sweep)

@@ -345,7 +345,8 @@ def _measure(job: Job, steps: int, device: str = "cpu") -> tuple[float, float]:
         mb -= 1
     with tempfile.TemporaryDirectory(prefix="sensorppo-estimate-") as tmp:
         probe = replace(cfg, num_steps=steps, total_steps=2 * steps, num_minibatches=mb, run_dir=tmp,
-                        progress=False, tensorboard=False, resume=False, force=True, device=device)
+                        progress=False, tensorboard=False, resume=False, force=True, device=device,
+                        keep_models_at=())
         t0 = time.perf_counter()
         train(probe)
         wall = time.perf_counter() - t0
@@ -388,7 +389,9 @@ def estimate_cost(jobs: list[Job], workers: int, cpus_per_job: int = 1, steps: i
         # The probe made the env, so its modules are imported; MODULE:ENV_ID is registered as ENV_ID.
         max_len = gymnasium.spec(EnvSpec(env).registered_id).max_episode_steps or 1000
         # Upper bound: every episode runs to the time limit, at the rollout rate.
-        eval_steps = sum(j.eval_episodes * len(j.eval_failures) * max_len * j.num_seeds for j in mine)
+        eval_steps = sum((j.eval_episodes * (len(j.eval_failures) + len(j.eval_sweep))
+                          + j.eval_at_episodes * len(j.eval_at_failures) * len(j.eval_at_steps)) * max_len * j.num_seeds
+                         for j in mine)
         eval_s = eval_steps / rollout_sps
         rows.append({"encoder": encoder, "sps": sps, "num_seeds": probe.num_seeds, "jobs": len(mine),
                      "core_hours": (train_s + eval_s) * cpus_per_job / 3600,

@@ -26,8 +26,11 @@ from sensorppo.typecheck import describe as _describe
 from sensorppo.typecheck import type_ok as _type_ok
 
 SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "seed_start", "seeds_per_job",
-             "seeds_per_job_by_encoder", "total_steps", "train", "eval", "resources")
-EVAL_KEYS = ("episodes", "failures", "seed")
+             "seeds_per_job_by_encoder", "total_steps", "order", "train", "eval", "resources")
+EVAL_KEYS = ("episodes", "failures", "seed", "sweep_availability", "at_steps", "at_episodes", "at_failures")
+ORDERS = ("env", "failure")
+"""Job order: ``env`` (env, encoder, failure, seeds: the default) or ``failure`` (failure outermost, then env,
+encoder, seeds: every cell of the first failure condition runs before the next's)."""
 RESOURCE_KEYS = ("cpus_per_job", "gpus_per_job")
 # TrainConfig fields the grid itself sets for every job.
 GRID_OWNED = {
@@ -69,6 +72,14 @@ class GridSpec:
     eval_episodes: int = 100
     eval_failures: tuple[str, ...] = ("none", "paper")
     eval_seed: int = 1_000_000
+    eval_sweep: tuple[float, ...] = ()
+    """``[eval] sweep_availability``: also evaluate the final model along this availability sweep."""
+    eval_at_steps: tuple[int, ...] = ()
+    """``[eval] at_steps``: also evaluate the models kept at these steps (the spec's ``[train] keep_models_at``)."""
+    eval_at_episodes: int = 50
+    eval_at_failures: tuple[str, ...] = ("none", "paper")
+    order: str = "env"
+    """Job order (:data:`ORDERS`)."""
     description: str = ""
     cpus_per_job: int = 1
     """CPUs each job declares (Ray num_cpus, Slurm cpus_per_task)."""
@@ -115,6 +126,32 @@ def _str_list(value: Any, key: str, source: str) -> tuple[str, ...]:
     if len(set(value)) != len(value):
         raise SpecError(f"{source}: {key} lists a value twice: {value}")
     return tuple(value)
+
+
+def _levels(value: Any, key: str, source: str) -> tuple[float, ...]:
+    """Availability levels in (0, 1]."""
+    if not isinstance(value, list) or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                              and 0 < v <= 1 for v in value):
+        raise SpecError(f"{source}: {key} must be a list of availabilities in (0, 1], got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _steps(value: Any, key: str, source: str, kept: Any) -> tuple[int, ...]:
+    """Snapshot steps to evaluate: each one the spec's ``[train] keep_models_at`` keeps."""
+    if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                                              for v in value):
+        raise SpecError(f"{source}: {key} must be a list of step counts, got {value!r}")
+    missing = [v for v in value if not isinstance(kept, list | tuple) or v not in kept]
+    if missing:
+        raise SpecError(f"{source}: {key} {missing} not kept: add them to [train] keep_models_at "
+                        f"(now {kept!r})")
+    return tuple(value)
+
+
+def _order(value: Any, source: str) -> str:
+    if value not in ORDERS:
+        raise SpecError(f"{source}: order must be one of {', '.join(ORDERS)}, got {value!r}")
+    return value
 
 
 def _int(value: Any, key: str, source: str, minimum: int) -> int:
@@ -228,6 +265,12 @@ def parse_spec(data: dict[str, Any], source: str = "spec", default_name: str = "
         eval_episodes=_int(ev.get("episodes", 100), "eval.episodes", source, 0),
         eval_failures=_str_list(ev.get("failures", ["none", "paper"]), "eval.failures", source),
         eval_seed=_int(ev.get("seed", 1_000_000), "eval.seed", source, 0),
+        eval_sweep=_levels(ev.get("sweep_availability", []), "eval.sweep_availability", source),
+        eval_at_steps=_steps(ev.get("at_steps", []), "eval.at_steps", source,
+                             train.get("keep_models_at", [])),
+        eval_at_episodes=_int(ev.get("at_episodes", 50), "eval.at_episodes", source, 1),
+        eval_at_failures=_str_list(ev.get("at_failures", ["none", "paper"]), "eval.at_failures", source),
+        order=_order(data.get("order", "env"), source),
         cpus_per_job=_int(res.get("cpus_per_job", 1), "resources.cpus_per_job", source, 1),
         gpus_per_job=_gpus(res.get("gpus_per_job", 0), "resources.gpus_per_job", source),
     )
@@ -395,7 +438,9 @@ def check_names(spec: GridSpec) -> None:
     from sensorppo.failure.settings import FailureSettings
 
     presets = known_failures()
-    for what, names in (("failure", spec.failures), ("eval failure", spec.eval_failures)):
+    for what, names in (("failure", spec.failures),
+                        ("eval failure", tuple(_training_side(n) for n in spec.eval_failures)),
+                        ("eval at_failure", tuple(_training_side(n) for n in spec.eval_at_failures))):
         for name in names:
             if name.split("+")[0] not in presets and not is_condition_file(name.split("+")[0]):
                 raise SpecError(f"unknown {what} preset {name!r}; known presets: {', '.join(presets)}")
@@ -404,6 +449,15 @@ def check_names(spec: GridSpec) -> None:
                     FailureSettings(preset=name, env=env)
                 except ValueError as err:
                     raise SpecError(f"{what} condition {name!r}: {err}") from None
+
+
+UNANNOUNCED = "unannounced"
+"""The evaluation-side modifier (mask bits fed as ones): allowed in [eval] failures, never in training."""
+
+
+def _training_side(condition: str) -> str:
+    """``paper+hold`` for ``paper+hold+unannounced``: the part of an evaluation condition training knows."""
+    return "+".join(p for p in condition.split("+") if p != UNANNOUNCED)
 
 
 def seeds_per_job(spec: GridSpec, encoder: str) -> int:
@@ -430,26 +484,32 @@ def expand_jobs(spec: GridSpec, out: str | Path, check: bool = True) -> list[Job
         check_names(spec)
     out = Path(out)
     jobs = []
-    for env in spec.envs:
+    if spec.order == "failure":
+        cells = [(env, enc, fail) for fail in spec.failures for env in spec.envs for enc in spec.encoders]
+    else:
+        cells = [(env, enc, fail) for env in spec.envs for enc in spec.encoders for fail in spec.failures]
+    for env, encoder, failure in cells:
         env_dir = env.replace("/", "_").replace(":", "_")
-        for encoder in spec.encoders:
-            for failure in spec.failures:
-                for first, count in seed_chunks(spec.seeds, seeds_per_job(spec, encoder)):
-                    failure_dir = failure.replace("/", "_").replace("\\", "_")  # a condition file's path
-                    name = f"{env_dir}/{encoder}/{failure_dir}/seeds-{first}-{first + count - 1}"
-                    values = {**spec.train, "env": env, "encoder": encoder, "failure": failure,
-                              "seed": first, "num_seeds": count, "total_steps": spec.total_steps,
-                              "run_dir": str(out / name)}
-                    try:
-                        cfg = TrainConfig.from_dict(values)
-                    except (TypeError, ValueError) as err:
-                        raise SpecError(f"job {name}: invalid training config: {err}") from None
-                    for condition in spec.eval_failures:  # e.g. +hidden on a policy that sees the mask
-                        try:
-                            cfg.failure_settings.under(condition)
-                        except ValueError as err:
-                            raise SpecError(f"job {name}: eval failure {condition!r}: {err}") from None
-                    jobs.append(Job(name=name, run_dir=str(out / name), config=cfg.to_dict(),
-                                    eval_failures=spec.eval_failures, eval_episodes=spec.eval_episodes,
-                                    eval_seed=spec.eval_seed))
+        for first, count in seed_chunks(spec.seeds, seeds_per_job(spec, encoder)):
+            failure_dir = failure.replace("/", "_").replace("\\", "_")  # a condition file's path
+            name = f"{env_dir}/{encoder}/{failure_dir}/seeds-{first}-{first + count - 1}"
+            values = {**spec.train, "env": env, "encoder": encoder, "failure": failure,
+                      "seed": first, "num_seeds": count, "total_steps": spec.total_steps,
+                      "run_dir": str(out / name)}
+            try:
+                cfg = TrainConfig.from_dict(values)
+            except (TypeError, ValueError) as err:
+                raise SpecError(f"job {name}: invalid training config: {err}") from None
+            for condition in (*spec.eval_failures, *spec.eval_at_failures):  # +hidden on a policy that sees the mask
+                try:
+                    if condition.split("+").count(UNANNOUNCED) and not cfg.mask_appended:
+                        raise ValueError("+unannounced needs a policy that sees the mask bits")
+                    cfg.failure_settings.under(_training_side(condition))
+                except ValueError as err:
+                    raise SpecError(f"job {name}: eval failure {condition!r}: {err}") from None
+            jobs.append(Job(name=name, run_dir=str(out / name), config=cfg.to_dict(),
+                            eval_failures=spec.eval_failures, eval_episodes=spec.eval_episodes,
+                            eval_seed=spec.eval_seed, eval_sweep=spec.eval_sweep,
+                            eval_at_steps=spec.eval_at_steps, eval_at_episodes=spec.eval_at_episodes,
+                            eval_at_failures=spec.eval_at_failures))
     return jobs

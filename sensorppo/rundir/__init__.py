@@ -12,6 +12,7 @@ from sensorppo.rundir.layout import (
     CONFIG,
     EPISODES,
     EVAL,
+    EVAL_AT,
     JOB,
     JOB_LOG,
     LAST,
@@ -21,6 +22,7 @@ from sensorppo.rundir.layout import (
     METRICS,
     MODEL,
     PREVIOUS,
+    SNAPSHOTS,
     STATUS,
     TB,
     TRACES,
@@ -28,11 +30,13 @@ from sensorppo.rundir.layout import (
     RunDirError,
     create,
     describe,
+    eval_name,
     inspect,
     is_run_dir,
     mark,
     remove_outputs,
     run_owning,
+    snapshot_name,
     started,
 )
 from sensorppo.rundir.lock import RunDirBusy, holder, is_locked, locked, writing
@@ -47,9 +51,9 @@ from sensorppo.rundir.records import (
 )
 
 __all__ = [
-    "BOUND", "CHECKPOINTS", "CONFIG", "EPISODES", "EVAL", "JOB", "JOB_LOG", "LAST", "LEGACY_LOCK", "LOCK",
-    "MARKER", "METRICS", "MODEL", "PREVIOUS", "STATES", "STATUS", "TB", "TRACES", "Contents", "RunDirBusy",
-    "RunDirError", "create", "describe", "holder", "inspect", "is_locked", "is_run_dir", "locked", "mark",
+    "BOUND", "CHECKPOINTS", "CONFIG", "EPISODES", "EVAL", "EVAL_AT", "JOB", "JOB_LOG", "LAST", "LEGACY_LOCK", "LOCK",
+    "MARKER", "METRICS", "MODEL", "PREVIOUS", "SNAPSHOTS", "STATES", "STATUS", "TB", "TRACES", "Contents", "RunDirBusy",
+    "RunDirError", "create", "describe", "eval_name", "holder", "inspect", "is_locked", "is_run_dir", "locked", "mark",
     "publish", "read_config", "read_json_object", "read_status", "read_table", "remove_outputs", "run_owning",
-    "started", "write_json", "writing",
+    "snapshot_name", "started", "write_json", "writing",
 ]

@@ -26,6 +26,10 @@ CONFIG, STATUS, METRICS, EPISODES, EVAL, MODEL = (
     "config.json", "status.json", "metrics.csv", "episodes.csv", "eval.csv", "model.pt")
 CHECKPOINTS, LAST, PREVIOUS = "checkpoints", "last.pt", "prev.pt"
 TB, TRACES, BOUND = "tb", "traces", "bound"
+SNAPSHOTS = "snapshots"
+"""Models kept along training (``--keep-models-at``): ``snapshots/model-STEP.pt``."""
+EVAL_AT = "eval-at-*.csv"
+"""The evaluation of a snapshot (``evaluate --at STEP``): ``eval-at-STEP.csv``, eval.csv's columns."""
 JOB, JOB_LOG = "job.json", "job.log"
 MARKER = ".sensorppo-run"
 """Written when sensorppo creates a run directory; its presence lets ``--force`` clean the directory."""
@@ -39,7 +43,8 @@ EVAL_BACKUP = "eval.csv.damaged-*"
 OUTPUT_FILES = (CONFIG, STATUS, METRICS, EPISODES, EVAL, MODEL)
 """Top-level files that ``--force`` removes."""
 OUTPUT_DIRS = {CHECKPOINTS: ("last.pt", "prev.pt", "*.tmp"), TB: ("events.out.tfevents.*",),
-               TRACES: ("*.npz", "*.gif", "*.mp4", "*.tmp*"), BOUND: ("*.json", "*.png", "*.pdf", "*.svg")}
+               TRACES: ("*.npz", "*.gif", "*.mp4", "*.tmp*"), BOUND: ("*.json", "*.png", "*.pdf", "*.svg"),
+               SNAPSHOTS: ("model-*.pt", "*.tmp")}
 """Subdirectories that ``--force`` empties, with the names sensorppo writes in each."""
 KEPT_FILES = (JOB, JOB_LOG, MARKER, LOCK, LEGACY_LOCK)
 """sensorppo's own files that ``--force`` keeps: the grid's record of attempts, the marker, the locks."""
@@ -62,9 +67,23 @@ def _temporary(name: str, owners: tuple[str, ...] = (*OUTPUT_FILES, *KEPT_FILES)
     return False
 
 
+def snapshot_name(step: int) -> str:
+    """``snapshots/model-STEP.pt``: the model kept at ``step`` (as asked, not the iteration's exact step)."""
+    return f"{SNAPSHOTS}/model-{int(step)}.pt"
+
+
+def eval_name(at: int | None) -> str:
+    """eval.csv for the final model, ``eval-at-STEP.csv`` for the snapshot kept at ``at``."""
+    return EVAL if at is None else f"eval-at-{int(at)}.csv"
+
+
+def _eval_at(name: str) -> bool:
+    return name.startswith("eval-at-") and name.endswith(".csv") and name[len("eval-at-"):-4].isdigit()
+
+
 def _own_file(name: str) -> bool:
     return (name in OUTPUT_FILES or name in KEPT_FILES or fnmatch.fnmatch(name, EVAL_BACKUP)
-            or _temporary(name))
+            or _temporary(name) or _eval_at(name) or _eval_at(name.removesuffix(".tmp")))
 
 
 @dataclass
@@ -175,7 +194,7 @@ def remove_outputs(path: str | Path) -> list[str]:
         full = path / name
         if full.is_symlink():
             continue
-        if full.is_file() and (name in OUTPUT_FILES or _temporary(name, OUTPUT_FILES)):
+        if full.is_file() and (name in OUTPUT_FILES or _temporary(name, OUTPUT_FILES) or _eval_at(name)):
             full.unlink()
             removed.append(name)
         elif name in OUTPUT_DIRS and full.is_dir():
