@@ -24,8 +24,8 @@ commit_landed() {
         [ -f "$status" ] || continue
         grep -q '"state": "done"' "$status" || continue
         job=$(dirname "$status")
-        git add -- "$job"
-        if ! git diff --cached --quiet -- "$job"; then
+        git add -- "$job" 2>/dev/null || continue  # another commit holds the index: next round
+        if ! git diff --cached --quiet -- "$job" 2>/dev/null; then
             git commit -q -m "1M study: ${job#"$STUDY"/Hopper-v4/} results" -- "$job" || true
         fi
     done
