@@ -108,6 +108,8 @@ def measure_sensorppo(c: dict[str, Any]) -> dict[str, Any]:
             cfg = dataclasses.replace(cfg, num_minibatches=fitted)
     params, _ = check_config(cfg)
     trainer = Trainer(cfg, tmp, params)
+    if c.get("env_path", "batched") != "batched":  # per-env instead of the default: the same bits
+        _env_rows().use_env_path(trainer.pipeline, c["env_path"])
     k = trainer.k
     out["params_per_seed"] = sum(p.numel() for p in trainer.agent.parameters()) // k
     out["num_minibatches"] = cfg.num_minibatches
@@ -206,54 +208,9 @@ def measure_sb3(c: dict[str, Any]) -> dict[str, Any]:
     return out | {"steps": c["iterations"] * n, "rollout_s": timer.total, "update_s": out["wall_s"] - timer.total}
 
 
-def measure_env_pipeline(c: dict[str, Any]) -> dict[str, Any]:
-    """``EnvPipeline`` with K envs, paper failure preset, uniform random actions: the rollout ceiling."""
-    import numpy as np
-
-    from sensorppo.envs.pipeline import EnvPipeline
-    from sensorppo.failure import resolve_failure
-
-    k, steps = c["seeds"], c["env_steps"]
-    pipe = EnvPipeline(ENV_ID, list(range(1, k + 1)), resolve_failure("paper"))
-    actions = np.random.default_rng(0).uniform(pipe.act_low, pipe.act_high, size=(steps, k, pipe.act_dim))
-    pipe.reset()
-    for t in range(min(200, steps)):  # warm-up
-        pipe.step(actions[t])
-    out: dict[str, Any] = {"params_per_seed": 0}
-    episodes = 0
-    with timed_section(out, c.get("profile", False)):
-        for t in range(steps):
-            episodes += len(pipe.step(actions[t]).episodes)
-    pipe.close()
-    return out | {"steps": k * steps, "rollout_s": out["wall_s"], "update_s": 0.0, "episodes": episodes}
-
-
-def measure_raw_gym(c: dict[str, Any]) -> dict[str, Any]:
-    """Plain ``gym.make(ENV_ID)`` stepped with uniform random actions, reset when an episode ends."""
-    import gymnasium as gym
-    import numpy as np
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = gym.make(ENV_ID)
-    steps = c["env_steps"]
-    space = env.action_space
-    actions = np.random.default_rng(0).uniform(space.low, space.high, (steps, *space.shape)).astype(space.dtype)
-    env.reset(seed=1)
-    out: dict[str, Any] = {"params_per_seed": 0}
-    episodes = 0
-    with timed_section(out, c.get("profile", False)):
-        for t in range(steps):
-            _, _, terminated, truncated, _ = env.step(actions[t])
-            if terminated or truncated:
-                episodes += 1
-                env.reset()
-    env.close()
-    return out | {"steps": steps, "rollout_s": out["wall_s"], "update_s": 0.0, "episodes": episodes}
-
-
 MEASURES = {"sensorppo": measure_sensorppo, "sb3-ppo": measure_sb3, "sb3-recurrentppo": measure_sb3,
-            "env-pipeline": measure_env_pipeline, "raw-gym": measure_raw_gym}
+            "env-pipeline": lambda c: _env_rows().measure_env_pipeline(c, timed_section, ENV_ID),
+            "env-loop": lambda c: _env_rows().measure_env_loop(c, timed_section)}
 
 
 def run_one(config_json: str) -> None:
@@ -275,6 +232,15 @@ def run_one(config_json: str) -> None:
 # ======================================================================================================
 # Orchestration (parent process)
 # ======================================================================================================
+
+def _env_rows() -> Any:
+    """The env-only rows' module beside this file (whether this file runs as a script or as a module)."""
+    if __package__:
+        from benchmarks import env_rows
+    else:
+        import env_rows
+    return env_rows
+
 
 def _before_after() -> Any:
     """The before/after module beside this file (whether this file runs as a script or as a module)."""
@@ -321,15 +287,20 @@ def plan(args: argparse.Namespace, settings: dict[str, Any]) -> list[dict[str, A
     """Every configuration of this invocation, in the order each repeat runs them."""
     configs: list[dict[str, Any]] = []
     if args.ceiling:
-        configs.append({"name": "raw-gym", "kind": "raw-gym", "seeds": 1})
-        configs += [{"name": f"env-pipeline/K{k}", "kind": "env-pipeline", "seeds": k} for k in args.seeds]
+        configs += _env_rows().plan(args.env_ids, args.seeds, ENV_ID)
     if args.peers:
         configs += [{"name": p, "kind": p, "seeds": 1} for p in PEERS]
     # Precisions of one (encoder, K) run next to each other, so their ratio sees the same machine state.
-    configs += [{"name": f"sensorppo/{e}/K{k}" + ("" if p == "fp32" else f"/{p}"), "kind": "sensorppo",
-                 "encoder": e, "seeds": k, "precision": p}
-                for e in args.encoders for k in args.seeds for p in args.precision]
+    configs += [{"name": f"sensorppo/{e}/K{k}" + ("" if p == "fp32" else f"/{p}") + _path_suffix(path),
+                 "kind": "sensorppo", "encoder": e, "seeds": k, "precision": p}
+                | ({} if path is None else {"env_path": path})
+                for e in args.encoders for k in args.seeds for p in args.precision for path in args.env_paths]
     return [settings | c for c in configs]
+
+
+def _path_suffix(path: str | None) -> str:
+    """Row-name suffix of a sensorppo row's env stepping path (none for the default, batched)."""
+    return "" if path in (None, "batched") else f"/{path}-env"
 
 
 def summarize(configs: list[dict[str, Any]], runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -353,12 +324,14 @@ def summarize(configs: list[dict[str, Any]], runs: list[dict[str, Any]]) -> list
     return rows
 
 
-def ratios(summary: list[dict[str, Any]], k: int) -> list[dict[str, Any]]:
+def ratios(summary: list[dict[str, Any]], k: int, env_ids: tuple[str, ...] = (ENV_ID,)) -> list[dict[str, Any]]:
     """The headline ratios of aggregate steps/s, each marked met / missed against its target."""
     sps = {r["name"]: r.get("sps") for r in summary}
     cpu = {r["name"]: r.get("sps_cpu") for r in summary}
     out = []
-    for label, num, den, target in RATIOS:
+    paths = [(f"{e} K={{K}}: batched env / per-env env", f"sensorppo/{e}/K{{K}}",
+              f"sensorppo/{e}/K{{K}}/per-env-env", None) for e in ENCODERS]
+    for label, num, den, target in (*RATIOS, *_env_rows().ratios(list(env_ids), k, ENV_ID), *paths):
         num, den = num.format(K=k), den.format(K=k)
         if num not in sps or den not in sps:
             continue  # a side that this invocation did not ask for
@@ -491,6 +464,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="measure SB3 PPO and RecurrentPPO")
     p.add_argument("--ceiling", action=argparse.BooleanOptionalAction, default=True,
                    help="measure the env pipeline alone and raw gymnasium")
+    p.add_argument("--env-ids", nargs="+", default=[ENV_ID], metavar="ID",
+                   help=f"envs of the env-only rows (each stepping path at each K; default {ENV_ID})")
+    p.add_argument("--env-paths", nargs="+", default=[None], choices=list(_env_rows().SENSORPPO_ENV_PATHS),
+                   help="env stepping paths of the sensorppo rows (default: batched only; per-env adds rows "
+                        "with a FastStepper per env, named .../per-env-env)")
     p.add_argument("--device", default="cpu", help="where the update runs: cpu, cuda, cuda:N, auto (sensorppo rows)")
     p.add_argument("--precision", nargs="+", default=["fp32"], choices=["fp32", "bf16"],
                    help="encoder arithmetic of the sensorppo rows; several: each (encoder, K) in each, "
@@ -548,6 +526,8 @@ def profile(args: argparse.Namespace, settings: dict[str, Any]) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     for k in args.seeds if args.profile not in PEERS else [1]:
         c = settings | {"iterations": 1, "profile": True, "seeds": k, "name": args.profile}
+        if args.env_paths != [None]:
+            c["env_path"] = args.env_paths[0]
         c |= {"kind": args.profile} if args.profile in PEERS else {"kind": "sensorppo", "encoder": args.profile}
         res = spawn(c, args.timeout)
         if not res.get("ok"):
@@ -588,7 +568,7 @@ def main(argv: list[str] | None = None) -> None:
             rate = f"{res['sps']:,.0f} steps/s" if res.get("ok") else res["error"].splitlines()[0][:160]
             print(f"[{repeat + 1}/{args.repeats}] {c['name']}: {rate}", flush=True)
     result["summary"] = summarize(configs, result["runs"])
-    result["ratios"] = ratios(result["summary"], max(args.seeds))
+    result["ratios"] = ratios(result["summary"], max(args.seeds), tuple(args.env_ids))
     result["elapsed_s"] = time.time() - started
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "throughput.json").write_text(json.dumps(result, indent=2) + "\n")

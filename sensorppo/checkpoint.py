@@ -22,6 +22,7 @@ import os
 import pickle
 import re
 import struct
+import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,8 +34,8 @@ import torch
 from sensorppo.agent import Agent
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, to_cpu
-from sensorppo.rundir import CHECKPOINTS, LAST, MODEL, PREVIOUS, SNAPSHOTS, snapshot_name
-from sensorppo.util import atomic_write
+from sensorppo.rundir import CHECKPOINTS, LAST, MODEL, PREVIOUS, SNAPSHOTS, safe_pickle, snapshot_name
+from sensorppo.util import atomic_write, check_writable_target, make_dir
 
 FORMAT_VERSION = 3
 """3: numpy values stored as tensors, so a file loads with torch's default weights-only allow-list.
@@ -94,29 +95,13 @@ def _decode(obj: Any) -> Any:
     return obj
 
 
-def _numpy_globals() -> list[Any]:
-    """The numpy types a format-2 (or 1) file pickles, by exact name: arrays, scalars and numeric dtypes.
-
-    Object arrays are not among them (their dtype, ``ObjectDType``, is not allowed). Each is also
-    allowed under its numpy 1.x module name (``numpy.core.multiarray``)."""
-    from numpy import dtypes
-    from numpy._core import multiarray
-
-    kinds = ("Bool", "Int8", "Int16", "Int32", "Int64", "UInt8", "UInt16", "UInt32", "UInt64", "Float16",
-             "Float32", "Float64")
-    out: list[Any] = [np.ndarray, np.dtype, *(getattr(dtypes, f"{k}DType") for k in kinds)]
-    for fn in (multiarray._reconstruct, multiarray.scalar):
-        out += [fn, (fn, f"numpy.core.multiarray.{fn.__name__}")]
-    return out
-
-
 def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: bool = False) -> None:
     """Write ``payload`` with its length and checksum, atomically (temporary file, then rename).
 
     ``keep_previous``: the file being replaced is kept as ``prev.pt`` beside it, renamed only once the new
     one is completely on disk, so a failed write (a full disk, a kill) leaves both earlier files intact.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(path.parent)  # a linked checkpoints/ is refused, not written through
     buffer = io.BytesIO()
     torch.save(_encode({"format_version": FORMAT_VERSION, **to_cpu(payload)}), buffer)
     body = buffer.getbuffer()
@@ -129,13 +114,17 @@ def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: bool = F
             os.fsync(f.fileno())  # on disk before the rename makes it the checkpoint
 
     if keep_previous and path.exists():
-        tmp = path.with_name(path.name + ".tmp")
+        previous = check_writable_target(path.with_name(PREVIOUS))
+        check_writable_target(path)
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.", suffix=".tmp")  # exclusive
+        os.close(fd)
+        tmp = Path(name)
         try:
             write(tmp)
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-        os.replace(path, path.with_name(PREVIOUS))
+        os.replace(path, previous)
         os.replace(tmp, path)
     else:
         atomic_write(path, write)
@@ -184,16 +173,35 @@ def load_checkpoint(path: Path, trust: bool = False) -> dict[str, Any]:
     """
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        size = os.stat(path).st_size
     except FileNotFoundError:
         raise CheckpointError(f"{path} does not exist") from None
+    if os.path.isdir(path):
+        raise CheckpointError(f"{path} is a directory, not a checkpoint")
+    if size > safe_pickle.MAX_FILE_BYTES:  # bounded before a byte is read
+        raise CheckpointError(f"{path} is {size:,} bytes, over the bound of {safe_pickle.MAX_FILE_BYTES:,} "
+                              f"(set SENSORPPO_MAX_CHECKPOINT_MB to read larger checkpoints you trust)")
+    if size == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes): not a checkpoint (a copy cut short?)")
+    try:
+        raw = path.read_bytes()
     except IsADirectoryError:
         raise CheckpointError(f"{path} is a directory, not a checkpoint") from None
     version, body = _payload(path, raw)
-    allowed = [] if version == FORMAT_VERSION and not trust else _numpy_globals()
+    numpy_allowed = version < FORMAT_VERSION or trust
+    try:
+        safe_pickle.scan(body, numpy_allowed)
+    except safe_pickle.UnsafeCheckpoint as err:
+        earlier = f" (checkpoint format {version}, written by an earlier sensorppo)" if version < 3 else ""
+        raise CheckpointError(f"{path}{earlier} {err}; not loaded, since unpickling it could run code or exhaust "
+                              f"memory; {TRUST_HINT}") from None
+    allowed = safe_pickle.numpy_reconstructors() if numpy_allowed else []
     try:
         with torch.serialization.safe_globals(allowed):
             data = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+        data = safe_pickle.resolve(data) if numpy_allowed else data
+    except safe_pickle.UnsafeCheckpoint as err:
+        raise CheckpointError(f"{path} {err}; not loaded") from None
     except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
         if isinstance(err, pickle.UnpicklingError) and "Weights only load failed" in str(err):
             with torch.serialization.safe_globals(allowed):
@@ -202,7 +210,8 @@ def load_checkpoint(path: Path, trust: bool = False) -> dict[str, Any]:
             raise CheckpointError(f"{path}{earlier} asks for {types}, which a sensorppo checkpoint never holds; "
                                   f"not loaded, since unpickling it could run code from the file; "
                                   f"{TRUST_HINT}") from None
-        raise CheckpointError(f"{path} cannot be read ({type(err).__name__}: {str(err).splitlines()[0]})") from err
+        first = (str(err).splitlines() or [""])[0]
+        raise CheckpointError(f"{path} cannot be read ({type(err).__name__}: {first})") from err
     if not isinstance(data, dict) or data.get("format_version") not in READS:
         version = data.get("format_version") if isinstance(data, dict) else None
         raise CheckpointError(f"{path}: checkpoint format {version} is not one this version reads "
@@ -313,6 +322,43 @@ def run_file(run_dir: str | Path, which: str, at: int | None = None) -> Path:
     return Path(run_dir) / (MODEL if which == "final" else f"{CHECKPOINTS}/{LAST}")
 
 
+def _agrees_with_config_json(run_dir: Path, cfg: TrainConfig, path: Path) -> None:
+    """The checkpoint's config is the one config.json shows (``info`` reads config.json): a run whose two
+    records disagree is damaged or forged, and is refused naming the keys that differ."""
+    from sensorppo.rundir import CONFIG, RunDirError, read_config
+
+    if not (run_dir / CONFIG).is_file():
+        return
+    try:
+        shown = read_config(run_dir / CONFIG)
+    except (RunDirError, FileNotFoundError) as err:
+        raise CheckpointError(f"{run_dir / CONFIG} cannot be read ({err})") from None
+    a, b = shown.comparable(), cfg.comparable()
+    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k != "action_space")
+    if differ:
+        raise CheckpointError(f"{path} and {run_dir / CONFIG} describe different runs (they differ in "
+                              f"{', '.join(differ[:6])}); refusing to use either: the run is damaged or was "
+                              f"edited (restore it from a copy)")
+
+
+def check_statistics(obs_rms: Any, ret_rms: Any, k: int, in_dim: int, mask_appended: bool, path: Path) -> None:
+    """The normalization statistics a checkpoint holds: the keys, shapes ``[K, d]`` / ``[K]``, finite, var >= 0."""
+    d = in_dim // 2 if mask_appended else in_dim
+    expect = {"obs_rms.mean": (k, d), "obs_rms.var": (k, d), "obs_rms.count": (k,), "ret_rms.var": (k,)}
+    for key, shape in expect.items():
+        group, name = key.split(".")
+        table = obs_rms if group == "obs_rms" else ret_rms
+        if not isinstance(table, dict) or name not in table:
+            raise CheckpointError(f"{path} lacks the statistic pipeline.{key}: not a complete sensorppo checkpoint")
+        value = np.asarray(table[name])
+        if value.dtype.kind not in "biuf" or tuple(value.shape) != shape:
+            raise CheckpointError(f"{path}: pipeline.{key} has shape {tuple(value.shape)} ({value.dtype}), "
+                                  f"expected {shape} of numbers for {k} seed(s) and {d} features")
+        if not np.isfinite(value).all() or (name in ("var", "count") and (value < 0).any()):
+            raise CheckpointError(f"{path}: pipeline.{key} holds NaN, inf or a negative value; the frozen "
+                                  f"statistics would turn every observation into junk")
+
+
 def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", trust: bool = False,
              at: int | None = None) -> LoadedRun:
     """Load ``model.pt`` (``which="final"``), ``checkpoints/last.pt`` (``"last"``) or, with ``at``, the model
@@ -329,6 +375,7 @@ def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", tru
     require(data, path, RUN_KEYS)
     try:
         cfg = TrainConfig.from_record(data["config"])
+        _agrees_with_config_json(run_dir, cfg, path)
         kind = data.get("action_space", "box")  # absent in runs that predate discrete actions: box
         if kind != cfg.action_space:
             raise ValueError(f"the checkpoint's action_space {kind!r} differs from its config's "
@@ -338,8 +385,15 @@ def load_run(run_dir: str | Path, which: str = "final", device: str = "cpu", tru
     except (TypeError, ValueError, RuntimeError) as err:
         raise CheckpointError(f"{path}: its config or weights do not describe an agent ({type(err).__name__}: "
                               f"{str(err).splitlines()[0][:200]})") from None
+    obs_rms, ret_rms = data["pipeline"]["obs_rms"], data["pipeline"]["ret_rms"]
+    check_statistics(obs_rms, ret_rms, cfg.num_seeds, int(data["in_dim"]), cfg.mask_appended, path)
+    bad = [name for name, value in agent.state_dict().items()
+           if value.is_floating_point() and not bool(torch.isfinite(value).all())]
+    if bad:
+        raise CheckpointError(f"{path}: the weights {', '.join(bad[:3])} hold NaN or inf; an agent with them "
+                              f"would evaluate to junk (a seed frozen in training is recorded in status.json)")
     agent.to(resolve_device(device))
     agent.eval()
-    return LoadedRun(run_dir, cfg, agent, data["pipeline"]["obs_rms"], data["pipeline"]["ret_rms"],
+    return LoadedRun(run_dir, cfg, agent, obs_rms, ret_rms,
                      int(data["global_step"]),
                      int(data["in_dim"]), int(data["act_dim"]))

@@ -74,6 +74,13 @@ class EvaluateArgs:
     trust_checkpoint: bool = False
     """Admit the earlier checkpoint formats' numpy types in a file of any format;
     loading stays torch.load(weights_only=True), so no setting runs code from a file (docs/security.md)."""
+    nan_as_failure: bool = False
+    """Count a non-finite reading from the env as that sensor failing at that step (mask 0, the fault's
+    reading) instead of stopping with an error; always on for a run trained with --nan-as-failure."""
+    env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
+                           tyro.conf.UseAppendAction] = ()
+    """Module the run's env needs imported (one that registers it): a run directory never makes sensorppo
+    import a module by itself, so name each one you trust (give the flag once per module)."""
 
 
 @dataclass(frozen=True)
@@ -116,11 +123,16 @@ class FailureArgs:
             if self.obs_dim < 1:
                 raise ValueError(f"obs_dim must be >= 1, got {self.obs_dim}")
             return self.obs_dim
-        if self.settings.file is not None:  # a condition file lists its sensors
-            return int(self.settings.file.params().dim)
+        if self.settings.file is not None:  # a condition file lists its sensors; --env must have as many
+            from sensorppo.failure.commands import check_file_against_env
+
+            return check_file_against_env(self.settings.file.params(), self.settings.env,
+                                          self.env_observation_size)
+        return 11 if self.settings.env is None else self.env_observation_size()
+
+    def env_observation_size(self) -> int:
+        """The observation size of --env (made with --env-kwargs; the four MuJoCo v4 tasks from their layout)."""
         env = self.settings.env
-        if env is None:
-            return 11
         from sensorppo.failure.layouts import LAYOUTS
 
         if env in LAYOUTS and not self.env_kwargs:
@@ -151,11 +163,14 @@ def _evaluate(args: list[str]) -> int:
     from sensorppo.analysis.evaluate import evaluate_run, summarize
 
     a = parse(EvaluateArgs, args, "sensorppo evaluate")
+    from sensorppo.envs.custom import allow_env_imports
+
+    allow_env_imports(a.env_imports)  # the modules the user named; a run's record alone imports nothing
     video = a.video and _video_possible(a.run_dir)
     table = evaluate_run(a.run_dir, list(a.failure) or None, episodes=a.episodes, eval_seed=a.eval_seed,
                          which=a.which, device=a.device, sweep_availability=a.sweep_availability,
                          fault_matrix=a.fault_matrix, trace=a.trace or a.video, video=video,
-                         trust=a.trust_checkpoint, at=a.at)
+                         trust=a.trust_checkpoint, at=a.at, nan_as_failure=a.nan_as_failure)
     print(summarize(table).to_string(index=False))
     from sensorppo.rundir import eval_name
 

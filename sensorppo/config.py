@@ -54,8 +54,8 @@ class TrainConfig(PPOConfig):
     (CleanRL's separate 64-64 tanh actor and critic on the observation only)."""
     failure: str = "paper"
     """Sensor-failure condition: a preset (none, paper, fast-individual, fast-group, mixed, slow-recovery,
-    iid-dropout, flicker, velocity-only, position-only), optionally with +hold, +noise, +drift, +hidden
-    (e.g. paper+hold; docs/failure-model.md)."""
+    iid-dropout, flicker, velocity-only, position-only), optionally with +hold, +noise, +drift, +sample,
+    +hidden (e.g. paper+hold; docs/failure-model.md)."""
     p_fail: float | None = None
     """Override the preset's per-sensor failure probability."""
     p_recover: float | None = None
@@ -76,14 +76,18 @@ class TrainConfig(PPOConfig):
     predate it (all continuous) load unchanged."""
     fast_env: bool = True
     """Step the MuJoCo v4 locomotion tasks with the bit-identical fast path (docs/fast-envs.md)."""
+    env_workers: int = 1
+    """Step the seeds' envs (one per seed) in this many worker processes, split among them: for simulators
+    whose step takes milliseconds (docs/fast-envs.md, "Env workers"). The same results as 1, which steps them
+    in the training process; at most num_seeds."""
     failure_start: Literal["stationary", "all_up"] = "stationary"
     """Failure-chain state at each episode start: a stationary draw, or every sensor up."""
     append_mask: bool | None = None
     """Append the 0/1 sensor mask to the observation (default: True for paper, False for cleanrl)."""
-    fault: Literal["zero", "hold", "noise", "drift"] = "zero"
+    fault: Literal["zero", "hold", "noise", "drift", "sample"] = "zero"
     """What a failed sensor reports: zero (0), hold (its last healthy reading), noise (reading plus Gaussian
-    noise of scale fault_scale), drift (reading plus a bias growing while it is down). A condition's
-    +hold/+noise/+drift sets it too."""
+    noise of scale fault_scale), drift (reading plus a bias growing while it is down), sample (a draw from
+    the feature's normalization statistics). A condition's +hold/+noise/+drift/+sample sets it too."""
     fault_scale: float = 0.1
     """noise: standard deviation; drift: step of the random walk or slope of the ramp (normalized units)."""
     drift_kind: Literal["walk", "ramp"] = "walk"
@@ -93,6 +97,9 @@ class TrainConfig(PPOConfig):
     mask_visible: bool = True
     """The failure-side switch of the mask: False (or a condition's +hidden) hides it from the policy. True
     leaves it to append_mask and the preset; append_mask True with a hidden mask is an error."""
+    nan_as_failure: bool = False
+    """A non-finite observation feature from the env counts as that sensor failing at that step (mask 0,
+    the fault's reading; counted in episodes.csv) instead of stopping the seed with an error."""
     seed: int = 1
     """First seed; the run trains seeds seed .. seed + num_seeds - 1."""
     num_seeds: int = 1
@@ -114,7 +121,8 @@ class TrainConfig(PPOConfig):
     recorded in config.json."""
     checkpoint_every: int = 5
     """Write a checkpoint every this many iterations (and at the end)."""
-    keep_models_at: tuple[int, ...] = ()
+    keep_models_at: Annotated[tuple[int, ...], tyro.conf.arg(
+        help_behavior_hint=lambda label: f"(default: {label})" if label else "(optional)")] = ()
     """Also keep the model (weights and normalization statistics, no optimizer state) at these steps, e.g.
     --keep-models-at 200000 500000: written to RUN_DIR/snapshots/model-STEP.pt at the end of the first
     iteration whose step count reaches STEP; read with evaluate/export --at STEP and sensorppo.load(at=STEP)."""
@@ -163,6 +171,8 @@ class TrainConfig(PPOConfig):
             object.__setattr__(self, "keep_models_at", parse_steps(self.keep_models_at, "keep_models_at"))
         if isinstance(self.keep_models_at, list):
             object.__setattr__(self, "keep_models_at", tuple(self.keep_models_at))
+        if isinstance(self.failure, str):
+            check_condition_name(self.failure)  # before it names a file to read
         if self.failure_file is None and is_condition_file(self.failure.split("+")[0]):
             object.__setattr__(self, "failure_file", read_condition_file(self.failure.split("+")[0]).to_record())
         validate(self)
@@ -215,6 +225,7 @@ class TrainConfig(PPOConfig):
         for key in ("resume", "force", "progress", "run_dir", "tensorboard", "checkpoint_every", "fast_env",
                     "device", "rollout_device", "check_finite", "adam_kernel"):
             d.pop(key)
+        d.pop("env_workers", None)  # where the envs are stepped, not what they compute (absent when 1)
         return d
 
     @classmethod
@@ -247,7 +258,17 @@ class TrainConfig(PPOConfig):
     @classmethod
     def from_record(cls, d: dict[str, Any]) -> TrainConfig:
         """A config as a run recorded it (config.json, a checkpoint): keys added later take the value such a
-        run actually used (``adam_kernel``: foreach, the only kernel before the key existed)."""
+        run actually used (``adam_kernel``: foreach, the only kernel before the key existed).
+
+        A record never makes sensorppo read a local file: a ``failure`` that names a condition file must
+        come with the file's content (``failure_file``), as every run records it."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a run's config must be a JSON object, got {type(d).__name__}")
+        failure = d.get("failure", "paper")
+        if isinstance(failure, str) and is_condition_file(failure.split("+")[0]) and not d.get("failure_file"):
+            raise ValueError(f"the record names the condition file {_printable(failure)!r} but holds no "
+                             f"failure_file content; sensorppo does not read a local file because a record names "
+                             f"it (the run is damaged or was not written by sensorppo)")
         return cls.from_dict({**RECORD_DEFAULTS, **d})
 
     @classmethod
@@ -271,12 +292,40 @@ def _check_types(values: dict[str, Any], hints: dict[str, Any], prefix: str) -> 
             raise ValueError(f"key '{prefix}{key}' must be {describe(hints[key])}, got {json.dumps(value)[:60]}")
 
 
+MAX_SEEDS = 10_000
+"""The most seeds one run trains (a larger count is a typo, or a file written to exhaust memory)."""
+MAX_SEED = 2**31
+"""Seeds (and seed + num_seeds) stay below this: every generator takes a 32-bit seed."""
+MAX_TOTAL_STEPS = 10**12
+MAX_NUM_STEPS = 1_000_000
+MAX_ARCH_INT = 65_536
+"""The largest integer encoder setting (hidden size, layers, heads, window, ...)."""
+
 RECORD_DEFAULTS = {"adam_kernel": "foreach"}
 """Values of fields a recorded run predates (see ``TrainConfig.from_record``)."""
-OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "old_logprob", "failure_file",
-                   "env_imports", "env_kwargs", "action_space", "normalize", "keep_models_at")
+OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_visible", "nan_as_failure",
+                   "old_logprob", "failure_file",
+                   "env_imports", "env_kwargs", "action_space", "normalize", "keep_models_at", "env_workers")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
+
+
+def _printable(text: str, limit: int = 80) -> str:
+    """``text`` with control characters escaped and cut to ``limit``: safe to print from a file."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))[:limit]
+
+
+_SHELL_CHARACTERS = set(";|&$`<>*?!\"'\\{}()[]#\n\r\t")
+
+
+def check_condition_name(name: str, field_name: str = "failure") -> None:
+    """A failure condition's name (a preset with modifiers, or a condition file's path): printable, with no
+    shell characters, since it becomes file names (traces), table cells and suggested commands."""
+    bad = sorted({c for c in name if not c.isprintable() or c in _SHELL_CHARACTERS})
+    _check(not bad and len(name) <= 512,
+           f"{field_name} {_printable(name)!r} holds characters a condition name never has "
+           f"({' '.join(repr(c) for c in bad[:6]) or 'too long'}); allowed: letters, digits and . _ - + / @ : = , ~ "
+           f"and spaces (a preset such as paper+hold, or a condition file's path)")
 
 
 def parse_steps(text: str, name: str) -> tuple[int, ...]:
@@ -311,9 +360,25 @@ def validate(cfg: TrainConfig) -> None:
            f"env_imports must be a list of module names, got {cfg.env_imports!r}")
     check_env_names(cfg.env, cfg.env_imports, cfg.env_kwargs)  # their shape; the env itself is made by train
     _check(isinstance(cfg.mask_visible, bool), f"mask_visible must be True or False, got {cfg.mask_visible!r}")
+    _check(isinstance(cfg.nan_as_failure, bool),
+           f"nan_as_failure (--nan-as-failure) must be True or False, got {cfg.nan_as_failure!r}")
+    _check(isinstance(cfg.failure, str), f"failure must be a condition name, got {cfg.failure!r}")
+    check_condition_name(cfg.failure)
     _ = cfg.failure_settings  # validates the condition, the overrides, the start, fault and visibility
     _check(cfg.seed >= 0, f"seed ({flag('seed')}) must be >= 0, got {cfg.seed} (seeds are non-negative integers)")
     _check(cfg.num_seeds >= 1, f"num_seeds must be >= 1, got {cfg.num_seeds}")
+    _check(isinstance(cfg.env_workers, int) and 1 <= cfg.env_workers <= cfg.num_seeds,
+           f"env_workers ({flag('env_workers')}) must be between 1 and num_seeds ({cfg.num_seeds}): each worker "
+           f"process steps at least one seed's env; got {cfg.env_workers!r}")
+    # Bounded before anything is sized from them (a record from elsewhere may hold any number).
+    _check(cfg.num_seeds <= MAX_SEEDS, f"num_seeds ({flag('num_seeds')}) must be <= {MAX_SEEDS:,}, got "
+                                       f"{cfg.num_seeds:,} (one process holds every seed's env and weights)")
+    _check(cfg.seed + cfg.num_seeds <= MAX_SEED, f"seed ({flag('seed')}) + num_seeds must be <= {MAX_SEED:,}, got "
+                                                 f"{cfg.seed:,} + {cfg.num_seeds:,} (seeds are 32-bit here)")
+    _check(cfg.total_steps <= MAX_TOTAL_STEPS, f"total_steps ({flag('total_steps')}) must be <= "
+                                               f"{MAX_TOTAL_STEPS:,}, got {cfg.total_steps:,}")
+    _check(cfg.num_steps <= MAX_NUM_STEPS, f"num_steps ({flag('num_steps')}) must be <= {MAX_NUM_STEPS:,} per "
+                                           f"rollout, got {cfg.num_steps:,} (the rollout buffer is sized from it)")
     _check(cfg.num_steps >= 1, f"num_steps must be >= 1, got {cfg.num_steps}")
     _check(
         cfg.total_steps >= cfg.num_steps,
@@ -333,11 +398,14 @@ def validate(cfg: TrainConfig) -> None:
                f"to +-{name})")
     _check(math.isfinite(cfg.init_log_std) and -20.0 <= cfg.init_log_std <= 5.0,
            f"init_log_std ({flag('init_log_std')}) must be a finite number in [-20, 5], got {cfg.init_log_std}")
-    # Encoder sizes and rates are checked by the encoder's own config below; NaN and inf by name here.
+    # Encoder sizes and rates are checked by the encoder's own config below; NaN, inf and sizes no network
+    # here has (weights are allocated from them) by name here.
     for f in dataclasses.fields(cfg.arch):
         value = getattr(cfg.arch, f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"arch.{f.name} ({flag(f.name)}) must be a finite number, got {value}")
+        if isinstance(value, int) and not isinstance(value, bool) and abs(value) > MAX_ARCH_INT:
+            raise ValueError(f"arch.{f.name} ({flag(f.name)}) must be at most {MAX_ARCH_INT:,}, got {value:,}")
     # Only the chosen encoder's knobs are checked (its config's own check); the encoder checks what depends
     # on the input size, and reports an unknown name with the known ones, when it is built.
     if cfg.encoder in known_encoders():

@@ -30,6 +30,7 @@ int64 actions: the argmax of the logits, or a categorical sample with ``determin
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 
 import gymnasium as gym
@@ -66,7 +67,8 @@ class _ObservedReadings:
     def __init__(self, zeroed: np.ndarray):
         self.zeroed = zeroed  # [d] bool: the feature's failure mode is zero
 
-    def readings(self, norm: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    def readings(self, norm: np.ndarray, mask: np.ndarray, rows: np.ndarray | None = None,
+                 dist: object = None) -> np.ndarray:
         return np.where(self.zeroed, np.float32(0.0), norm)
 
 
@@ -90,7 +92,7 @@ class _FrozenObservations:
     _process = EnvPipeline._process
 
     def __init__(self, obs_rms: dict[str, np.ndarray], row: int, obs_clip: float, append_mask: bool,
-                 zeroed: np.ndarray | None = None):
+                 zeroed: np.ndarray | None = None, nan_as_failure: bool = False):
         self.obs_rms = BatchedRunningMeanStd(1, (obs_rms["mean"].shape[1],))
         self.obs_rms.load_state_dict({key: np.asarray(obs_rms[key])[row : row + 1]
                                       for key in ("mean", "var", "count")})
@@ -99,6 +101,9 @@ class _FrozenObservations:
         self.append_mask = append_mask
         # ``zeroed`` [d]: which failed features read 0 (None: all of them, the paper's model).
         self.faults = None if zeroed is None or zeroed.all() else _ObservedReadings(zeroed)
+        # Delays and sample periods belong to the sensors: a deployed policy takes the readings as they come.
+        self.timing = None
+        self.nan_as_failure = nan_as_failure  # a non-finite reading is a failed sensor, as in training
 
     def process(self, raw: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """``raw`` [n, d] float64 and ``mask`` [n, d] float32 -> the agent's input [n, d or 2d] float32."""
@@ -143,7 +148,9 @@ class Policy:
     ``zero_failed`` (failed features replaced by 0, the paper's model; False for a run trained under a fault
     mode such as hold or drift, whose failed sensors' readings are shown as observed), ``zeroed_features``
     (``[obs_dim]`` bool, which failed features read 0: all, none, or with fault modes per group those of the
-    zero-mode groups).
+    zero-mode groups), ``nan_as_failure`` (the run trained with it: a non-finite reading counts as a failed
+    sensor; otherwise one whose mask says the sensor works is an error). A sensor's delay or sample period
+    belongs to the sensors: the policy takes the readings as they are delivered and adds no delay.
     """
 
     def __init__(self, run: LoadedRun, seed: int, which: str = "final", device: str = "cpu"):
@@ -169,8 +176,10 @@ class Policy:
         # modes per group, only the features of zero-mode groups are zeroed and the others pass through.
         self.zeroed_features = failed_features_zeroed(params, self.obs_dim)
         self.zero_failed = bool(self.zeroed_features.all())
+        # A non-finite reading counts as a failed sensor when the run trained so (else it is an error in act).
+        self.nan_as_failure = bool(cfg.nan_as_failure)
         self._observations = _FrozenObservations(run.obs_rms, self.seed_index, self.obs_clip, self.append_mask,
-                                                 self.zeroed_features)
+                                                 self.zeroed_features, self.nan_as_failure)
         self.obs_mean = self._observations.obs_rms.mean[0].copy()
         self.obs_var = self._observations.obs_rms.var[0].copy()
         self.device = resolve_device(device)
@@ -315,13 +324,21 @@ class Policy:
             raise ValueError(f"obs must be [n >= 1, {d}] raw {self.env_id} observations, got shape "
                              f"{list(raw.shape)}{hint}")
         if mask is None:
-            return raw, np.ones(raw.shape, dtype=np.float32)
-        m = np.asarray(mask, dtype=np.float32)
-        if m.shape != raw.shape:
-            raise ValueError(f"mask must have the shape of obs, {list(raw.shape)}, got {list(m.shape)}")
-        if not np.isin(m, (0.0, 1.0)).all():
-            bad = m[~np.isin(m, (0.0, 1.0))]
-            raise ValueError(f"mask must hold 0 (failed) or 1 (working) only, got values such as {bad[:3].tolist()}")
+            m = np.ones(raw.shape, dtype=np.float32)
+        else:
+            m = np.asarray(mask, dtype=np.float32)
+            if m.shape != raw.shape:
+                raise ValueError(f"mask must have the shape of obs, {list(raw.shape)}, got {list(m.shape)}")
+            if not np.isin(m, (0.0, 1.0)).all():
+                bad = m[~np.isin(m, (0.0, 1.0))]
+                raise ValueError(f"mask must hold 0 (failed) or 1 (working) only, got values such as "
+                                 f"{bad[:3].tolist()}")
+        bad_reading = ~np.isfinite(raw) & (m > 0)
+        if bad_reading.any() and not self.nan_as_failure:
+            row, col = (int(v[0]) for v in np.nonzero(bad_reading))
+            raise ValueError(f"obs[{row}, {col}] = {raw[row, col]} is not a finite number, and its mask says the "
+                             "sensor works; give mask 0 for a failed sensor (or load the policy of a run trained "
+                             "with --nan-as-failure, where non-finite readings count as failed)")
         return raw, m
 
     def _check_state(self, state: NumpyState, n: int) -> None:
@@ -348,7 +365,7 @@ class Policy:
 
 
 def load(run_dir: str | Path, seed: int | None = None, which: str = "final", device: str = "cpu",
-         trust: bool = False, at: int | None = None) -> Policy:
+         trust: bool = False, at: int | None = None, env_imports: Sequence[str] = ()) -> Policy:
     """Load one seed of a trained run as a :class:`Policy`.
 
     The model file is read with ``torch.load(weights_only=True)``: loading never runs code from it, and a
@@ -362,7 +379,12 @@ def load(run_dir: str | Path, seed: int | None = None, which: str = "final", dev
         trust: admit the earlier formats' numpy types in a file of any format; loading stays
             weights-only, so no file runs code (docs/security.md).
         at: the model the run kept at this step (``--keep-models-at``) instead of ``model.pt``.
+        env_imports: modules the run's env needs imported, named by you: :meth:`Policy.make_env` imports
+            nothing a run directory names unless it is named here (or elsewhere in this process).
     """
+    from sensorppo.envs.custom import allow_env_imports
+
+    allow_env_imports(list(env_imports))
     run = load_run(run_dir, which, device="cpu", trust=trust, at=at)  # slice on the CPU, then move the one-seed agent
     seeds = run.config.seeds
     seed = seeds[0] if seed is None else seed

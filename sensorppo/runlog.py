@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from sensorppo.rundir import EPISODES, METRICS, STATUS, TB, read_status, write_json
-from sensorppo.util import atomic_write, fmt_duration, utc_timestamp
+from sensorppo.util import atomic_write, fmt_duration, open_append, utc_timestamp
 
 METRIC_COLUMNS = [
     "iteration", "seed", "global_step", "episodic_return", "episodic_length", "episodes",
@@ -23,6 +23,8 @@ METRIC_COLUMNS = [
     "logratio_start_max", "logratio_start_mean",
 ]
 EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
+NAN_COLUMN = "nan_readings"
+"""episodes.csv's extra column with ``nan_as_failure``: the episode's non-finite readings (sensor-steps)."""
 
 
 def _all_seeds(n: int) -> str:
@@ -75,7 +77,7 @@ class CsvAppender:
             with path.open(newline="") as f:
                 columns = next(csv.reader(f), None) or columns
         self.columns = columns
-        self.file = path.open("ab")
+        self.file = open_append(path, binary=True)  # never through a link the directory ships
         if new:
             self._write_text(",".join(columns) + "\r\n")
 
@@ -103,11 +105,11 @@ class RunLogger:
     """Metrics per iteration and seed, episodes, TensorBoard scalars and the progress display."""
 
     def __init__(self, run_dir: Path, seeds: list[int], total_steps: int, *, tensorboard: bool = True,
-                 progress: bool = True, start_step: int = 0):
+                 progress: bool = True, start_step: int = 0, nan_readings: bool = False):
         self.seeds = seeds
         self.total_steps = total_steps
         self.metrics = CsvAppender(run_dir / METRICS, METRIC_COLUMNS)
-        self.episodes = CsvAppender(run_dir / EPISODES, EPISODE_COLUMNS)
+        self.episodes = CsvAppender(run_dir / EPISODES, EPISODE_COLUMNS + ([NAN_COLUMN] if nan_readings else []))
         self.progress = progress
         self.recent: list[deque] = [deque(maxlen=10) for _ in seeds]
         self.start_time = time.time()
@@ -119,11 +121,14 @@ class RunLogger:
             # purge_step drops events a killed run logged after its last checkpoint.
             self.tb = SummaryWriter(str(run_dir / TB), purge_step=start_step or None)
 
-    def log_episodes(self, episodes: list[tuple[int, float, int]], global_step: int) -> None:
+    def log_episodes(self, episodes: list[tuple[int, float, int] | tuple[int, float, int, int]],
+                     global_step: int) -> None:
+        """``(seed index, return, length[, non-finite readings])`` per episode that ended at ``global_step``."""
         rows = []
-        for k, ret, length in episodes:
+        for k, ret, length, *nan in episodes:
             self.recent[k].append(ret)
-            rows.append({"seed": self.seeds[k], "global_step": global_step, "return": ret, "length": length})
+            row = {"seed": self.seeds[k], "global_step": global_step, "return": ret, "length": length}
+            rows.append(row | ({NAN_COLUMN: nan[0]} if nan else {}))
         if rows:
             self.episodes.write(rows)
 

@@ -16,6 +16,8 @@ Streams of training seed ``s`` (``e``: the evaluation seed, default 1,000,000; `
 | training failures | ``failure_rng(s)``: entropy ``[s, 0x5E45, 0]``                  | ``EnvPipeline``, wrapper |
 | evaluation env    | ``reset(seed=eval_env_seed(e, s))`` = ``e + s``                 | ``make_eval_pipeline``   |
 | eval failures     | ``episode_failure_rng(e, s, k)``: entropy ``[e, 0xE7A1, s, k]`` | eval episode ``k``       |
+| fault readings    | ``failure_rng(s, 1)``; eval: child 1 of episode ``k``'s seed    | ``FaultModel``           |
+| delay jitter      | ``failure_rng(s, 2)``; eval: child 2 of episode ``k``'s seed    | ``TimingModel``          |
 | bound episodes    | env seed ``e + i`` of start ``i``, masks ``failure_rng(e + i)`` | ``sensorppo.bound``      |
 | dropout           | ``manual_seed(dropout_seed(s, i))`` in update ``i``             | ``ppo_update``           |
 | bootstraps        | ``default_rng(seed)`` (report seed 0)                           | ``analysis.stats``       |

@@ -84,7 +84,8 @@ class Trainer:
         self.pipeline = EnvPipeline(cfg.env_spec, env_seeds, params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                                     reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                                     failure_start=cfg.failure_settings.start, fast_env=cfg.fast_env,
-                                    normalize=cfg.normalize)
+                                    normalize=cfg.normalize, nan_as_failure=cfg.nan_as_failure,
+                                    env_workers=cfg.env_workers)
         self.k = len(seeds)
         self.device = resolve_device(cfg.device)
         self.rollout_device = resolve_rollout_device(cfg.rollout_device, cfg.encoder, self.device, cfg.precision)
@@ -192,7 +193,7 @@ class Trainer:
         self._sync_rollout_agent()
         return stats
 
-    def rollout(self) -> tuple[list[tuple[int, float, int]], float]:
+    def rollout(self) -> tuple[list[tuple[int, float, int, int, int]], float]:
         cfg, agent, buf, k = self.cfg, self.rollout_agent, self.buffer, self.k
         rdev = self.rollout_device
         agent.eval()  # no dropout in rollouts
@@ -203,7 +204,7 @@ class Trainer:
         frozen = (~self.active).to(rdev)
         any_frozen = bool(frozen.any())  # a Python bool: no per-step reduction (or device sync) in the loop
         obs, start, state = self.next_obs, self.next_start, self.state
-        episodes: list[tuple[int, float, int]] = []
+        episodes: list[tuple[int, float, int, int, int]] = []  # seed index, return, length, step, NaN readings
         t_start = time.perf_counter()
         with torch.no_grad():
             for t in range(cfg.num_steps):
@@ -231,7 +232,7 @@ class Trainer:
                 buf.add(t, obs=obs, start=start, state=state_in, action=action, logprob=logprob,
                         value=value.view(k), reward=reward)
                 for ep in res.episodes:
-                    episodes.append((ep[0], ep[1], ep[2], self.global_step + t + 1))
+                    episodes.append((ep[0], ep[1], ep[2], self.global_step + t + 1, res.nan_readings.get(ep[0], 0)))
                 obs = torch.as_tensor(res.obs, device=rdev)
                 start = torch.as_tensor(res.done, device=rdev)
             next_value, _ = agent.value(obs.view(1, k, 1, -1), state, start.view(1, k, 1))
@@ -263,8 +264,8 @@ class Trainer:
                 print(f"seed {cfg.seeds[i]} failed and is frozen; the other seeds go on: {why}", flush=True)
             update_time = time.perf_counter() - t1
             wall = time.perf_counter() - t0
-            for k, ret, length, step in episodes:
-                logger.log_episodes([(k, ret, length)], step)
+            for k, ret, length, step, nan in episodes:
+                logger.log_episodes([(k, ret, length, nan)], step)
             logger.log_iteration(self.iteration, num_iterations, self.global_step,
                                  self._per_seed_rows(episodes, stats, lr, rollout_time, update_time, wall))
             done_here += 1
@@ -301,7 +302,7 @@ class Trainer:
         buf = self.buffer
         rows = []
         for k in range(self.k):
-            mine = [(r, n) for kk, r, n, _ in episodes if kk == k]
+            mine = [(r, n) for kk, r, n, *_ in episodes if kk == k]
             y, v = buf.returns[:, k].cpu().numpy(), buf.values[:, k].cpu().numpy()
             var_y = np.var(y)
             rows.append({
@@ -322,14 +323,19 @@ class Trainer:
         return rows
 
 
-def train(cfg: TrainConfig, max_iterations: int | None = None) -> Path:
+def train(cfg: TrainConfig, max_iterations: int | None = None, trust_env_imports: bool = True) -> Path:
     """Train ``cfg``; returns the run directory. ``max_iterations`` stops early (checkpointed, resumable).
 
     Holds the run directory's lock throughout: a second writer fails at once, naming this process.
-    ``--resume`` on a finished run prints that it is finished and changes nothing.
+    ``--resume`` on a finished run prints that it is finished and changes nothing. ``trust_env_imports``:
+    ``cfg`` is the caller's own, so the modules its env names may be imported; False for a config read
+    from a run directory (then each must have been named, :func:`sensorppo.envs.custom.allow_env_imports`).
     """
+    from sensorppo.envs.custom import allow_spec
     from sensorppo.rundir.training import AlreadyFinished
 
+    if trust_env_imports:
+        allow_spec(cfg.env_spec)
     with rundir.writing(cfg.run_dir, "train"):
         try:
             return _train(cfg, max_iterations)
@@ -355,7 +361,7 @@ def _train(cfg: TrainConfig, max_iterations: int | None) -> Path:
                  global_step=trainer.global_step, error=None, traceback=None, signal=None,
                  failed_seeds=trainer._failed_json())
     logger = RunLogger(run_dir, cfg.seeds, cfg.total_steps, tensorboard=cfg.tensorboard,
-                       progress=cfg.progress, start_step=trainer.global_step)
+                       progress=cfg.progress, start_step=trainer.global_step, nan_readings=cfg.nan_as_failure)
     try:
         with StopSignals() as stop:
             trainer.run(logger, max_iterations, stop)

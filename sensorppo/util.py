@@ -6,8 +6,12 @@ choose their thread count, which must happen before torch starts its thread pool
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
+import stat
+import tempfile
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,23 +26,99 @@ _POOL_ENVS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 # ---------------------------------------------------------------- files
 
 
+class UnsafePathError(OSError):
+    """A write refused because its target, its folder or an entry it would pass through is a symbolic link
+    or not a regular file: a directory from elsewhere may plant links to files outside it."""
+
+
+def _lstat(path: Path) -> os.stat_result | None:
+    try:
+        return os.lstat(path)
+    except FileNotFoundError:
+        return None
+
+
+def check_writable_target(path: Path | str) -> Path:
+    """``path`` if a write may replace it: its folder is a real directory (not a link) and it is absent or a
+    regular file (not a link, a fifo, a device or a directory). Raises :class:`UnsafePathError` otherwise."""
+    path = Path(path)
+    parent = path.parent
+    st = _lstat(parent)
+    if st is not None and stat.S_ISLNK(st.st_mode):
+        raise UnsafePathError(f"refusing to write {path}: its folder {parent} is a symbolic link (to "
+                              f"{os.readlink(parent)!r}); sensorppo never writes through links")
+    st = _lstat(path)
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        kind = "a symbolic link" if stat.S_ISLNK(st.st_mode) else "not a regular file"
+        raise UnsafePathError(f"refusing to write {path}: it is {kind}; sensorppo writes regular files only "
+                              f"and never through links (remove it, or use another directory)")
+    return path
+
+
 def atomic_write(path: Path | str, write: Callable[[Path], object], *, per_process: bool = False) -> None:
     """Write ``path`` through ``write(tmp)`` on a temporary sibling, then rename it over ``path``.
 
     A kill never leaves a half-written ``path``: readers see the old file or the new one. The temporary
-    file is ``<name>.tmp``, or ``<name>.<pid>.tmp`` with ``per_process`` (for files that several
-    processes may write at once, such as a grid job's ``job.json``).
+    file is created exclusively (``O_EXCL``) with an unpredictable name ``<name>.<random>.tmp`` in the
+    target's folder, so no link planted beside the target can redirect the write; the target itself and
+    its folder must not be links (:func:`check_writable_target`). ``per_process`` is accepted for callers
+    written when the name was ``<name>.<pid>.tmp``; every temporary name is unique now.
     """
-    path = Path(path)
-    suffix = f".{os.getpid()}.tmp" if per_process else ".tmp"
-    tmp = path.with_name(path.name + suffix)
-    write(tmp)
-    os.replace(tmp, path)
+    del per_process  # every temporary file is unique to its writer
+    path = check_writable_target(path)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        st = os.lstat(tmp)
+        if not stat.S_ISREG(st.st_mode):  # replaced under us: never rename something else into place
+            raise UnsafePathError(f"refusing to write {path}: its temporary file {tmp} was replaced")
+        check_writable_target(path)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def atomic_write_text(path: Path | str, text: str, *, per_process: bool = False) -> None:
     """Write ``text`` to ``path`` atomically (see :func:`atomic_write`)."""
     atomic_write(path, lambda tmp: tmp.write_text(text), per_process=per_process)
+
+
+def open_nofollow(path: Path | str, flags: int, mode: int = 0o644) -> int:
+    """``os.open`` that refuses a symbolic link at ``path`` (``O_NOFOLLOW``) or in its folder, and anything
+    but a regular file once open (checked with ``fstat``); returns the file descriptor."""
+    path = check_writable_target(path)
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), mode)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise UnsafePathError(f"refusing to open {path}: it is a symbolic link; sensorppo never writes "
+                                  f"through links") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise UnsafePathError(f"refusing to open {path}: it is not a regular file")
+    return fd
+
+
+def open_append(path: Path | str, binary: bool = False, buffering: int = -1):
+    """A file object appending to ``path`` (created when missing) that never follows a link."""
+    fd = open_nofollow(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    return os.fdopen(fd, "ab" if binary else "a", buffering=buffering)
+
+
+def make_dir(path: Path | str) -> Path:
+    """``mkdir -p`` that refuses when ``path`` or a folder it creates into is a symbolic link."""
+    path = Path(path)
+    st = _lstat(path)
+    if st is not None and stat.S_ISLNK(st.st_mode):
+        raise UnsafePathError(f"refusing to use {path}: it is a symbolic link (to {os.readlink(path)!r}); "
+                              f"sensorppo never writes through links")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 # ---------------------------------------------------------------- time

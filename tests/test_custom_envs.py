@@ -21,7 +21,7 @@ import torch
 
 from sensorppo.cli import main
 from sensorppo.config import TrainConfig
-from sensorppo.envs.custom import EnvSpec
+from sensorppo.envs.custom import EnvImportRefused, EnvSpec, allow_env_imports, allow_spec
 from sensorppo.envs.pipeline import make_env
 from sensorppo.train import train
 
@@ -55,6 +55,10 @@ def _train_cli(run_dir: Path, *args: str) -> int:
 def test_module_colon_env_id_imports_the_module(tmp_path, monkeypatch):
     module, env_id = _fresh_module(tmp_path, monkeypatch)
     assert module not in sys.modules
+    with pytest.raises(EnvImportRefused, match=f"--env-import {module}"):
+        make_env(f"{module}:{env_id}")  # a name alone (as a record holds it) imports nothing
+    assert module not in sys.modules
+    allow_spec(f"{module}:{env_id}")  # the user names it
     env = make_env(f"{module}:{env_id}")
     assert module in sys.modules and env.spec.id == env_id and env.observation_space.shape == (6,)
     assert _train_cli(tmp_path / "run", "--env", f"{module}:{env_id}", "--failure", "none") == 0
@@ -66,6 +70,7 @@ def test_env_import_registers_before_the_env_is_made(tmp_path, monkeypatch):
     module, env_id = _fresh_module(tmp_path, monkeypatch)
     with pytest.raises(ValueError, match="unknown env"):
         make_env(env_id)  # not registered until its module is imported
+    allow_env_imports([module])
     assert make_env(EnvSpec(env_id, (module,))).spec.id == env_id
 
 
@@ -188,7 +193,12 @@ def test_evaluate_in_a_fresh_process_reimports_the_recorded_module(tmp_path):
                             update_epochs=1, run_dir=str(tmp_path / "run"), progress=False, tensorboard=False))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(EXAMPLES)]), "SENSORPPO_THREADS": "1"}
     cmd = [sys.executable, "-m", "sensorppo.cli", "evaluate", str(run), "--episodes", "2"]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    # The record alone imports nothing: the refusal names the flag to add, and no episode is played.
+    refused = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "--env-import my_robot_env" in refused.stderr, refused.stderr
+    assert not (run / "eval.csv").exists()
+    done = subprocess.run([*cmd, "--env-import", "my_robot_env"], env=env, capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 0, done.stderr
     table = pd.read_csv(run / "eval.csv")
     assert set(table.env) == {"MyRobot-v0"} and len(table) == 2 * 2 * 2  # 2 conditions x 2 seeds x 2 episodes

@@ -16,6 +16,7 @@ from sensorppo.analysis.verdicts import (
     NOT_TESTABLE,
     SUPPORTED,
     combine,
+    decide,
     judge,
     lean,
 )
@@ -31,9 +32,21 @@ def test_judge_reads_the_effects_own_interval():
     assert judge(float("nan"), 1.0, 0.0, ABOVE) == NOT_TESTABLE
     assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=1) == NOT_TESTABLE  # one seed: no seed-level interval
     assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=2) == INCONCLUSIVE  # two seeds: shown, not decisive
-    assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=3) == SUPPORTED
+    assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=4) == INCONCLUSIVE  # four seeds: still too few to decide
+    assert judge(0.5, 2.0, 0.0, ABOVE, min_seeds=5) == SUPPORTED
     with pytest.raises(ValueError, match="claimed must be"):
         judge(0.0, 1.0, 0.0, "up")
+
+
+def test_decide_reads_the_adjusted_p_value_the_side_and_the_seed_count():
+    assert decide(0.01, ABOVE, ABOVE, min_seeds=5) == SUPPORTED
+    assert decide(0.01, BELOW, ABOVE, min_seeds=8) == CONTRADICTED
+    assert decide(0.05, ABOVE, ABOVE, min_seeds=8) == INCONCLUSIVE  # p must be below alpha
+    assert decide(0.01, None, ABOVE, min_seeds=8) == INCONCLUSIVE  # estimate and resamples disagree
+    assert decide(0.001, ABOVE, ABOVE, min_seeds=4) == INCONCLUSIVE  # fewer than 5 seeds: never decisive
+    assert decide(0.001, ABOVE, ABOVE, min_seeds=1) == NOT_TESTABLE
+    assert decide(float("nan"), ABOVE, ABOVE, min_seeds=8) == NOT_TESTABLE
+    assert decide(0.03, ABOVE, ABOVE, min_seeds=8, alpha=0.01) == INCONCLUSIVE
 
 
 def test_combine_counts_cases():

@@ -54,20 +54,25 @@ def test_seed_in_ensemble_trains_like_solo(tmp_path, encoder):
 
 
 def test_fast_env_path_equals_gymnasium_step():
-    fast = EnvPipeline("Hopper-v4", [3, 4], get_preset("paper"), fast_env=True)
+    fast = EnvPipeline("Hopper-v4", [3, 4], get_preset("paper"), fast_env=True, batched_env=False)
     slow = EnvPipeline("Hopper-v4", [3, 4], get_preset("paper"), fast_env=False)
+    batched = EnvPipeline("Hopper-v4", [3, 4], get_preset("paper"), fast_env=True)  # the default
     assert all(f is not None for f in fast._fast) and all(f is None for f in slow._fast)
-    np.testing.assert_array_equal(fast.reset(), slow.reset())
+    assert batched._batched is not None and fast._batched is None and slow._batched is None
+    first = slow.reset()
+    np.testing.assert_array_equal(fast.reset(), first)
+    np.testing.assert_array_equal(batched.reset(), first)
     rng = np.random.default_rng(1)
     ends = 0
     for _ in range(400):
         a = rng.uniform(-1.5, 1.5, size=(2, 3))
-        rf, rs = fast.step(a), slow.step(a)
-        np.testing.assert_array_equal(rf.obs, rs.obs)
-        np.testing.assert_array_equal(rf.reward, rs.reward)
-        np.testing.assert_array_equal(rf.done, rs.done)
-        assert rf.episodes == rs.episodes
-        ends += len(rf.episodes)
+        rs = slow.step(a)
+        for rf in (fast.step(a), batched.step(a)):
+            np.testing.assert_array_equal(rf.obs, rs.obs)
+            np.testing.assert_array_equal(rf.reward, rs.reward)
+            np.testing.assert_array_equal(rf.done, rs.done)
+            assert rf.episodes == rs.episodes
+        ends += len(rs.episodes)
     assert ends > 0
 
 

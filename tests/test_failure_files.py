@@ -285,3 +285,82 @@ def test_bound_on_a_run_takes_its_recorded_condition(tmp_path):
     held = TrainConfig(env="Hopper-v4", failure=_write(tmp_path, hold, "hold.toml"))
     with pytest.raises(ValueError, match="fault other than zero"):
         run_failure(BoundArgs(), held)
+
+
+# ---------------------------------------------------------------- hostile or careless files
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("sensors = 1000000000\n", r"cond.toml: sensors: must be the number of sensors, 1 to 10000, got 1000000000$"),
+    ("sensors = 1e9\n", r"cond.toml: sensors: must be a whole number of sensors, 1 to 10000, or a list of their"),
+    ("sensors = 3\nsensor = 5\n", r"cond.toml: sensor: must be tables, one per sensor \(\[sensor.NAME\] or "),
+    ("sensors = 3\n[sensor.\"²\"]\np_fail = 0.1\n", r"cond.toml: sensor.²: unknown sensor '²'; the sensors have no "),
+    ("sensors = [\"a\", \"b\"]\n[sensor.\"²\"]\np_fail = 0.1\n", r"sensor.²: unknown sensor '²'; known names: a, b"),
+    ("sensors = 3\ndelay = 1e9\n", r"cond.toml: delay: must be a whole number of steps in \[0, 1000\], got 1000000000"),
+    ("sensors = 3\n[sensor.0]\ndelay = 100000\n", r"sensor.0.delay: must be a whole number of steps in \[0, 1000\]"),
+    ("sensors = 3\n[sensor.1]\nperiod = 0\n", r"sensor.1.period: must be a whole number of steps in \[1, 1000\]"),
+    ("sensors = 3\n[sensor.1]\nperiod = 2\nphase = 2\n", r"sensor.1: phase must be in \[0, period\) = \[0, 2\)"),
+    ("sensors = 3\n[[groups]]\nsensors = [0, 1]\ndelay = 3\n[sensor.0]\ndelay_max = 2\n",
+     r"cond.toml: sensor.0: delay_max must be >= delay \(3\), got 2"),
+    ("sensors = 3\n[[groups]]\nsensors = [0, 1]\nperiod = 2\nphase = 5\n",
+     r"groups\[0\]: sensor 0: phase must be in \[0, period\) = \[0, 2\), got 5"),
+    ("sensors = 3\nstale_mask = 1\n", r"cond.toml: stale_mask: must be true or false, got 1"),
+])
+def test_bad_counts_tables_and_timings_are_one_line_errors(tmp_path, text, match):
+    with pytest.raises(ValueError, match=match) as err:
+        FailureSettings(preset=_write(tmp_path, text))
+    assert "\n" not in str(err.value) and str(err.value).startswith("failure condition ")
+
+
+def test_every_mistake_of_a_file_is_reported_at_once(tmp_path):
+    text = ("sensors = 3\np_fail = 2\nspeed = 1\n[[groups]]\nsensors = [0, 7]\nfault = \"melt\"\ndelay = -1\n"
+            "[sensor.1]\nperiod = 2\nphase = 3\n")
+    with pytest.raises(ValueError) as err:
+        FailureSettings(preset=_write(tmp_path, text))
+    message = str(err.value)
+    assert message.startswith(f"failure condition {tmp_path / 'cond.toml'}: 6 mistakes: ") and "\n" not in message
+    for part in ("top level: unknown key(s) ['speed']", "p_fail: must be a probability",
+                 "groups[0].sensors: sensor index 7 is out of range", "groups[0].fault: must be one of zero",
+                 "groups[0].delay: must be a whole number", "sensor.1: phase must be in [0, period)"):
+        assert part in message
+
+
+def test_a_byte_order_mark_is_read(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes("\ufeffsensors = [\"a\", \"b\"]\np_fail = 0.1\n".encode())
+    assert FailureSettings(preset=str(path)).resolve().names == ("a", "b")
+
+
+def test_timing_per_sensor_and_group_with_the_closed_forms(tmp_path, capsys):
+    from sensorppo.cli import main
+    from sensorppo.failure.timing import SensorTiming
+
+    text = SMALL + "delay = 1\n[sensor.e]\nperiod = 4\nphase = 1\nstale_mask = true\n"
+    text = text.replace('fault = "hold"\n', 'fault = "hold"\ndelay_max = 3\n')  # group "left": delay 0..3
+    text = text.replace("[sensor.c]\np_fail = 0.3\n", "[sensor.c]\np_fail = 0.3\nperiod = 2\n")  # c's own key
+    path = _write(tmp_path, text)
+    params = FailureSettings(preset=path).resolve()
+    timings = params.sensor_timings(5)
+    assert timings[0] == SensorTiming(delay=0, delay_max=3)  # the group's keys
+    assert timings[2] == SensorTiming(delay=0, delay_max=3, period=2)  # the sensor's own keys over its group's
+    assert timings[3] == SensorTiming(delay=1) and timings[1].instant  # "delay = 1" lands in [sensor.3]
+    assert timings[4] == SensorTiming(period=4, phase=1, stale_mask=True)
+    assert main(["failure", "--preset", path]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = out["per_feature"]
+    assert [r["period"] for r in rows] == [1, 1, 2, 1, 4] and rows[4]["mean_age"] == 1.5
+    assert rows[0]["max_age"] == 3 and rows[0]["delay_max"] == 3 and "timing_note" in out
+    # the chains' closed forms do not move with the timing
+    no_time = FailureSettings(preset=_write(tmp_path, SMALL, "plain.toml")).resolve()
+    assert params.availability(5).tolist() == no_time.availability(5).tolist()
+    assert params.exact_mixing_time(5) == no_time.exact_mixing_time(5)
+
+
+def test_failure_preset_file_checks_the_envs_observation_size(tmp_path, capsys):
+    from sensorppo.cli import main
+
+    path = _write(tmp_path, SMALL)
+    assert main(["failure", "--preset", path, "--env", "Hopper-v4"]) == 2
+    err = capsys.readouterr().err
+    assert f"failure condition {path} describes 5 sensors, but Hopper-v4's observation has 11 features" in err
+    assert main(["failure", "--preset", str(EXAMPLE), "--env", "Hopper-v4"]) == 0

@@ -261,7 +261,7 @@ def test_conditions_parse_and_normalise():
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"fault": "bogus"}, "fault must be one of zero, hold, noise, drift, got 'bogus'"),
+    ({"fault": "bogus"}, "fault must be one of zero, hold, noise, drift, sample, got 'bogus'"),
     ({"fault_scale": -0.1}, "fault_scale must be a finite number >= 0, got -0.1"),
     ({"fault_scale": float("nan")}, "fault_scale must be a finite number >= 0"),
     ({"fault_scale": float("inf")}, "fault_scale must be a finite number >= 0"),

@@ -190,7 +190,8 @@ def test_pipeline_matches_gymnasium_chain(env_id: str, fast_env: bool, action_dt
     actions = hopper_actions(steps, len(SEEDS), action_dtype)
     ref = run_chain(env_id, SEEDS, actions)
     got, pipe = run_pipeline(env_id, SEEDS, actions, fast_env=fast_env)
-    assert (pipe._fast[0] is not None) == fast_env  # the requested stepping path is the one tested
+    # the requested stepping path is the one tested (fast: all envs batched in one MuJoCo call)
+    assert (pipe._batched is not None) == fast_env and pipe._fast[0] is None
 
     # The reference stream exercises what is compared: clipping of actions, observations and rewards,
     # several episode ends per env, and (on the short-limit Hopper) truncations.

@@ -20,10 +20,11 @@ from sensorppo.analysis.claims import (
     TITLE_TAILS_RATIO,
     TITLE_TRANSFORMER,
     TITLE_UNITS,
+    TITLES,
     check_claims,
 )
 from sensorppo.analysis.report_claims import scale_line
-from sensorppo.analysis.verdicts import CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED, VERDICTS
+from sensorppo.analysis.verdicts import CONTRADICTED, DESCRIPTIVE, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED, VERDICTS
 from sensorppo.config import TrainConfig
 
 ENVS = ("Hopper-v4", "HalfCheetah-v4")
@@ -117,7 +118,7 @@ def test_write_report_writes_everything(tree):
                                "seeds, 2 of its 4 envs")
     # Each claim appears as a heading ending in one verdict of the vocabulary (with its lean if inconclusive).
     headings = [line for line in lines if line.startswith("### ")]
-    pattern = f": ({'|'.join(VERDICTS)})( \\(leans (toward|against) the claim\\))?$"
+    pattern = f": ({'|'.join((*VERDICTS, DESCRIPTIVE))})( \\(leans (toward|against) the claim\\))?$"
     for title in ("Transformer scores the highest median", "MLP frequently achieves", "Every encoder loses return",
                   "UniTS underperforms", "heavier low-return tails", "Ant is the hardest", "strongest on HalfCheetah"):
         hits = [h for h in headings if title in h]
@@ -127,17 +128,19 @@ def test_write_report_writes_everything(tree):
     # the clear lead is shown leaning toward the claim but judged inconclusive (too few seeds to decide).
     assert any("Transformer scores the highest median" in h and "inconclusive (leans toward" in h for h in headings)
     assert any("UniTS underperforms" in h and h.endswith(NOT_TESTABLE) for h in headings)
-    assert md.count("Paper: \u201c") == len(headings)  # every claim quotes the paper
+    paper = [h for h in headings if any(t in h for t in TITLES)]
+    assert md.count("Paper: \u201c") == len(paper)  # every claim of the paper quotes the paper
     assert not re.search(r": (holds|does not hold|not enough data)$", md, re.M) and "tied for best" not in md
     table = pd.read_csv(tree / "tables" / "claims.csv")
-    assert set(table["claim_verdict"]) <= set(VERDICTS) and set(table["verdict"].dropna()) <= set(VERDICTS)
+    words = {*VERDICTS, DESCRIPTIVE}  # a descriptive case is shown, not judged
+    assert set(table["claim_verdict"]) <= words and set(table["verdict"].dropna()) <= words
     text = html.read_text()
     assert text.count("data:image/png;base64,") == len(FIGURES)
     assert "<table" in text and 'src="figures/' not in text
     assert "stratified bootstrap over seeds" in text and "pooled episodes, percentile bootstrap" in text
 
 
-def _eval_frame(means, seeds=4, episodes=30, sd=5.0, seed=0, tails=(), seed_sd=0.0):
+def _eval_frame(means, seeds=5, episodes=30, sd=5.0, seed=0, tails=(), seed_sd=0.0):
     """Tidy eval rows from {(env, encoder, condition): mean}; trained and evaluated under condition.
 
     Each seed's episodes centre on the mean plus a seed offset drawn with ``seed_sd`` (seeds differ as
@@ -238,9 +241,10 @@ def test_retention_excluding_one_supports_the_loss_though_the_intervals_overlap(
     assert part.high >= full.low  # overlapping one-sample intervals
     claim = {c.title.split(" (partial")[0]: c for c in check_claims(eval_df, n_resamples=2000)}[TITLE_ALL_LOSE]
     (case,) = claim.cases
-    assert case.name == "Hopper-v4 MLP" and case.effect.verdict == SUPPORTED
-    assert case.effect.estimate == pytest.approx(0.606, abs=0.01)
-    assert 0.3 < case.effect.low < case.effect.high < 1.0 and claim.verdict == SUPPORTED
+    assert case.name == "Hopper-v4 MLP" and case.effect.estimate == pytest.approx(0.606, abs=0.01)
+    assert 0.3 < case.effect.low < case.effect.high < 1.0  # the ratio's own interval lies below 1
+    # ... but 4 seeds per cell are too few for a decisive word: shown, judged inconclusive, and said why.
+    assert case.effect.verdict == INCONCLUSIVE and claim.verdict == INCONCLUSIVE and case.effect.min_seeds == 4
 
 
 def test_a_best_claim_needs_a_lead_not_only_no_defeat():
@@ -271,7 +275,7 @@ def test_report_of_an_empty_tree_says_not_testable(tmp_path, capsys):
     assert str(html) in capsys.readouterr().out
     md = (tmp_path / "report.md").read_text()
     assert html.exists() and "bad-config" in md
-    assert all(h.endswith(NOT_TESTABLE) for h in md.splitlines() if h.startswith("### "))
+    assert all(h.endswith(NOT_TESTABLE) for h in md.splitlines() if h.startswith("### ") and "Learning curves" not in h)
     assert "Scale: no evaluated runs" in md and "Not testable: needs runs trained and evaluated under a partial" in md
     with pytest.raises(ValueError, match="not a directory"):
         report.collect_runs(tmp_path / "missing")
@@ -428,7 +432,8 @@ def test_mask_input_difference_is_paired_and_judged_against_zero(unannounced, ve
     """Agents trained under none lose half their return under paper; fed the mask as all ones they keep 0.3
     (they use the bits: contradicted) or 0.7 (the 0 bits hurt them: supported). The difference is paired,
     so seeds that differ a lot from each other still give a narrow interval."""
-    from sensorppo.analysis.tables import mask_input_table
+    from sensorppo.analysis.claims_paired import KEY_MASK, paired_table
+    from sensorppo.analysis.tables import cell_resampler
 
     full = _eval_frame({("Hopper-v4", "gru", "none"): 1000.0}, seed_sd=200.0)
     rows = [full]
@@ -436,14 +441,17 @@ def test_mask_input_difference_is_paired_and_judged_against_zero(unannounced, ve
         part = full.copy()
         part["eval_failure"], part["return"] = cond, part["return"] * factor
         rows.append(part)
-    table = mask_input_table(pd.concat(rows), n_resamples=300)
+    df = pd.concat(rows)
+    rs = cell_resampler(df, 300)
+    table = paired_table({c.key: c for c in check_claims(df, resampler=rs)}[KEY_MASK], rs)
     assert len(table) == 1
     row = table.iloc[0]
-    assert (row.trained, row.condition, row.announced) == ("none", "paper+unannounced", "paper")
-    assert abs(row.retention_announced - 0.5) < 0.01 and abs(row.retention_unannounced - unannounced) < 0.01
-    assert abs(row.estimate - (unannounced - 0.5)) < 0.01 and row.high - row.low < 0.05
+    assert (row.trained, row.condition, row.baseline) == ("none", "paper+unannounced", "paper")
+    assert abs(row.retention_baseline - 0.5) < 0.01 and abs(row.retention_condition - unannounced) < 0.01
+    assert abs(row.estimate - (unannounced - 0.5)) < 0.01 and row.high - row.low < 0.05  # per seed: paired
+    assert abs(row.pooled_difference - (unannounced - 0.5)) < 0.01  # the pooled-median ratios, beside
     assert row.verdict == verdict
-    assert (row.seeds_hiding_helped, row.n_seeds) == ((4, 4) if unannounced > 0.5 else (0, 4))
+    assert (row.seeds_higher, row.n_seeds) == ((5, 5) if unannounced > 0.5 else (0, 5))
 
 
 def test_report_has_the_mask_input_section_only_when_agents_were_evaluated_both_ways(tree):
@@ -460,6 +468,6 @@ def test_report_has_the_mask_input_section_only_when_agents_were_evaluated_both_
     rows = [line for line in section.splitlines() if line.startswith("| Hopper-v4 |")]
     assert len(rows) == 1 and rows[0].startswith("| Hopper-v4 | gru | none | paper+unannounced |")
     table = pd.read_csv(tree / "tables" / "mask_input.csv")
-    assert abs(table["retention_unannounced"].iloc[0] - 0.8) < 0.02
-    assert abs(table["retention_announced"].iloc[0] - 0.6) < 0.05
+    assert abs(table["retention_condition"].iloc[0] - 0.8) < 0.02
+    assert abs(table["retention_baseline"].iloc[0] - 0.6) < 0.05
     assert md.index("## Retention") < md.index("## Mask input") < md.index("## Probability of improvement")

@@ -1,4 +1,5 @@
-"""Results are never thrown away: a damaged eval.csv is moved aside before any episode is played, a bad
+"""Results are never thrown away: a damaged eval.csv is left as it is (never rewritten: a torn row is damage,
+not a number) and the new episodes go beside it, a bad
 cell leaves its run out of the report with a note naming file, row and column, and a report is written
 whole or not at all."""
 
@@ -40,24 +41,36 @@ def _copy(runs: Path, tmp_path: Path) -> Path:
     (b"", "is empty"),
     (b"a,b\n1,2\n", "lacks the columns"),
     (None, "row 2 (line 3), column 'return': 'oops' is not a number"),
+    ("torn", "does not end with a newline"),
+    ("empty-return", "row 2 (line 3), column 'return': the cell is empty"),
+    ("half-seed", "row 1 (line 2), column 'seed': '1.5' is not an integer"),
+    ("nan-return", "row 1 (line 2), column 'return': 'nan' is not a finite number"),
 ])
 def test_a_damaged_eval_csv_loses_no_episode(tmp_path, runs, damage, problem):
     run = _copy(runs, tmp_path) / "mlp-1"
     path = run / "eval.csv"
-    if damage is None:
+    if not isinstance(damage, bytes):
         lines = path.read_text().splitlines()
-        cells = lines[2].split(",")
-        cells[6] = "oops"  # the return of the second row
-        lines[2] = ",".join(cells)
-        damage = ("\n".join(lines) + "\n").encode()
+        row = 2 if damage in (None, "empty-return") else 1
+        cells = lines[row].split(",")
+        if damage == "torn":  # a write cut short: the last return loses its tail and the newline
+            damage = ("\n".join(lines)[: -len(cells[6]) + 1]).encode()
+        else:
+            if damage == "half-seed":
+                cells[4] = "1.5"
+            else:
+                cells[6] = {None: "oops", "empty-return": "", "nan-return": "nan"}[damage]
+            lines[row] = ",".join(cells)
+            damage = ("\n".join(lines) + "\n").encode()
     path.write_bytes(damage)
-    expected = rf"{re.escape(str(path))}.*{re.escape(problem)}.*moved it aside to eval.csv.damaged-"
+    expected = rf"{re.escape(str(path))}.*{re.escape(problem)}.*left it as it is.*eval.csv.new-"
     with pytest.warns(RuntimeWarning, match=expected) as caught:
         table = evaluate_run(run, ["paper"], episodes=2)
     assert len(caught) == 1
-    backups = list(run.glob("eval.csv.damaged-*"))
-    assert len(backups) == 1 and backups[0].read_bytes() == damage  # the damaged file, byte for byte
-    saved = pd.read_csv(path)
+    assert path.read_bytes() == damage  # the damaged file, byte for byte: never rewritten in place
+    beside = list(run.glob("eval.csv.new-*"))
+    assert len(beside) == 1
+    saved = pd.read_csv(beside[0])
     assert len(saved) == len(table) == 2 and set(saved.eval_failure) == {"paper"}  # every new episode
 
 

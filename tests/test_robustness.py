@@ -149,10 +149,11 @@ def test_auc_interval_resamples_whole_curves_of_seeds():
 
 def test_matrix_conditions_follow_the_mask_the_policy_was_trained_with():
     shown = matrix_conditions(FailureSettings(preset="mixed"))
-    assert shown == ["mixed", "mixed+hold", "mixed+noise", "mixed+drift", "mixed+unannounced",
-                     "mixed+hold+unannounced", "mixed+noise+unannounced", "mixed+drift+unannounced"]
+    assert shown == ["mixed", "mixed+hold", "mixed+noise", "mixed+drift", "mixed+sample", "mixed+unannounced",
+                     "mixed+hold+unannounced", "mixed+noise+unannounced", "mixed+drift+unannounced",
+                     "mixed+sample+unannounced"]
     assert matrix_conditions(FailureSettings(preset="paper", mask_visible=False)) == [
-        "paper+hidden", "paper+hold+hidden", "paper+noise+hidden", "paper+drift+hidden"]
+        "paper+hidden", "paper+hold+hidden", "paper+noise+hidden", "paper+drift+hidden", "paper+sample+hidden"]
     assert matrix_conditions(FailureSettings(preset="none"))[0] == "paper"  # nothing fails under none
     assert matrix_cell("paper+hold+unannounced") == ("paper", "hold", "unannounced")
     assert matrix_cell("paper", train_failure="paper+hidden") == ("paper", "zero", "hidden")
@@ -347,7 +348,7 @@ def test_report_draws_the_curves_the_auc_table_the_matrix_and_the_traces(tree):
     summary = pd.read_csv(tree / "tables" / "evaluation.csv")
     assert not summary["eval_failure"].str.contains("@").any() and "mlp" in set(summary["encoder"])
     matrix = pd.read_csv(tree / "tables" / "fault_matrix.csv")
-    assert (matrix["encoder"] == "gru").sum() == 8 and set(matrix["visibility"]) == {"mask shown", "unannounced"}
+    assert (matrix["encoder"] == "gru").sum() == 10 and set(matrix["visibility"]) == {"mask shown", "unannounced"}
     assert list(matrix.loc[matrix["encoder"] == "mlp", "column"]) == ["zero"]  # a row of one cell in its panel
     md = (tree / "report.md").read_text()
     assert "### Area under the curve" in md and "paired across levels" in md

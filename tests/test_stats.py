@@ -58,7 +58,8 @@ def test_median_ci_pooled_is_the_papers_statistic():
     assert est.low <= est.estimate <= est.high
     assert est.method == "median, pooled episodes, percentile bootstrap 95%"
     assert est == S.median_ci_pooled(by_seed, n_resamples=SMALL, seed=0)
-    assert S.stratified_bootstrap_ci(by_seed, "iqm").method == "IQM, stratified bootstrap over seeds 95%"
+    iqm = S.stratified_bootstrap_ci(by_seed, "iqm")
+    assert iqm.method == "IQM of pooled episodes, stratified bootstrap over seeds 95%"
 
 
 def test_constant_sample_gives_zero_width_ci():

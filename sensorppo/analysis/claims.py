@@ -4,7 +4,8 @@ A claim is checked on cases (an env, an encoder, a pair of encoders). Each case 
 the best other, a retention ratio, a difference of retentions or of P10s), computed inside the cells'
 one stratified bootstrap over seeds (:mod:`sensorppo.analysis.effects`) and judged from where its
 interval lies (:mod:`sensorppo.analysis.verdicts`): supported, contradicted, inconclusive or not
-testable. The claim's verdict counts its cases' verdicts. Settings: "full" = trained and evaluated
+testable, once the report's family has adjusted its p-value (:mod:`sensorppo.analysis.family`). The
+claim's verdict counts its cases' adjusted verdicts. Settings: "full" = trained and evaluated
 under "none"; "partial X" = trained and evaluated under X. docs/statistics.md defines every effect.
 """
 
@@ -17,10 +18,52 @@ import numpy as np
 import pandas as pd
 
 from sensorppo.analysis import effects
-from sensorppo.analysis.effects import CellStat, Effect, best_of, middle_of, ratio, worst_of
+from sensorppo.analysis.claims_text import (  # noqa: F401  (re-exported: tests and the report use them)
+    KEY_ALL_LOSE,
+    KEY_ANT,
+    KEY_CHEETAH,
+    KEY_MLP_DROP,
+    KEY_MLP_FULL,
+    KEY_TAILS_P10,
+    KEY_TAILS_RATIO,
+    KEY_TRANSFORMER,
+    KEY_UNITS,
+    QUOTE_ALL_LOSE,
+    QUOTE_ANT,
+    QUOTE_CHEETAH,
+    QUOTE_MLP_DROP,
+    QUOTE_MLP_FULL,
+    QUOTE_TAILS,
+    QUOTE_TRANSFORMER,
+    QUOTE_UNITS,
+    TITLE_ALL_LOSE,
+    TITLE_ANT,
+    TITLE_CHEETAH,
+    TITLE_MLP_DROP,
+    TITLE_MLP_FULL,
+    TITLE_TAILS,
+    TITLE_TAILS_P10,
+    TITLE_TAILS_RATIO,
+    TITLE_TRANSFORMER,
+    TITLE_UNITS,
+    TITLES,
+)
+from sensorppo.analysis.effects import Effect, best_of, middle_of, ratio, worst_of
 from sensorppo.analysis.names import FULL, condition_order, encoder_label, encoder_order, env_order
+from sensorppo.analysis.plan import Plan
+from sensorppo.analysis.recipes import CellRecipe, measure
 from sensorppo.analysis.tables import cell_resampler, retention_effect
-from sensorppo.analysis.verdicts import ABOVE, BELOW, INCONCLUSIVE, combine, lean, needed, on_claimed_side
+from sensorppo.analysis.verdicts import (
+    ABOVE,
+    BELOW,
+    DESCRIPTIVE,
+    INCONCLUSIVE,
+    NOT_TESTABLE,
+    combine,
+    lean,
+    needed,
+    on_claimed_side,
+)
 
 # "frequently" / "more often" / "most" in the paper: at least this fraction of the cases checked.
 OFTEN = 0.5
@@ -29,42 +72,6 @@ OFTEN = 0.5
 LATENT_MEMORY = ("gru", "lru", "gtrxl")
 NON_LATENT = ("mlp", "transformer", "units")
 HARDEST_ENV, CHEETAH = "Ant", "HalfCheetah"
-
-TITLE_TRANSFORMER = "Transformer scores the highest median on every env under partial observability"
-TITLE_MLP_FULL = "MLP frequently achieves the highest returns under full observability"
-TITLE_CHEETAH = "Transformer is strongest on HalfCheetah under full observability"
-TITLE_ALL_LOSE = "Every encoder loses return under partial observability"
-TITLE_UNITS = "UniTS underperforms across all settings"
-TITLE_MLP_DROP = "MLP has the largest drop under partial observability on average"
-TITLE_TAILS = "Latent-memory models (GRU, LRU, GTrXL) have heavier low-return tails under partial observability"
-TITLE_TAILS_P10 = TITLE_TAILS + ", by absolute P10"
-TITLE_TAILS_RATIO = TITLE_TAILS + ", by P10 / median"
-TITLE_ANT = "Ant is the hardest env under partial observability"
-TITLES = (TITLE_TRANSFORMER, TITLE_MLP_FULL, TITLE_CHEETAH, TITLE_ALL_LOSE, TITLE_UNITS, TITLE_MLP_DROP,
-          TITLE_TAILS_P10, TITLE_TAILS_RATIO, TITLE_ANT)
-
-QUOTE_TRANSFORMER = ("The Transformer policy, on the other hand, proves to be the most robust of all models "
-                     "under partial observability, scoring the highest evaluation medians across all "
-                     "environments and maintaining relatively stable performance.")
-QUOTE_MLP_FULL = ("The MLP frequently achieves the highest returns under full observability, benefiting "
-                  "from its architectural simplicity and straightforward feature transformations.")
-QUOTE_CHEETAH = ("On HalfCheetah, multiple sequence models are competitive: the Transformer achieves the "
-                 "strongest performance, and simpler recurrent models like the GRU and LRU also perform "
-                 "well")
-QUOTE_ALL_LOSE = ("Under the partial observability induced by the sensor failure model, all agents exhibit "
-                  "reduced performance relative to the fully observed setting")
-QUOTE_UNITS = "A notable exception among the sequence models is UniTS, which underperforms across all settings."
-QUOTE_MLP_DROP = ("Without temporal context, the MLP experiences the most significant drops in performance "
-                  "on average, particularly in Hopper and Walker2d")
-QUOTE_TAILS = ("Agents that rely on memory primarily through latent recurrence -- whether implemented via "
-               "RNNs, state space dynamics, or the gated recurrent attention mechanisms seen in GTrXL -- "
-               "also demonstrate a substantial lack of robustness. In very few settings, these latent-memory "
-               "models do outperform the MLP by a small margin, [...] but more often they exhibit noticeably "
-               "heavier low-return tails.")
-QUOTE_ANT = ("Of the tasks evaluated, Ant proves comparatively challenging under partial observability, and "
-             "most sequence-based agents do not consistently translate memory over the high-dimensional "
-             "state into improved returns.")
-
 
 @dataclass(frozen=True)
 class Case:
@@ -87,14 +94,25 @@ class Claim:
     quote: str = ""
     needs: str = ""
     detail: str = ""
+    key: str = ""
+    condition: str = FULL
+
+    @property
+    def judged(self) -> list[Case]:
+        """The cases inside the report's family (a descriptive case is shown, not counted)."""
+        return [c for c in self.cases if c.effect.role != DESCRIPTIVE]
 
     @property
     def verdict(self) -> str:
-        return combine([c.effect.verdict for c in self.cases], self.fraction)
+        """The claim's verdict from its judged cases' adjusted verdicts; ``descriptive`` when every case
+        is descriptive and some case is testable."""
+        if self.cases and not self.judged:
+            return DESCRIPTIVE if any(c.effect.verdict != NOT_TESTABLE for c in self.cases) else NOT_TESTABLE
+        return combine([c.effect.verdict for c in self.judged], self.fraction)
 
     @property
     def tested(self) -> list[Case]:
-        return [c for c in self.cases if c.effect.verdict != "not testable"]
+        return [c for c in (self.judged or self.cases) if c.effect.verdict != NOT_TESTABLE]
 
     @property
     def lean(self) -> str:
@@ -104,8 +122,8 @@ class Claim:
 
     @property
     def headline(self) -> str:
-        """The verdict, with its lean when inconclusive."""
-        return f"{self.verdict} ({self.lean})" if self.verdict == INCONCLUSIVE else self.verdict
+        """The verdict, with its lean when inconclusive or descriptive."""
+        return f"{self.verdict} ({self.lean})" if self.verdict in (INCONCLUSIVE, DESCRIPTIVE) else self.verdict
 
     @property
     def missing(self) -> str:
@@ -124,6 +142,8 @@ class Claim:
         if len(self.cases) < 2 and n == len(self.cases):
             return ""
         verdicts = [c.effect.verdict for c in self.tested]
+        if self.verdict == DESCRIPTIVE:
+            return f"{n} descriptive cases (outside the report's family: shown, not judged)."
         return (f"{verdicts.count('supported')} of {n} tested cases supported, "
                 f"{verdicts.count('contradicted')} contradicted; the claim needs {needed(n, self.fraction)} "
                 f"supported" + (f" ({len(self.cases) - n} not testable)" if n < len(self.cases) else "") + ".")
@@ -154,18 +174,30 @@ def _conditions(rs: effects.Resampler) -> list[str]:
 
 def _ranks(points: Mapping[str, float], reps: Mapping[str, np.ndarray], digits: int = 1,
            higher_first: bool = True) -> str:
-    """"1 MLP 691.7 (P(first) 0.62); 2 GRU ..." from effects.ranking."""
-    return "; ".join(f"{rank} {label} {point:.{digits}f} (P(first) {p:.2f})"
+    """"1 MLP 691.7 (first in 62% of resamples); 2 GRU ..." from effects.ranking: the share is a bootstrap
+    frequency, not the probability that the item is best."""
+    return "; ".join(f"{rank} {label} {point:.{digits}f} (first in {100 * p:.0f}% of resamples)"
                      for label, rank, point, p in effects.ranking(points, reps, higher_first))
 
 
-def _cell_ranks(cells: Mapping[str, CellStat], digits: int = 1) -> str:
+Spec = dict[str, tuple[tuple, str]]
+"""label -> (cell key, statistic): the cells an effect is made of."""
+
+
+def _cell_ranks(rs: effects.Resampler, spec: Spec, digits: int = 1) -> str:
+    cells = {label: rs.stat(key, st) for label, (key, st) in spec.items()}
     return _ranks({k: c.point for k, c in cells.items()}, {k: c.seeds for k, c in cells.items()}, digits)
 
 
-def _matched(rs: effects.Resampler, env: str, encs: list[str], cond: str, statistic: str = "median"
-             ) -> dict[str, CellStat]:
-    return {encoder_label(e): rs.stat((env, e, cond, cond), statistic) for e in encs}
+def _matched(rs: effects.Resampler, env: str, encs: list[str], cond: str, statistic: str = "median") -> Spec:
+    return {encoder_label(e): ((env, e, cond, cond), statistic) for e in encs}
+
+
+def _measure(rs: effects.Resampler, spec: Spec, fn: Callable, what: str, null: float, claimed: str,
+             digits: int = 1, contrast: tuple[str, str] | None = None, interval: str = "percentile") -> Effect:
+    """The effect ``fn`` of the cells ``spec`` in the claims' bootstrap (:func:`recipes.measure`)."""
+    recipe = CellRecipe(tuple((label, key, st) for label, (key, st) in spec.items()), fn, contrast)
+    return measure(rs, recipe, what, null, claimed, digits, interval)
 
 
 def _skipped(envs: list[str], what: str) -> str:
@@ -187,13 +219,14 @@ def _best_cases(rs: effects.Resampler, target: str, cond: str, envs: list[str]) 
         if target not in encs or len(encs) < 2:
             skipped.append(env)
             continue
-        cells = _matched(rs, env, encs, cond)
+        spec = _matched(rs, env, encs, cond)
         t = encoder_label(target)
-        others = [k for k in cells if k != t]
-        strongest = max(others, key=lambda k: cells[k].point)
-        eff = effects.effect(cells, lambda v, t=t, others=others: v[t] - best_of([v[k] for k in others]),
-                             f"{t} median − best other's median ({strongest} on the points)", 0.0, ABOVE)
-        cases.append(Case(env, eff, _cell_ranks(cells)))
+        others = [k for k in spec if k != t]
+        strongest = max(others, key=lambda k: rs.stat(*spec[k]).point)
+        eff = _measure(rs, spec, lambda v, t=t, others=others: v[t] - best_of([v[k] for k in others]),
+                       f"{t} median − best other's median ({strongest} on the points)", 0.0, ABOVE,
+                       contrast=(t, strongest))
+        cases.append(Case(env, eff, _cell_ranks(rs, spec)))
     return cases, skipped
 
 
@@ -208,7 +241,7 @@ def check_transformer_best(rs: effects.Resampler, cond: str) -> Claim:
         "on some env.",
         tuple(cases), 1.0, QUOTE_TRANSFORMER,
         needs=f"runs of the Transformer and another encoder, trained and evaluated under {cond}, on one env",
-        detail=_skipped(skipped, "no Transformer or no other encoder").strip())
+        detail=_skipped(skipped, "no Transformer or no other encoder").strip(), key=KEY_TRANSFORMER, condition=cond)
 
 
 def check_mlp_full(rs: effects.Resampler) -> Claim:
@@ -221,7 +254,7 @@ def check_mlp_full(rs: effects.Resampler) -> Claim:
         f"on at least {OFTEN:.0%} of those envs. Not being beaten is not enough: the MLP has to be ahead.",
         tuple(cases), OFTEN, QUOTE_MLP_FULL,
         needs="runs of the MLP and another encoder trained and evaluated under none on one env",
-        detail=_skipped(skipped, "no MLP or no other encoder").strip())
+        detail=_skipped(skipped, "no MLP or no other encoder").strip(), key=KEY_MLP_FULL)
 
 
 def check_transformer_cheetah(rs: effects.Resampler) -> Claim:
@@ -233,7 +266,8 @@ def check_transformer_cheetah(rs: effects.Resampler) -> Claim:
         "on HalfCheetah (any version) under full observability, the effect is the Transformer's median minus "
         "the best other encoder's (per resample). The paper's 'competitive' others are not tested.",
         tuple(cases), 1.0, QUOTE_CHEETAH,
-        needs="runs of the Transformer and another encoder on HalfCheetah trained and evaluated under none")
+        needs="runs of the Transformer and another encoder on HalfCheetah trained and evaluated under none",
+        key=KEY_CHEETAH)
 
 
 def _retention_values(rs: effects.Resampler, env: str, enc: str, cond: str) -> tuple[float, np.ndarray]:
@@ -262,7 +296,8 @@ def check_all_lose(rs: effects.Resampler, cond: str) -> Claim:
         "when its interval lies below 1. Supported when every encoder loses; contradicted when one gains "
         "(interval above 1).",
         tuple(cases), 1.0, QUOTE_ALL_LOSE,
-        needs=f"an encoder trained and evaluated under none and under {cond} on one env")
+        needs=f"an encoder trained and evaluated under none and under {cond} on one env", key=KEY_ALL_LOSE,
+        condition=cond)
 
 
 def check_units(rs: effects.Resampler) -> Claim:
@@ -274,24 +309,31 @@ def check_units(rs: effects.Resampler) -> Claim:
             encs = _encoders(rs, env, cond)
             if "units" not in encs or len(encs) < 2:
                 continue
-            cells = _matched(rs, env, encs, cond)
-            others = [k for k in cells if k != "UniTS"]
-            eff = effects.effect(cells, lambda v, others=others: v["UniTS"] - middle_of([v[k] for k in others]),
-                                 "UniTS median − median of the other encoders' medians", 0.0, BELOW)
+            spec = _matched(rs, env, encs, cond)
+            others = [k for k in spec if k != "UniTS"]
+            eff = _measure(rs, spec, lambda v, others=others: v["UniTS"] - middle_of([v[k] for k in others]),
+                           "UniTS median − median of the other encoders' medians", 0.0, BELOW)
             where = "full" if cond == FULL else f"partial: {cond}"
-            cases.append(Case(f"{where}, {env}", eff, _cell_ranks(cells)))
+            cases.append(Case(f"{where}, {env}", eff, _cell_ranks(rs, spec)))
     return Claim(
         TITLE_UNITS,
         "per setting (full and each partial condition) and env with UniTS and another encoder, the effect is "
         "UniTS's median minus the median over the other encoders of their medians (per resample): below 0 = "
         "UniTS in the lower half of the field. Supported when so in every setting and env.",
-        tuple(cases), 1.0, QUOTE_UNITS, needs="runs of UniTS beside another encoder in one setting and env")
+        tuple(cases), 1.0, QUOTE_UNITS, needs="runs of UniTS beside another encoder in one setting and env",
+        key=KEY_UNITS)
 
 
-def _retention_cells(rs: effects.Resampler, enc: str, envs: list[str], cond: str) -> dict[str, CellStat]:
+def _retention_cells(enc: str, envs: list[str], cond: str) -> Spec:
     """``enc``'s partial and full cells on ``envs``, labelled "<Encoder> <env> <condition>"."""
     label = encoder_label(enc)
-    return {f"{label} {env} {c}": rs.stat((env, enc, c, c)) for env in envs for c in (cond, FULL)}
+    return {f"{label} {env} {c}": ((env, enc, c, c), "median") for env in envs for c in (cond, FULL)}
+
+
+def _values(rs: effects.Resampler, spec: Spec, fn: Callable) -> tuple[float, np.ndarray]:
+    """``fn`` of the cells' points and of their seed replicates (for ranks and definedness checks)."""
+    cells = {label: rs.stat(key, st) for label, (key, st) in spec.items()}
+    return effects.evaluate(cells, fn)[:2]
 
 
 def _mean_retention(enc: str, envs: list[str], cond: str) -> Callable:
@@ -312,23 +354,23 @@ def check_mlp_drop(rs: effects.Resampler, cond: str) -> Claim:
     envs_of = {e: [env for env in _envs(rs) if e in _both(rs, env, cond)]
                for e in encoder_order({k[1] for k in rs.keys()})}
     shared = {o: [env for env in envs if env in envs_of.get("mlp", [])] for o, envs in envs_of.items() if o != "mlp"}
-    cells: dict[str, CellStat] = {}
+    cells: Spec = {}
     gaps: dict[str, Callable] = {}
     undefined = []
     for other, envs in ((o, s) for o, s in shared.items() if s):
-        pair = {**_retention_cells(rs, "mlp", envs, cond), **_retention_cells(rs, other, envs, cond)}
+        pair = {**_retention_cells("mlp", envs, cond), **_retention_cells(other, envs, cond)}
         gap = _retention_gap(other, envs, cond)
-        if np.isnan(effects.evaluate(pair, gap)[1]).any():  # a full median not positive: ratio undefined
+        if np.isnan(_values(rs, pair, gap)[1]).any():  # a full median not positive: ratio undefined
             undefined.append(encoder_label(other))
             continue
         cells.update(pair)
         gaps[other] = gap
     cases = []
     if gaps:
-        eff = effects.effect(cells, lambda v: worst_of([g(v) for g in gaps.values()]),
-                             "lowest other's mean retention − MLP's (each over the envs it shares with the MLP)",
-                             0.0, ABOVE, digits=3)
-        means = {encoder_label(e): effects.evaluate(cells, _mean_retention(e, s, cond))
+        eff = _measure(rs, cells, lambda v: worst_of([g(v) for g in gaps.values()]),
+                       "lowest other's mean retention − MLP's (each over the envs it shares with the MLP)",
+                       0.0, ABOVE, digits=3)
+        means = {encoder_label(e): _values(rs, cells, _mean_retention(e, s, cond))
                  for e, s in [("mlp", sorted({env for o in gaps for env in shared[o]}, key=_envs(rs).index)),
                               *((o, shared[o]) for o in gaps)]}
         ranks = _ranks({k: m[0] for k, m in means.items()}, {k: m[1] for k, m in means.items()}, 3)
@@ -340,95 +382,38 @@ def check_mlp_drop(rs: effects.Resampler, cond: str) -> Claim:
         "the lowest taken in each resample); above 0 = the MLP drops most.",
         tuple(cases), 1.0, QUOTE_MLP_DROP,
         needs=f"the MLP and another encoder, each trained and evaluated under none and {cond}, on a shared env",
-        detail=f"Left out (a full-observability median not positive): {', '.join(undefined)}." if undefined else "")
-
-
-def check_tails(rs: effects.Resampler, cond: str, statistic: str) -> Claim:
-    """Per (env, latent-memory encoder, other paper encoder): latent's ``statistic`` (p10 or tail) minus
-    the other's, below 0, in at least OFTEN of the pairs."""
-    absolute = statistic == "p10"
-    name = "P10" if absolute else "P10 / median"
-    cases, undefined = [], []
-    for env in _envs(rs):
-        encs = _encoders(rs, env, cond)
-        cells = _matched(rs, env, encs, cond, statistic)
-        ranks = _cell_ranks(cells, 1 if absolute else 3)
-        for lat in [e for e in LATENT_MEMORY if e in encs]:
-            for other in [e for e in NON_LATENT if e in encs]:
-                a, b = encoder_label(lat), encoder_label(other)
-                eff = effects.effect({a: cells[a], b: cells[b]}, lambda v, a=a, b=b: v[a] - v[b],
-                                     f"{a} {name} − {b} {name}", 0.0, BELOW, digits=1 if absolute else 3)
-                if not absolute and eff.verdict == "not testable" and not eff.thin_cells:
-                    undefined.append(f"{env} {a} vs {b}")
-                cases.append(Case(f"{env}: {a} vs {b}", eff, ranks))
-    title = TITLE_TAILS_P10 if absolute else TITLE_TAILS_RATIO
-    what = ("P10 = the 10th percentile of the pooled episodes, in return units (how low the bad episodes "
-            "go, as the paper's violins show)" if absolute else
-            "tail ratio = P10 / median of the pooled episodes (how far the bad episodes fall below the "
-            "typical one; undefined when a median is not positive)")
-    return Claim(
-        title + _suffix(cond),
-        f"{what}. Per env, each latent-memory model (GRU, LRU, GTrXL) against each other paper model (MLP, "
-        f"Transformer, UniTS) present: the effect is the latent model's {name} minus the other's (per "
-        f"resample); below 0 = a heavier tail. 'More often' = supported in at least {OFTEN:.0%} of the pairs. "
-        "Absolute P10 and P10 / median are judged separately.",
-        tuple(cases), OFTEN, QUOTE_TAILS,
-        needs=f"a GRU, LRU or GTrXL beside an MLP, Transformer or UniTS, trained and evaluated under {cond}",
-        detail=f"Ratio undefined (a median not positive): {'; '.join(undefined)}." if undefined else "")
-
-
-def _env_retention(v: Mapping, env: str, cond: str):
-    """The retention on ``env`` from values labelled "<env> <condition>"."""
-    return ratio(v[f"{env} {cond}"], v[f"{env} {FULL}"])
-
-
-def check_ant_hardest(rs: effects.Resampler, cond: str) -> Claim:
-    """Per encoder: the lowest other env's retention minus Ant's, above 0, for at least OFTEN of them."""
-    cases = []
-    for enc in encoder_order({k[1] for k in rs.keys()}):
-        envs = [env for env in _envs(rs) if enc in _both(rs, env, cond)]
-        ants = [e for e in envs if _base(e) == HARDEST_ENV]
-        others = [e for e in envs if _base(e) != HARDEST_ENV]
-        if len(ants) != 1 or not others:
-            continue
-        cells = {f"{env} {c}": rs.stat((env, enc, c, c)) for env in envs for c in (cond, FULL)}
-
-        eff = effects.effect(cells, lambda v, ant=ants[0], others=others: worst_of(
-                                 [_env_retention(v, e, cond) - _env_retention(v, ant, cond) for e in others]),
-                             f"{encoder_label(enc)}: lowest other env's retention − Ant's", 0.0, ABOVE, digits=3)
-        values = {env: effects.evaluate(cells, lambda v, env=env: _env_retention(v, env, cond)) for env in envs}
-        ranks = _ranks({k: m[0] for k, m in values.items()}, {k: m[1] for k, m in values.items()}, 3,
-                       higher_first=False)
-        cases.append(Case(encoder_label(enc), eff, ranks))
-    return Claim(
-        TITLE_ANT + _suffix(cond),
-        "difficulty = the matched retention of the median (partial / full), which compares envs of different "
-        "return scales. Per encoder with a retention on Ant and on another env, the effect is the lowest other "
-        "env's retention minus Ant's (per resample); above 0 = Ant hardest. 'Most' = supported for at least "
-        f"{OFTEN:.0%} of those encoders. Ranks: 1 = lowest retention (hardest).",
-        tuple(cases), OFTEN, QUOTE_ANT,
-        needs=f"an encoder trained and evaluated under none and {cond} on Ant and on another env")
+        detail=f"Left out (a full-observability median not positive): {', '.join(undefined)}." if undefined else "",
+        key=KEY_MLP_DROP, condition=cond)
 
 
 def check_claims(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
-                 resampler: effects.Resampler | None = None) -> list[Claim]:
+                 resampler: effects.Resampler | None = None, plan: Plan | None = None, extra: bool = True,
+                 stability: bool = True) -> list[Claim]:
     """Every claim on the matched cells of ``eval_df`` (per-episode returns); those about partial
-    observability once per partial condition present. One bootstrap (``resampler``, built from
-    ``eval_df`` with ``n_resamples`` and ``seed`` when not given) serves every claim."""
+    observability once per partial condition present; with ``extra`` the report's own questions
+    (:mod:`sensorppo.analysis.claims_paired`) after them. One bootstrap (``resampler``, built from
+    ``eval_df`` with ``n_resamples`` and ``seed`` when not given) serves every claim, and one family
+    (``plan``, default Holm over every judged case) adjusts every case's p-value
+    (:func:`sensorppo.analysis.family.control`, with leave-one-seed-out ``stability``)."""
+    from sensorppo.analysis import claims_paired, family  # they build on this module
+    from sensorppo.analysis.claims_more import check_ant_hardest, check_tails
+
     rs = resampler or cell_resampler(eval_df, n_resamples, seed)
     conds = _conditions(rs)
     none = "runs trained and evaluated under a partial condition (any failure preset other than none)"
 
-    def per_condition(title: str, check: Callable[[str], Claim]) -> list[Claim]:
+    def per_condition(title: str, key: str, check: Callable[[str], Claim]) -> list[Claim]:
         return [check(c) for c in conds] or [Claim(title, "no agent trained and evaluated under a partial "
-                                                   "condition", needs=none)]
+                                                   "condition", needs=none, key=key)]
 
-    claims = per_condition(TITLE_TRANSFORMER, lambda c: check_transformer_best(rs, c))
+    claims = per_condition(TITLE_TRANSFORMER, KEY_TRANSFORMER, lambda c: check_transformer_best(rs, c))
     claims += [check_mlp_full(rs), check_transformer_cheetah(rs)]
-    claims += per_condition(TITLE_ALL_LOSE, lambda c: check_all_lose(rs, c))
+    claims += per_condition(TITLE_ALL_LOSE, KEY_ALL_LOSE, lambda c: check_all_lose(rs, c))
     claims.append(check_units(rs))
-    claims += per_condition(TITLE_MLP_DROP, lambda c: check_mlp_drop(rs, c))
-    claims += per_condition(TITLE_TAILS_P10, lambda c: check_tails(rs, c, "p10"))
-    claims += per_condition(TITLE_TAILS_RATIO, lambda c: check_tails(rs, c, "tail"))
-    claims += per_condition(TITLE_ANT, lambda c: check_ant_hardest(rs, c))
-    return claims
+    claims += per_condition(TITLE_MLP_DROP, KEY_MLP_DROP, lambda c: check_mlp_drop(rs, c))
+    claims += per_condition(TITLE_TAILS_P10, KEY_TAILS_P10, lambda c: check_tails(rs, c, "p10"))
+    claims += per_condition(TITLE_TAILS_RATIO, KEY_TAILS_RATIO, lambda c: check_tails(rs, c, "tail"))
+    claims += per_condition(TITLE_ANT, KEY_ANT, lambda c: check_ant_hardest(rs, c))
+    if extra:
+        claims += claims_paired.extra_claims(rs)
+    return family.control(claims, plan, stability=stability)

@@ -18,9 +18,8 @@
 
 from __future__ import annotations
 
-import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +43,7 @@ from sensorppo.analysis.traces import (
     write_video,
 )
 from sensorppo.checkpoint import LoadedRun, load_run
-from sensorppo.envs.pipeline import EnvPipeline, StepResult
+from sensorppo.envs.pipeline import EnvPipeline, NonFiniteError, StepResult
 from sensorppo.seeds import episode_failure_rng, eval_env_seed
 from sensorppo.util import atomic_write, utc_timestamp
 
@@ -54,6 +53,7 @@ EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "epis
 before it existed lack it and still load (the report reads it when present)."""
 EVAL_REQUIRED = EVAL_COLUMNS[:-1]
 EVAL_NUMERIC = ("seed", "episode", "return", "length", "availability")
+EVAL_INTEGERS = ("seed", "episode", "length")
 DEFAULT_EVAL_FAILURES = ("none", "paper")
 
 
@@ -101,9 +101,11 @@ class EvalPipeline(EnvPipeline):
         return super()._normalize_reward(rewards, terminated)
 
 
-def make_eval_pipeline(run: LoadedRun, eval_failure: str | EvalCondition, eval_seed: int) -> EvalPipeline:
+def make_eval_pipeline(run: LoadedRun, eval_failure: str | EvalCondition, eval_seed: int,
+                       nan_as_failure: bool = False) -> EvalPipeline:
     """Envs for evaluating ``run`` under ``eval_failure`` (a condition name or an :class:`EvalCondition`),
-    with its training statistics frozen."""
+    with its training statistics frozen; a non-finite reading is a failed sensor with ``nan_as_failure`` or
+    when the run trained so."""
     cfg = run.config
     cond = (eval_failure if isinstance(eval_failure, EvalCondition)
             else named_condition(cfg.failure_settings, eval_failure))  # the trained group layout carries over
@@ -115,7 +117,8 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str | EvalCondition, eval_s
     pipe = EvalPipeline(cfg.env_spec, seeds, cond.params, gamma=cfg.gamma, obs_clip=cfg.obs_clip,
                         reward_clip=cfg.reward_clip, append_mask=cfg.mask_appended,
                         failure_start=cond.settings.start, fast_env=cfg.fast_env,
-                        episode_failure_rng=episode_rng, unannounced=cond.unannounced)
+                        episode_failure_rng=episode_rng, unannounced=cond.unannounced,
+                        nan_as_failure=nan_as_failure or cfg.nan_as_failure)
     pipe.obs_rms.load_state_dict(run.obs_rms)
     pipe.frozen = True
     return pipe
@@ -148,6 +151,10 @@ def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: in
             action = agent.deterministic(mean.view(k, -1))
             action = action.masked_fill(idle.view(k, *([1] * (action.dim() - 1))), 0).cpu().numpy()
             res = pipe.step(action)
+            bad = [why for i, why in res.nonfinite.items() if i not in skip]
+            if bad:  # no junk rows: the reading is named (or counted as a failed sensor with nan_as_failure)
+                raise NonFiniteError(f"{bad[0]}; evaluate with --nan-as-failure to count non-finite readings "
+                                     "as failed sensors")
             if trace is not None:
                 trace.step(pipe, action, res)
             for i, ret, length in res.episodes:
@@ -174,6 +181,8 @@ def evaluate_run(
     video: bool = False,
     trust: bool = False,
     at: int | None = None,
+    env_imports: Sequence[str] = (),
+    nan_as_failure: bool = False,
 ) -> pd.DataFrame:
     """Evaluate a trained run under each failure condition; writes and returns the tidy eval table.
 
@@ -191,8 +200,15 @@ def evaluate_run(
     - ``trust``: admit the earlier formats' numpy types in a file of any format (never the full
       unpickler; docs/security.md);
     - ``at``: evaluate the model the run kept at that step (``--keep-models-at``) instead of model.pt; its
-      rows go to ``RUN_DIR/eval-at-STEP.csv`` (eval.csv's columns).
+      rows go to ``RUN_DIR/eval-at-STEP.csv`` (eval.csv's columns);
+    - ``env_imports``: modules the run's env needs imported, named by the caller: a run directory's record
+      alone never makes sensorppo import a module (docs/security.md);
+    - ``nan_as_failure``: a non-finite reading from the env counts as that sensor failing (always so for a
+      run trained with it); without it such a reading stops the evaluation with an error.
     """
+    from sensorppo.envs.custom import allow_env_imports
+
+    allow_env_imports(list(env_imports))
     run_dir = Path(run_dir)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -204,36 +220,60 @@ def evaluate_run(
         raise FileNotFoundError(f"{run_dir} is not a directory (a run directory written by sensorppo train)")
     with rundir.writing(run_dir, "evaluate", create=False):
         target = run_dir / rundir.eval_name(at)
-        old = existing_eval(target)  # checked before any episode is played
+        old, target = existing_eval(target)  # checked before any episode is played
         run = load_run(run_dir, which, device=device, trust=trust, at=at)
-        table, labels = _evaluate(run, names, episodes, eval_seed, sweep_availability, fault_matrix, trace, video)
-        if old is not None:
-            table = pd.concat([old[~old.eval_failure.isin(labels)], table], ignore_index=True)
-        atomic_write(target, lambda tmp: table.to_csv(tmp, index=False))
-    return table
+        done: list[pd.DataFrame] = []
+        merged = old
+
+        def write(label: str, rows: pd.DataFrame) -> None:
+            # Each finished condition is on disk at once: a kill loses at most the condition in progress.
+            nonlocal merged
+            done.append(rows)
+            merged = pd.concat(done, ignore_index=True)
+            if old is not None:
+                merged = pd.concat([old[~old.eval_failure.isin(merged.eval_failure.unique())], merged],
+                                   ignore_index=True)
+            table = merged
+            atomic_write(target, lambda tmp: table.to_csv(tmp, index=False))
+
+        _evaluate(run, names, episodes, eval_seed, sweep_availability, fault_matrix, trace, video,
+                  on_condition=write, nan_as_failure=nan_as_failure)
+    return merged
 
 
-def existing_eval(path: Path) -> pd.DataFrame | None:
-    """The rows of an existing eval.csv, or None; a damaged file is moved aside (with a warning) first.
+def existing_eval(path: Path) -> tuple[pd.DataFrame | None, Path]:
+    """The rows of an existing evaluation table (or None) and the file this evaluation writes to.
 
-    Damaged: unreadable (binary, torn), empty, lacking a column, or holding a cell that is not a number.
-    The file is kept as ``eval.csv.damaged-<UTC time>`` beside it, never deleted.
+    Damaged: unreadable (binary, torn), empty, lacking a column, a missing cell, a non-integer seed, episode
+    or length, a non-finite return, or no final newline (a write cut short). A damaged file is never
+    rewritten: it stays as it is, this evaluation's rows go to ``<name>.new-<UTC time>`` beside it, and a
+    warning says so (repair or remove the damaged file, then rename the new one).
     """
     if not path.exists():
-        return None
-    table, problem = rundir.read_table(path, EVAL_REQUIRED, EVAL_NUMERIC, allow_empty=("availability",))
+        return None, path
+    table, problem = read_eval_table(path)
     if problem is None:
-        return table
-    backup = path.with_name(f"{path.name}.damaged-{utc_timestamp().replace(':', '')}")
-    os.replace(path, backup)
-    warnings.warn(f"{problem}; moved it aside to {backup.name} (its rows are kept there); the new episodes go "
-                  f"to a fresh {path.name}", RuntimeWarning, stacklevel=3)
-    return None
+        return table, path
+    fresh = path.with_name(f"{path.name}.new-{utc_timestamp().replace(':', '')}")
+    warnings.warn(f"{problem}; left it as it is (a damaged file is never rewritten); this evaluation's rows go "
+                  f"to {fresh.name} beside it", RuntimeWarning, stacklevel=3)
+    return None, fresh
+
+
+def read_eval_table(path: Path) -> tuple[pd.DataFrame | None, str | None]:
+    """An evaluation table (eval.csv, eval-at-STEP.csv) checked cell by cell: ``(table, None)`` or
+    ``(None, why)`` naming the file, row and column of the damage."""
+    return rundir.read_table(path, EVAL_REQUIRED, EVAL_NUMERIC, allow_empty=("availability",),
+                             integers=EVAL_INTEGERS, nan_ok=())
 
 
 def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, sweep_availability: Sequence[float],
-              fault_matrix: bool, trace: bool, video: bool) -> tuple[pd.DataFrame, list[str]]:
-    """Play every condition's episodes; the tidy table of this evaluation's rows and the conditions' labels."""
+              fault_matrix: bool, trace: bool, video: bool,
+              on_condition: Callable[[str, pd.DataFrame], None] | None = None,
+              nan_as_failure: bool = False) -> tuple[pd.DataFrame, list[str]]:
+    """Play every condition's episodes; the tidy table of this evaluation's rows and the conditions' labels.
+
+    ``on_condition(label, rows)`` is called as each condition finishes (evaluate writes it at once)."""
     run_dir = run.run_dir
     cfg = run.config
     conditions = _conditions(run, names, sweep_availability, fault_matrix)
@@ -249,7 +289,7 @@ def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, s
     rows = []
     for cond in conditions:
         recorder = TraceRecorder(traced) if trace else None
-        pipe = make_eval_pipeline(run, cond, eval_seed)
+        pipe = make_eval_pipeline(run, cond, eval_seed, nan_as_failure)
         try:
             per_seed = run_episodes(run, pipe, episodes, skip=skip, trace=recorder)
             groups = pipe.group_index
@@ -257,13 +297,17 @@ def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, s
             pipe.close()
         if recorder is not None:
             _save_trace(run, cond, recorder, groups, eval_seed, video)
+        mine = []
         for i, (seed, eps) in enumerate(zip(cfg.seeds, per_seed, strict=True)):
             if i in skip:
                 continue
             for j, (ret, length) in enumerate(eps):
-                rows.append({"env": cfg.env, "encoder": cfg.encoder, "train_failure": cfg.failure,
+                mine.append({"env": cfg.env, "encoder": cfg.encoder, "train_failure": cfg.failure,
                              "eval_failure": cond.label, "seed": seed, "episode": j, "return": ret,
                              "length": length, "availability": cond.availability})
+        rows += mine
+        if on_condition is not None:
+            on_condition(cond.label, pd.DataFrame(mine, columns=EVAL_COLUMNS))
     return pd.DataFrame(rows, columns=EVAL_COLUMNS), [c.label for c in conditions]
 
 

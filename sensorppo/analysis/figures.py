@@ -88,9 +88,11 @@ def violin_figure(
 
     ``train_failure=None`` shows each agent under the condition it was trained in (eval_failure ==
     train_failure); a name shows the agents trained under that condition, evaluated under every
-    condition. Black markers: pooled median with its 95% percentile bootstrap CI, read from ``summary``
-    (columns env, encoder, train_failure, eval_failure, median, median_low, median_high) when given,
-    computed with :func:`sensorppo.analysis.stats.median_ci_pooled` otherwise.
+    condition. Black markers: the median with its 95% stratified bootstrap interval over seeds (seeds are
+    the unit of replication; the pooled-episode interval is too narrow when seeds differ), read from
+    ``summary`` (columns env, encoder, train_failure, eval_failure, median, median_strat_low,
+    median_strat_high) when given, computed with
+    :func:`sensorppo.analysis.stats.stratified_bootstrap_ci` otherwise.
     """
     _require(eval_df, ["env", "encoder", "train_failure", "eval_failure", "seed", "return"], "eval table")
     if train_failure is None:
@@ -152,9 +154,10 @@ def _median_ci(rows: pd.DataFrame, summary, n_resamples: int, seed: int) -> tupl
         hit = summary[np.logical_and.reduce([summary[k] == first[k] for k in keys])]
         if len(hit):
             first_hit = hit.iloc[0]
-            return float(first_hit["median"]), float(first_hit["median_low"]), float(first_hit["median_high"])
+            return (float(first_hit["median"]), float(first_hit["median_strat_low"]),
+                    float(first_hit["median_strat_high"]))
     groups = [g["return"].to_numpy(float) for _, g in rows.groupby(_seed_key(rows))]
-    est = stats.median_ci_pooled(groups, n_resamples=n_resamples, seed=seed)
+    est = stats.stratified_bootstrap_ci(groups, n_resamples=n_resamples, seed=seed)
     return est.estimate, est.low, est.high
 
 

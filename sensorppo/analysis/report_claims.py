@@ -16,21 +16,34 @@ import pandas as pd
 
 from sensorppo.analysis.claims import Claim
 from sensorppo.analysis.effects import DETECTABLE_METHOD, Effect
-from sensorppo.analysis.verdicts import ABOVE, CONTRADICTED, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED
+from sensorppo.analysis.verdicts import (
+    ABOVE,
+    CONTRADICTED,
+    DECISIVE_SEEDS,
+    DESCRIPTIVE,
+    INCONCLUSIVE,
+    NOT_TESTABLE,
+    SUPPORTED,
+)
 from sensorppo.util import counted
 
 # The paper's design (Section 5): 1M steps per agent, 8 seeds, 4 MuJoCo envs.
 PAPER_STEPS, PAPER_SEEDS, PAPER_ENVS = 1_000_000, 8, 4
 
 INTRO = (
-    "Each claim is checked through its own effect (a difference or ratio of cell statistics), computed in "
-    "each resample of one stratified bootstrap over seeds (seeds are the unit of replication; each cell's "
-    "seeds drawn with replacement). Verdicts: supported = the effect's 95% interval lies on the claimed "
-    "side of the null (0 for a difference, 1 for a ratio); contradicted = on the other side; inconclusive "
-    "= it contains the null (the estimate and its lean are shown); not testable = the data cannot say "
-    "(which runs would is said). Detectable effect: " + DETECTABLE_METHOD + ". The pooled-episode interval "
-    "treats episodes as independent (the paper's statistic): shown beside, never judged. See "
-    "docs/statistics.md."
+    "Each claim is checked through its own effect (a difference or ratio of cell statistics, or a per-seed "
+    "paired contrast summarised over seeds), computed in each resample of one stratified bootstrap over seeds "
+    "(seeds are the unit of replication; each cell's seeds drawn with replacement). Each case has a raw "
+    "two-sided p-value from that bootstrap (BCa's for the tail cases, whose percentile intervals under-cover) "
+    "and a p-value adjusted across the report's family of cases (the correction is named below). Verdicts: "
+    "supported = adjusted p < α with the effect on the claimed side of the null (0 for a difference, 1 for "
+    "a ratio), and at least {seeds} seeds in every cell; contradicted = the same on the other side; "
+    "inconclusive = otherwise (the estimate and its lean are shown, and why it decides nothing); not testable "
+    "= the data cannot say (which runs would is said); descriptive = outside the family, shown, not judged. "
+    "The interval shown is the unadjusted 95% one. Beside each case: the exact seed-permutation test (all "
+    "splits when few enough, Monte Carlo with its standard error otherwise), leave-one-seed-out stability of "
+    "each decisive verdict, the detectable effect (" + DETECTABLE_METHOD + "), and the pooled-episode interval "
+    "(episodes treated as independent, the paper's statistic: never judged). See docs/statistics.md."
 )
 
 
@@ -99,54 +112,104 @@ def _cells(e: Effect) -> str:
                      else f"{label} {counted(n, 'seed')}, {counted(m, 'episode')}" for label, n, m in e.cells)
 
 
+def p_text(p: float, resolution: float = float("nan")) -> str:
+    """A p-value as printed: three significant digits; zero (no resample reached the null) as "< 1/B"
+    with B the number of resamples when known."""
+    if not math.isfinite(p):
+        return ""
+    if p == 0:
+        return f"< {resolution:.2g}" if math.isfinite(resolution) else "0"
+    return f"{p:.3g}"
+
+
+def _interval_label(e: Effect) -> str:
+    return "BCa 95%" if e.interval == "BCa" else "percentile 95%"
+
+
 def reading(e: Effect) -> str:
-    """One sentence on an effect's verdict, naming the effect, its interval and what was detectable."""
+    """One sentence on an effect's verdict, naming the effect, its interval, its p-values and, when it
+    decides nothing, why."""
     side = f"{'above' if e.claimed == ABOVE else 'below'} {e.null:g}"
-    head = f"{e.what} = {_interval(e, e.low, e.high)}"
+    head = f"{e.what} = {_interval(e, e.low, e.high)} ({_interval_label(e)}, unadjusted)"
+    ps = f"raw p {p_text(e.p, e.resolution)}" + (f", adjusted p {p_text(e.p_adjusted, e.resolution)}"
+                                                 if math.isfinite(e.p_adjusted) else "")
     v = e.verdict
     if v == SUPPORTED:
-        return f"Supported: {head}, the interval {side} as claimed."
+        return f"Supported: {head}; {ps} < α = {e.alpha:g}, on the claimed side ({side})."
     if v == CONTRADICTED:
-        return f"Contradicted: {head}, the interval on the other side of {e.null:g} (claimed: {side})."
+        return f"Contradicted: {head}; {ps} < α = {e.alpha:g}, on the other side of {e.null:g} (claimed: {side})."
     if v == NOT_TESTABLE:
         thin = e.thin_cells
         return (f"Not testable: {', '.join(thin)} {'has' if len(thin) == 1 else 'have'} one seed; a second seed "
                 "in each would make it testable." if thin else
                 f"Not testable: {e.what} is undefined (a median not positive).")
     toward = (e.estimate > e.null) == (e.claimed == ABOVE)
-    size = abs(e.estimate - e.null)
-    why = (f"the estimate is within what these runs can detect ({_detectable(e)} at 80% power): they cannot "
-           f"tell it from {e.null:g}; more seeds would" if size < e.detectable else
-           f"the estimate exceeds the detectable effect ({_detectable(e)}) but the resamples are skewed")
-    return (f"Inconclusive, leans {'toward' if toward else 'against'} the claim: {head} contains {e.null:g} "
-            f"(claimed: {side}); {why}.")
+    lean_ = f"leans {'toward' if toward else 'against'} the claim"
+    if v == DESCRIPTIVE:
+        return f"Descriptive (outside the family: not judged), {lean_}: {head}; {ps}."
+    if e.min_seeds < e.decisive_seeds:
+        fewest = ", ".join(f"{label} {n}" for label, n, _ in e.cells if n < e.decisive_seeds)
+        why = (f"fewer than {e.decisive_seeds} seeds in {fewest}: an interval over so few seeds covers less than "
+               "its nominal 95%, so the effect is shown and decides nothing")
+    elif math.isfinite(e.p_adjusted) and e.p < e.alpha <= e.p_adjusted:
+        why = (f"the raw p is below α = {e.alpha:g}, the adjusted one is not: the effect does not survive the "
+               "family's correction")
+    elif abs(e.estimate - e.null) < e.detectable:
+        why = (f"the estimate is within what these runs can detect ({_detectable(e)} at 80% power): they cannot "
+               f"tell it from {e.null:g}; more seeds might")
+    else:
+        why = f"the estimate exceeds the detectable effect ({_detectable(e)}) but the resamples reach the null"
+    return f"Inconclusive, {lean_}: {head}; {ps}; {why}."
+
+
+def _permutation(e: Effect) -> str:
+    return e.permutation.format() if e.permutation is not None else ""
+
+
+def _stability(e: Effect) -> str:
+    return e.stability.format() if e.stability is not None else ""
 
 
 def evidence(claim: Claim) -> pd.DataFrame:
-    """One row per case: effect and interval, verdict, detectable effect, pooled-episode interval, ranks,
-    seeds × episodes per seed of each cell."""
+    """One row per case: effect and interval, raw and adjusted p, verdict, permutation test,
+    leave-one-seed-out, detectable effect, pooled-episode interval, ranks, seeds × episodes per seed."""
     return pd.DataFrame([{
-        "case": c.name, "effect [95% CI], seeds resampled": _interval(c.effect, c.effect.low, c.effect.high),
-        "verdict": c.effect.verdict, "detectable (80% power)": _detectable(c.effect),
+        "case": c.name, "effect [95% CI, unadjusted]": _interval(c.effect, c.effect.low, c.effect.high)
+        + (" (BCa)" if c.effect.interval == "BCa" else ""),
+        "raw p": p_text(c.effect.p, c.effect.resolution),
+        "adjusted p": p_text(c.effect.p_adjusted, c.effect.resolution), "verdict": c.effect.verdict,
+        "permutation p": _permutation(c.effect), "leave one seed out": _stability(c.effect),
+        "detectable (80% power)": _detectable(c.effect),
         "pooled episodes [95% CI], episodes as independent": _interval(c.effect, c.effect.pooled_low,
                                                                        c.effect.pooled_high)
-        + f" ({c.effect.pooled_verdict})",
-        "ranks (P(first))": c.ranks, "seeds × episodes": _cells(c.effect)} for c in claim.cases])
+        + (f" ({c.effect.pooled_verdict})" if math.isfinite(c.effect.pooled_low) else ""),
+        "ranks (first in % of resamples)": c.ranks, "seeds × episodes": _cells(c.effect)} for c in claim.cases])
 
 
 def claims_table(claims: Sequence[Claim]) -> pd.DataFrame:
     """The claims as data: one row per case (one row for a claim without cases), with the claim's and
-    the case's verdicts, the effect, its intervals, the detectable effect and the cells."""
+    the case's verdicts, the effect, its intervals, raw and adjusted p, role in the family, the
+    permutation test, leave-one-seed-out stability, the detectable effect and the cells."""
     rows = []
     for cl in claims:
-        base = {"claim": cl.title, "claim_verdict": cl.verdict, "lean": cl.lean if cl.verdict == INCONCLUSIVE
-                else "", "needs": cl.missing if cl.verdict == NOT_TESTABLE else ""}
+        base = {"claim": cl.title, "key": cl.key, "condition": cl.condition, "claim_verdict": cl.verdict,
+                "lean": cl.lean if cl.verdict in (INCONCLUSIVE, DESCRIPTIVE) else "",
+                "needs": cl.missing if cl.verdict == NOT_TESTABLE else ""}
         if not cl.cases:
             rows.append(base)
         for c in cl.cases:
             e = c.effect
-            rows.append({**base, "case": c.name, "verdict": e.verdict, "effect": e.what, "estimate": e.estimate,
-                         "low": e.low, "high": e.high, "null": e.null, "claimed": e.claimed,
+            perm = e.permutation
+            rows.append({**base, "case": c.name, "verdict": e.verdict, "raw_verdict": e.raw_verdict, "role": e.role,
+                         "effect": e.what, "estimate": e.estimate, "low": e.low, "high": e.high,
+                         "interval": e.interval, "percentile_low": e.percentile_low,
+                         "percentile_high": e.percentile_high, "null": e.null, "claimed": e.claimed, "p": e.p,
+                         "p_adjusted": e.p_adjusted, "alpha": e.alpha, "min_seeds": e.min_seeds,
+                         "permutation_p": perm.p if perm else float("nan"),
+                         "permutation_exact": perm.exact if perm else "", "permutation_n": perm.n if perm else "",
+                         "permutation_se": perm.se if perm else float("nan"),
+                         "stability": _stability(e), "survives_leave_one_out": (e.stability.survives
+                                                                                 if e.stability else ""),
                          "detectable": e.detectable, "pooled_low": e.pooled_low, "pooled_high": e.pooled_high,
                          "pooled_verdict": e.pooled_verdict, "cells": _cells(e), "ranks": c.ranks})
     return pd.DataFrame(rows)
@@ -159,20 +222,27 @@ def summary_view(claims: Sequence[Claim]) -> pd.DataFrame:
         for i, c in enumerate(cl.cases or [None]):
             row = {"claim": cl.title if i == 0 else "", "verdict": cl.headline if i == 0 else ""}
             if c is None:
-                row.update({"case": "", "effect [95% CI]": f"needs {cl.needs}", "detectable": "",
-                            "pooled episodes [95% CI]": ""})
+                row.update({"case": "", "effect [95% CI]": f"needs {cl.needs}", "raw p": "", "adjusted p": "",
+                            "leave one seed out": "", "detectable": ""})
             else:
                 e = c.effect
                 row.update({"case": f"{c.name}: {e.verdict}", "effect [95% CI]": f"{e.what} = "
-                            + _interval(e, e.low, e.high), "detectable": _detectable(e),
-                            "pooled episodes [95% CI]": _interval(e, e.pooled_low, e.pooled_high)})
+                            + _interval(e, e.low, e.high) + (" (BCa)" if e.interval == "BCa" else ""),
+                            "raw p": p_text(e.p, e.resolution), "adjusted p": p_text(e.p_adjusted, e.resolution),
+                            "leave one seed out": e.stability.short() if e.stability else "",
+                            "detectable": _detectable(e)})
             rows.append(row)
     return pd.DataFrame(rows)
 
 
-def claim_sections(claims: Sequence[Claim]) -> list[tuple[str, Any]]:
-    """The claims section: the rules, the summary table, then each claim with its evidence."""
-    out: list[tuple[str, Any]] = [("p", INTRO), ("table", summary_view(claims))]
+def claim_sections(claims: Sequence[Claim], correction: str = "",
+                   decisive_seeds: int = DECISIVE_SEEDS) -> list[tuple[str, Any]]:
+    """The claims section: the rules and the correction, the summary table, then each claim with its
+    evidence."""
+    out: list[tuple[str, Any]] = [("p", INTRO.format(seeds=decisive_seeds))]
+    if correction:
+        out.append(("p", f"Correction: {correction}."))
+    out.append(("table", summary_view(claims)))
     for cl in claims:
         out.append(("h3", f"{cl.title}: {cl.headline}"))
         if cl.quote:

@@ -29,7 +29,7 @@ StatisticName = Literal["median", "iqm", "mean", "p10", "tail"]
 # request only.
 STATISTICS: tuple[str, ...] = ("median", "iqm", "mean")
 TAIL_QUANTILE = 0.1
-_LABELS = {"median": "median", "iqm": "IQM", "mean": "mean", "p10": "P10 (10th percentile)",
+_LABELS = {"median": "median", "iqm": "IQM of pooled episodes", "mean": "mean", "p10": "P10 (10th percentile)",
            "tail": "tail ratio (P10 / median)"}
 DEFAULT_RESAMPLES = 10_000
 # Bootstrap replicates are evaluated in batches so that memory stays bounded for large tables.

@@ -8,29 +8,24 @@ the definitions.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pandas as pd
 
-from sensorppo.analysis import effects, stats
-from sensorppo.analysis.conditions import split_unannounced
+from sensorppo.analysis import effects, inference, stats
 from sensorppo.analysis.names import FULL, condition_order, encoder_label, encoder_order, env_order
-from sensorppo.analysis.verdicts import ABOVE, BELOW
+from sensorppo.analysis.recipes import CellRecipe, SeedRecipe, measure
+from sensorppo.analysis.verdicts import BELOW
 
 CELL = ["env", "encoder", "train_failure", "eval_failure"]
 # One trained policy: the same key found in two run directories would pool one seed twice.
 AGENT_SEED = ["env", "encoder", "train_failure", "seed"]
 RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
-                     "n_seeds_partial", "n_seeds_full"]
-MASK_INPUT_COLUMNS = ["env", "encoder", "trained", "condition", "announced", "retention_announced",
-                      "retention_unannounced", "estimate", "low", "high", "detectable", "verdict",
-                      "seeds_hiding_helped", "n_seeds"]
-MASK_INPUT_METHOD = ("retention unannounced − retention announced (both over the same full-observability cell), "
-                     "stratified bootstrap over seeds, paired (the same agents in both), percentile 95%; verdict "
-                     "against 0 for 'hiding the failures raises the return'")
+                     "n_seeds_partial", "n_seeds_full", "per_seed_median", "per_seed_low", "per_seed_high"]
 RETENTION_METHOD = ("retention of median (partial / full), stratified bootstrap over seeds (each cell's seeds "
                     "drawn with replacement; cells of the same seeds drawn alike, i.e. paired), percentile 95%")
+PER_SEED_RETENTION_METHOD = ("median over seeds of each seed's own retention (its median under the condition / "
+                             "under none; the same agents, so defined per seed), bootstrap over seeds, percentile "
+                             "95%")
 
 
 def partial_conditions(df: pd.DataFrame) -> list[str]:
@@ -83,9 +78,10 @@ def cell_resampler(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0
 
 
 def evaluation_summary(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) -> pd.DataFrame:
-    """Per env x encoder x train condition x eval condition: pooled median CI, stratified median, IQM,
-    mean and tail-ratio (P10 / median) CIs, seeds and episodes. Method labels are in the ``*_method``
-    columns."""
+    """Per env x encoder x train condition x eval condition: pooled median CI, stratified median, IQM of
+    the pooled episodes, mean and tail-ratio (P10 / median) CIs, rliable's IQM of run scores (``iqm_runs``:
+    each seed's mean return) with its stratified bootstrap CI, seeds and episodes. Method labels are in the
+    ``*_method`` columns."""
     rows = []
     for key, cell in eval_df.groupby(CELL, sort=False):
         groups = seed_groups(cell)
@@ -100,8 +96,10 @@ def evaluation_summary(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int
                 row[name] = est.estimate
             row.update({f"{prefix}_low": est.low, f"{prefix}_high": est.high, f"{prefix}_method": est.method})
         tail = stats.stratified_bootstrap_ci(groups, "tail", n_resamples=n_resamples, seed=seed)
+        runs = inference.iqm_of_runs(groups, n_resamples=n_resamples, seed=seed)
         row.update(tail=tail.estimate, tail_low=tail.low, tail_high=tail.high, tail_method=tail.method,
-                   n_seeds=pooled.n_seeds, n_episodes=pooled.n_episodes)
+                   iqm_runs=runs[0], iqm_runs_low=runs[1], iqm_runs_high=runs[2],
+                   iqm_runs_method=inference.IQM_RUNS_METHOD, n_seeds=pooled.n_seeds, n_episodes=pooled.n_episodes)
         rows.append(row)
     return sort_rows(pd.DataFrame(rows))
 
@@ -121,12 +119,20 @@ def retention_effect(rs: effects.Resampler, env: str, encoder: str, trained: str
     """Retention of the median, partial / full, of ``encoder`` on ``env``: the partial cell trained under
     ``trained`` and evaluated under ``cond``, the full cell trained and evaluated under none. Judged
     against 1, the claim of a loss being below it."""
-    cells = {f"{encoder_label(encoder)} {'partial' if trained == cond else 'full-trained'} ({cond})":
-             rs.stat((env, encoder, trained, cond)),
-             f"{encoder_label(encoder)} full": rs.stat((env, encoder, FULL, FULL))}
-    part, full = cells
-    return effects.effect(cells, lambda v: effects.ratio(v[part], v[full]),
-                          f"retention of {encoder_label(encoder)}'s median ({cond} / none)", 1.0, BELOW, digits=3)
+    part = f"{encoder_label(encoder)} {'partial' if trained == cond else 'full-trained'} ({cond})"
+    full = f"{encoder_label(encoder)} full"
+    recipe = CellRecipe(((part, (env, encoder, trained, cond), "median"), (full, (env, encoder, FULL, FULL), "median")),
+                        lambda v: effects.ratio(v[part], v[full]), contrast=(part, full))
+    return measure(rs, recipe, f"retention of {encoder_label(encoder)}'s median ({cond} / none)", 1.0, BELOW, digits=3)
+
+
+def per_seed_retention(rs: effects.Resampler, env: str, encoder: str, cond: str) -> effects.Effect:
+    """The median over seeds of each seed's retention (median under ``cond`` / median under none) for the
+    agents of ``encoder`` trained under none, with its interval from the seeds' one draw."""
+    recipe = SeedRecipe(((cond, (env, encoder, FULL, cond)), (FULL, (env, encoder, FULL, FULL))),
+                        lambda v: effects.ratio(v[cond], v[FULL]))
+    return measure(rs, recipe, f"median over seeds of {encoder_label(encoder)}'s per-seed retention ({cond} / none)",
+                   1.0, BELOW, digits=3)
 
 
 def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
@@ -154,81 +160,15 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
                 if (env, enc, train_cond, cond) not in rs:
                     continue
                 e = retention_effect(rs, env, enc, train_cond, cond)
+                # The same agents under both: each seed has its own retention (different agents do not).
+                per_seed = per_seed_retention(rs, env, enc, cond) if trained == "full" else None
                 rows.append({"env": env, "encoder": enc, "condition": cond, "trained": trained,
                              "estimate": e.estimate, "low": e.low, "high": e.high, "method": RETENTION_METHOD,
-                             "n_seeds_partial": e.cells[0][1], "n_seeds_full": e.cells[1][1]})
+                             "n_seeds_partial": e.cells[0][1], "n_seeds_full": e.cells[1][1],
+                             "per_seed_median": per_seed.estimate if per_seed else np.nan,
+                             "per_seed_low": per_seed.low if per_seed else np.nan,
+                             "per_seed_high": per_seed.high if per_seed else np.nan})
     return sort_rows(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
-
-
-@dataclass(frozen=True)
-class RetentionDifference:
-    """Retention under one condition minus under a baseline, for the same agents (see
-    :func:`paired_retention_difference`)."""
-
-    effect: effects.Effect
-    retention: float
-    retention_baseline: float
-    seeds_higher: int
-    n_seeds: int
-
-
-def paired_retention_difference(rs: effects.Resampler, eval_df: pd.DataFrame, agents: tuple[str, str, str],
-                                condition: str, baseline: str, what: str) -> RetentionDifference:
-    """Retention under ``condition`` minus retention under ``baseline`` for one (env, encoder, trained) set
-    of agents, both divided by the same full cell, in one stratified bootstrap; the effect is judged
-    against 0, claimed above. ``seeds_higher`` counts the seeds whose own median is higher under
-    ``condition`` (``eval_df`` holds those agents' episodes, with a ``run`` column)."""
-    env, enc, trained = agents
-    cells = {"condition": rs.stat((env, enc, trained, condition)),
-             "baseline": rs.stat((env, enc, trained, baseline)),
-             "full": rs.stat((env, enc, FULL, FULL))}
-    e = effects.effect(cells, lambda v: effects.ratio(v["condition"], v["full"])
-                       - effects.ratio(v["baseline"], v["full"]), what, 0.0, ABOVE, digits=3)
-    mine = eval_df[(eval_df["env"] == env) & (eval_df["encoder"] == enc) & (eval_df["train_failure"] == trained)]
-    per_seed = (mine[mine["eval_failure"].isin([condition, baseline])]
-                .groupby(["run", "seed", "eval_failure"])["return"].median().unstack().dropna())
-    full_point = cells["full"].point
-    return RetentionDifference(effect=e, retention=float(effects.ratio(cells["condition"].point, full_point)),
-                               retention_baseline=float(effects.ratio(cells["baseline"].point, full_point)),
-                               seeds_higher=int((per_seed[condition] > per_seed[baseline]).sum()),
-                               n_seeds=len(per_seed))
-
-
-def mask_input_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
-                     resampler: effects.Resampler | None = None) -> pd.DataFrame:
-    """Announced against unannounced: for agents evaluated under a condition with the mask bits shown and
-    under the same condition with the bits fed as all ones (``X+unannounced``), the difference of their
-    retentions, unannounced − announced, per env x encoder x training condition x condition.
-
-    Both retentions divide by the same full cell (trained and evaluated under none), so the difference is
-    the return the announcement costs or buys, in units of full-observability return. Above 0 the agents do
-    better when told nothing failed: the 0 bits themselves hurt them (for agents trained under none, inputs
-    they never saw in training). Below 0 they use the bits. The verdict is judged against 0 for "hiding
-    the failures raises the return" (:func:`sensorppo.analysis.verdicts.judge`); ``seeds_hiding_helped``
-    counts the seeds whose own median is higher unannounced (the same policy under both).
-    """
-    rs = resampler or cell_resampler(eval_df, n_resamples, seed)
-    rows = []
-    for (env, enc, trained), g in eval_df.groupby(["env", "encoder", "train_failure"], sort=False):
-        if (env, enc, FULL, FULL) not in rs:
-            continue
-        labels = set(g["eval_failure"])
-        for cond in condition_order(labels):
-            try:
-                announced, unannounced = split_unannounced(str(cond))
-            except ValueError:
-                continue
-            if not unannounced or announced not in labels:
-                continue
-            d = paired_retention_difference(rs, g, (env, enc, trained), cond, announced,
-                                            f"{encoder_label(enc)}: retention {cond} − retention {announced}")
-            e = d.effect
-            rows.append({"env": env, "encoder": enc, "trained": trained, "condition": cond, "announced": announced,
-                         "retention_announced": d.retention_baseline, "retention_unannounced": d.retention,
-                         "estimate": e.estimate, "low": e.low, "high": e.high, "detectable": e.detectable,
-                         "verdict": e.verdict, "seeds_hiding_helped": d.seeds_higher, "n_seeds": d.n_seeds})
-    df = pd.DataFrame(rows, columns=MASK_INPUT_COLUMNS)
-    return sort_rows(df.rename(columns={"trained": "train_failure"})).rename(columns={"train_failure": "trained"})
 
 
 def probability_of_improvement_table(eval_df: pd.DataFrame, summary: pd.DataFrame, n_resamples: int = 2000,

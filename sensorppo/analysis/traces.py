@@ -34,6 +34,7 @@ import numpy as np
 
 from sensorppo.envs.custom import EnvSpec, make_gym_env, resolve_env
 from sensorppo.rundir import TRACES
+from sensorppo.util import atomic_write, make_dir
 
 TRACE_DIR = TRACES
 TRACE_ARRAYS = ("mask", "raw", "features", "seen", "actions", "rewards", "groups")
@@ -102,11 +103,14 @@ def trace_path(run_dir: str | Path, condition: str, suffix: str = ".npz") -> Pat
 def save_trace(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:
     """Write one trace (arrays plus scalar metadata: condition, env, encoder, seed, ...) as ``.npz``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(path.parent)
     scalars = {k: np.asarray(v) for k, v in meta.items()}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays, **scalars)
-    os.replace(tmp, path)  # a reader never sees half a file
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: savez adds no suffix
+            np.savez_compressed(f, **arrays, **scalars)
+
+    atomic_write(path, write)  # a reader never sees half a file; never through a link
     return path
 
 

@@ -7,9 +7,10 @@ Shared by the command line (:mod:`sensorppo.bound.cli`) and the run-based estima
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
 from sensorppo.failure.settings import OVERRIDE_NAMES
 
@@ -70,6 +71,10 @@ class BoundArgs:
     """Print JSON instead of the readable summary."""
     run: str | None = None
     """Estimate the constants from the trained run in this directory (Markov policies only: MLP)."""
+    env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
+                           tyro.conf.UseAppendAction] = ()
+    """With --run: a module the run's env needs imported; a run directory never makes sensorppo import a
+    module by itself, so name each one you trust (give the flag once per module)."""
     which: Literal["final", "last"] = "final"
     """With --run: the final model or the last checkpoint."""
     device: str = "cpu"

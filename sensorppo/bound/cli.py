@@ -121,6 +121,9 @@ def run_bound(args: BoundArgs) -> dict[str, Any]:
     """Evaluate the bound as the arguments ask and return every term (and the sweep rows with --sweep)."""
     _check_args(args)
     if args.run is not None:
+        from sensorppo.envs.custom import allow_env_imports
+
+        allow_env_imports(args.env_imports)  # the user's own; the run's record alone imports nothing
         return bound_from_run(args.run, args)
     return _bound_from_given(args)
 

@@ -33,6 +33,10 @@ class ExportArgs:
     """final (model.pt) or last (the latest checkpoint, for unfinished runs)."""
     at: int | None = None
     """Export the model the run kept at this step (train --keep-models-at) instead of model.pt."""
+    env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
+                           tyro.conf.UseAppendAction] = ()
+    """Module the run's env needs imported (one that registers it): a run directory never makes sensorppo
+    import a module by itself, so name each one you trust (give the flag once per module)."""
     verify: bool = True
     """Run the exported model against the policy on 200 random steps and print the largest difference."""
     force: bool = False
@@ -57,7 +61,8 @@ def main_export(a: ExportArgs) -> int:
     import sensorppo
     from sensorppo.deploy.export import PolicyStep, compare_with_policy, export_policy, load_exported
 
-    policy = sensorppo.load(a.run_dir, seed=a.seed, which=a.which, trust=a.trust_checkpoint, at=a.at)
+    policy = sensorppo.load(a.run_dir, seed=a.seed, which=a.which, trust=a.trust_checkpoint, at=a.at,
+                            env_imports=a.env_imports)
     path = export_policy(policy, a.out, a.format, value=a.value, force=a.force)
     step = PolicyStep(policy, with_value=a.value)
     print(f"wrote {Path(path).resolve()} ({a.format}): {policy.env_id} {policy.encoder}, seed {policy.seed}")

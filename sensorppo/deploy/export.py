@@ -12,7 +12,10 @@ dynamic:
 Inside, exactly what :meth:`sensorppo.policy.Policy.act` does: normalize with this seed's frozen statistics
 in float64, cast to float32, clip to ``±obs_clip``, replace failed features by 0 (unless the run trained
 under a fault mode other than zero: then they are shown as observed), append the mask (when the run did),
-reset the memory of streams that start an episode, one encoder step, the heads.
+reset the memory of streams that start an episode, one encoder step, the heads. For a run trained with
+``nan_as_failure`` a non-finite reading counts as a failed sensor (its mask bit 0), as in ``Policy.act``. A
+sensor's delay or sample period is part of the sensor model, not of the policy: the step takes the readings
+as the sensors deliver them and adds no delay of its own.
 
 Both formats are traced (``torch.jit.trace``; ONNX through torch's TorchScript-based exporter,
 ``dynamo=False``). The encoders branch in Python on data (whether any stream resets at a step, whether a
@@ -29,7 +32,6 @@ import contextlib
 import copy
 import json
 import math
-import os
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -42,6 +44,7 @@ from sensorppo import rundir
 from sensorppo.deploy.steps import export_step, forward_only_autograd_functions
 from sensorppo.envs.custom import record_fields
 from sensorppo.policy import Policy
+from sensorppo.util import atomic_write
 
 FORMATS = ("onnx", "torchscript")
 OPSET = 17  # LayerNormalization is an ONNX op from opset 17 on
@@ -66,6 +69,7 @@ class PolicyStep(nn.Module):
         self.obs_clip = policy.obs_clip
         self.append_mask = policy.append_mask
         self.zero_failed = policy.zero_failed
+        self.nan_as_failure = bool(getattr(policy, "nan_as_failure", False))
         # Which failed features read 0 (all, for the paper's model; some, with fault modes per group).
         self.register_buffer("zeroed", torch.from_numpy(np.asarray(policy.zeroed_features, dtype=bool).copy()))
         self.some_zeroed = bool(np.asarray(policy.zeroed_features).any())
@@ -92,6 +96,11 @@ class PolicyStep(nn.Module):
 
     def forward(self, obs: Tensor, mask: Tensor, episode_start: Tensor, *states: Tensor) -> tuple[Tensor, ...]:
         # The pipeline's arithmetic: float64 normalization, float32 cast, clip, failed features -> 0, mask appended.
+        if self.nan_as_failure:
+            # x - x is 0 exactly for a finite x (NaN for NaN and inf): plain arithmetic every exporter takes.
+            finite = (obs - obs) == 0
+            mask = mask * finite.to(mask.dtype)
+            obs = torch.where(finite, obs, self.obs_mean.to(obs.dtype))
         norm = ((obs.to(torch.float64) - self.obs_mean) / self.obs_std).to(torch.float32)
         norm = norm.clamp(-self.obs_clip, self.obs_clip)
         mask = mask.to(torch.float32)
@@ -208,6 +217,8 @@ def metadata(policy: Policy, step: PolicyStep, fmt: str) -> dict[str, str]:
                  "not clipped to the action space"),
         # An env of the user's own: what makes it (only when set, so other exports keep their keys).
         **{key: json.dumps(value) for key, value in record_fields(policy.env_spec).items()},
+        # Likewise only when set: a non-finite reading counts as a failed sensor.
+        **({"nan_as_failure": "True"} if step.nan_as_failure else {}),
     }
 
 
@@ -237,12 +248,8 @@ def export_policy(policy: Policy, out: str | Path, fmt: str = "onnx", value: boo
     out.parent.mkdir(parents=True, exist_ok=True)
     inside = rundir.is_run_dir(out.parent)
     with rundir.locked(out.parent, "export") if inside else contextlib.nullcontext():
-        tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-        try:
-            _write(policy, tmp, fmt, value)
-            os.replace(tmp, out)  # a reader never sees half a model
-        finally:
-            tmp.unlink(missing_ok=True)
+        # A reader never sees half a model; the temporary file is created exclusively, never through a link.
+        atomic_write(out, lambda tmp: _write(policy, tmp, fmt, value))
     return out
 
 

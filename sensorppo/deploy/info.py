@@ -22,11 +22,41 @@ RECENT_EPISODES = 10
 """Training episodes per seed averaged into "recent return" (the progress line's window)."""
 
 
-def _read_csv(path: Path) -> list[dict[str, str]]:
+MAX_CSV_BYTES = 2**30
+"""The largest record info reads (bounded before reading)."""
+
+
+def _read_csv(path: Path, columns: tuple[str, ...]) -> list[dict[str, str]]:
+    """The rows of a run's CSV record; a file too large, without ``columns`` or with short rows is one error
+    naming it (a damaged record is reported, never guessed at)."""
     if not path.exists():
         return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
+    if path.stat().st_size > MAX_CSV_BYTES:
+        raise rundir.RunDirError(f"{path} is {path.stat().st_size:,} bytes, over the bound of {MAX_CSV_BYTES:,}")
+    with path.open(newline="", encoding="utf-8-sig", errors="replace") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in columns if c not in (reader.fieldnames or [])]
+        if missing:
+            raise rundir.RunDirError(f"{path} lacks the columns {missing}: damaged, or not written by sensorppo")
+        rows = []
+        for line, row in enumerate(reader, start=2):
+            if None in row.values() or None in row:  # a short row (missing cells) or a long one
+                raise rundir.RunDirError(f"{path} line {line}: the row's cells do not match the header's "
+                                         f"{len(reader.fieldnames or [])} columns: the file is damaged")
+            rows.append(row)
+    return rows
+
+
+def _int(text: str, path: Path, column: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise rundir.RunDirError(f"{path}: column {column!r} holds {printable(text)!r}, not an integer") from None
+
+
+def printable(text: Any) -> str:
+    """``text`` with control characters (terminal escapes included) shown escaped: safe to print."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
 
 
 def _float(text: str | None) -> float:
@@ -36,10 +66,10 @@ def _float(text: str | None) -> float:
         return math.nan
 
 
-def _recent_returns(rows: list[dict[str, str]], seeds: list[int]) -> dict[str, dict[str, Any]]:
+def _recent_returns(rows: list[dict[str, str]], seeds: list[int], path: Path) -> dict[str, dict[str, Any]]:
     per_seed: dict[int, list[float]] = {s: [] for s in seeds}
     for row in rows:
-        seed = int(row["seed"])
+        seed = _int(row["seed"], path, "seed")
         if seed in per_seed:
             per_seed[seed].append(_float(row["return"]))
     out = {}
@@ -50,11 +80,12 @@ def _recent_returns(rows: list[dict[str, str]], seeds: list[int]) -> dict[str, d
     return out
 
 
-def _evaluation(rows: list[dict[str, str]]) -> dict[str, dict[str, Any]]:
+def _evaluation(rows: list[dict[str, str]], path: Path) -> dict[str, dict[str, Any]]:
     """Per evaluation condition: episodes, seeds, pooled median and mean, and each seed's mean."""
     by_cond: dict[str, dict[int, list[float]]] = {}
     for row in rows:
-        by_cond.setdefault(row["eval_failure"], {}).setdefault(int(row["seed"]), []).append(_float(row["return"]))
+        seed = _int(row["seed"], path, "seed")
+        by_cond.setdefault(printable(row["eval_failure"]), {}).setdefault(seed, []).append(_float(row["return"]))
     out = {}
     for cond, per_seed in by_cond.items():
         pooled = [r for rs in per_seed.values() for r in rs]
@@ -75,8 +106,8 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
     status = rundir.read_status(run_dir)  # torn or wrong-typed: one line naming the file and the key
     steps_done = status.get("global_step")
     if steps_done is None:  # a run killed before its first status write: the metrics tell
-        metrics = _read_csv(run_dir / rundir.METRICS)
-        steps_done = int(metrics[-1]["global_step"]) if metrics else 0
+        metrics = _read_csv(run_dir / rundir.METRICS, ("global_step",))
+        steps_done = _int(metrics[-1]["global_step"], run_dir / rundir.METRICS, "global_step") if metrics else 0
     info: dict[str, Any] = {
         "run_dir": str(run_dir), "env": cfg.env, **record_fields(cfg.env_spec), "action_space": cfg.action_space,
         "encoder": cfg.encoder,
@@ -86,11 +117,13 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
         "steps_done": int(steps_done), "total_steps": cfg.total_steps,
         "iteration": status.get("iteration"), "num_iterations": cfg.num_iterations,
         "updated": status.get("updated"), "error": status.get("error"),
-        "failed_seeds": {str(s): why for s, why in (status.get("failed_seeds") or {}).items()},
+        "failed_seeds": {str(s): printable(why) for s, why in (status.get("failed_seeds") or {}).items()},
         "checkpoints": [name for name in (rundir.MODEL, f"{rundir.CHECKPOINTS}/{rundir.LAST}")
                         if (run_dir / name).exists()],
-        "training_returns": _recent_returns(_read_csv(run_dir / rundir.EPISODES), cfg.seeds),
-        "evaluation": _evaluation(_read_csv(run_dir / rundir.EVAL)),
+        "training_returns": _recent_returns(_read_csv(run_dir / rundir.EPISODES, ("seed", "return")), cfg.seeds,
+                                            run_dir / rundir.EPISODES),
+        "evaluation": _evaluation(_read_csv(run_dir / rundir.EVAL, ("eval_failure", "seed", "return")),
+                                  run_dir / rundir.EVAL),
     }
     return info
 
@@ -113,7 +146,7 @@ def format_info(info: dict[str, Any]) -> str:
         f"checkpoints: {', '.join(info['checkpoints']) or 'none'}",
     ]
     if info["error"]:
-        lines.append(f"error: {info['error']}")
+        lines.append(f"error: {printable(info['error'])}")
     rets = info["training_returns"]
     lines.append(f"recent training return (mean of each seed's last {RECENT_EPISODES} episodes): " + ", ".join(
         f"seed {s} {_fmt(r['recent_mean'])}" + (f" ({r['recent_episodes']} ep.)"
@@ -128,4 +161,5 @@ def format_info(info: dict[str, Any]) -> str:
         lines.append("evaluation: none (no eval.csv; sensorppo evaluate RUN_DIR writes it)")
     failed = info["failed_seeds"]
     lines.append("failed seeds: " + ("; ".join(f"{s} ({why})" for s, why in failed.items()) if failed else "none"))
-    return "\n".join(lines)
+    # Everything shown came from the run's files: no control character (a terminal escape) reaches the screen.
+    return "\n".join(printable(line) for line in lines)

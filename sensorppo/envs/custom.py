@@ -11,6 +11,11 @@ An env is named in one of two ways, everywhere sensorppo takes one (train, evalu
 A run records the three in its config.json (``env``, ``env_imports``, ``env_kwargs``), and every command
 that makes the run's env again does the same imports with the same arguments (:class:`EnvSpec`).
 The modules must be importable where the env is made (installed, or their folder on ``PYTHONPATH``).
+
+A record never makes sensorppo import a module: importing runs the module's code, and a run directory may
+come from anyone. A module is imported only once the user has named it in this process
+(:func:`allow_env_imports`: ``--env-import MODULE`` or ``MODULE:ENV_ID`` on the command line, a config built in
+Python, ``env_imports=`` in the policy API); a recorded one that was not named is refused with the flag to add.
 """
 
 from __future__ import annotations
@@ -130,6 +135,47 @@ def _short(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+_ALLOWED_IMPORTS: set[str] = set()
+"""Modules the user named in this process (see the module docstring)."""
+
+
+class EnvImportRefused(ValueError):
+    """An env needs a module the user has not named: sensorppo does not import it on a record's word."""
+
+
+def allow_env_imports(names: Sequence[str] | str | None) -> None:
+    """Let this process import ``names`` (modules the user named, or the ``MODULE`` of a ``MODULE:ENV_ID``)."""
+    if names is None:
+        return
+    for name in [names] if isinstance(names, str) else names:
+        if _module_name_ok(name):
+            _ALLOWED_IMPORTS.add(name)
+
+
+def allow_spec(spec: str | EnvSpec) -> None:
+    """Allow what ``spec`` imports: for a spec the user gave (flags, a grid spec, a config made in Python)."""
+    spec = EnvSpec.of(spec)
+    allow_env_imports(spec.imports)
+    allow_env_imports(spec.module)
+
+
+def needed_imports(spec: str | EnvSpec) -> list[str]:
+    """The modules making ``spec`` imports: its ``imports``, then the ``MODULE`` of ``MODULE:ENV_ID``."""
+    spec = EnvSpec.of(spec)
+    return [*spec.imports, *([spec.module] if spec.module else [])]
+
+
+def check_imports_named(spec: str | EnvSpec, import_flag: str = "--env-import") -> None:
+    """:class:`EnvImportRefused` when ``spec`` would import a module the user has not named in this process."""
+    missing = [m for m in needed_imports(spec) if m not in _ALLOWED_IMPORTS]
+    if missing:
+        flags = " ".join(f"{import_flag} {m}" for m in missing)
+        raise EnvImportRefused(
+            f"env {EnvSpec.of(spec).id}: the run records that its env needs the module(s) {', '.join(missing)}; "
+            f"sensorppo does not import a module because a file says so (importing runs its code). If you trust "
+            f"it, add {flags} (Python: env_imports={missing!r})")
+
+
 def import_env_module(name: str, how: str) -> None:
     """Import ``name`` (``how`` says who asked: a flag or the env id); its failure is one line naming it."""
     try:
@@ -146,6 +192,7 @@ def resolve_env(env: str | EnvSpec, import_flag: str = "--env-import") -> str:
     """Do ``env``'s imports and return the registered id to make; an id still unknown is an error listing
     close matches and how to register it (``import_flag``: how the caller's user names imports)."""
     spec = EnvSpec.of(env)
+    check_imports_named(spec, import_flag)
     for name in spec.imports:
         import_env_module(name, f"{import_flag} {name}")
     if spec.module is not None:
@@ -194,5 +241,6 @@ def record_fields(spec: EnvSpec) -> dict[str, Any]:
     return out
 
 
-__all__ = ["EnvSpec", "check_env_names", "check_kwargs", "import_env_module", "make_gym_env", "parse_env_kwargs",
-           "record_fields", "resolve_env", "unknown_env_message"]
+__all__ = ["EnvImportRefused", "EnvSpec", "allow_env_imports", "allow_spec", "check_env_names",
+           "check_imports_named", "check_kwargs", "import_env_module", "make_gym_env", "needed_imports",
+           "parse_env_kwargs", "record_fields", "resolve_env", "unknown_env_message"]

@@ -4,6 +4,12 @@ Pickling a gymnasium env rebuilds it from its constructor arguments (``EzPickle`
 so the state is captured explicitly: the full MuJoCo integration state (``mj_getState`` with
 ``mjSTATE_INTEGRATION``, which includes the solver warm start), the env's ``np_random`` generator, the
 ``TimeLimit`` step counter, and for non-MuJoCo envs the numpy/scalar attributes of the base env.
+
+A MuJoCo snapshot also holds ``data.xpos`` as the last step left it. ``mj_step`` leaves the derived
+fields one substep behind the state, and ``mj_forward`` at restore would recompute them at the state
+itself; Ant-v4 reads the torso's ``xpos`` before stepping (its forward reward), so without the stored
+copy the first reward after a restore would differ in the last bits. Snapshots that predate the field
+restore as before.
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ def snapshot_env(env: gym.Env) -> dict[str, Any]:
         state = np.empty(mujoco.mj_stateSize(base.model, spec))
         mujoco.mj_getState(base.model, base.data, state, spec)
         snap["mujoco"] = state
+        snap["mujoco_xpos"] = base.data.xpos.copy()
     else:
         snap["attrs"] = {
             k: copy.deepcopy(v)
@@ -73,6 +80,12 @@ def restore_env(env: gym.Env, snap: dict[str, Any]) -> None:
 
         mujoco.mj_setState(base.model, base.data, snap["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(base.model, base.data)
+        if "mujoco_xpos" in snap:
+            xpos = np.asarray(snap["mujoco_xpos"])
+            if xpos.shape != base.data.xpos.shape or xpos.dtype != np.float64:
+                raise ValueError(f"snapshot xpos has shape {xpos.shape} and dtype {xpos.dtype}; this env's is "
+                                 f"{base.data.xpos.shape} float64")
+            base.data.xpos[:] = xpos  # the derived positions the last step left, read before the next one
     else:
         for k, v in snap["attrs"].items():
             if _data_attribute(base, k):

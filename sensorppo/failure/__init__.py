@@ -1,4 +1,4 @@
-"""Two-layer Markov sensor-failure model, its simulation, fault modes and a gymnasium wrapper."""
+"""Two-layer Markov sensor-failure model, its simulation, fault modes, sensor timing and a gymnasium wrapper."""
 
 from sensorppo.failure.condition_file import ConditionFile, read_condition_file
 from sensorppo.failure.faults import FaultModel, FaultSpec
@@ -6,6 +6,7 @@ from sensorppo.failure.model import FailureParams
 from sensorppo.failure.presets import BASELINES, PRESETS, get_preset, preset_names, resolve_failure
 from sensorppo.failure.process import MaskProcess, failure_rng
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, apply_mask, parse_condition
+from sensorppo.failure.timing import SensorTiming
 from sensorppo.failure.wrapper import SensorFailure
 
 __all__ = [
@@ -20,6 +21,7 @@ __all__ = [
     "FaultSpec",
     "MaskProcess",
     "SensorFailure",
+    "SensorTiming",
     "failure_rng",
     "get_preset",
     "parse_condition",

@@ -4,7 +4,10 @@ model with per-feature values (a condition file), so the table stays readable an
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from typing import Any
+
+from sensorppo.failure.model import FailureParams
 
 
 def _short(value: Any) -> Any:
@@ -24,4 +27,14 @@ def describe_json(info: dict[str, Any]) -> str:
     return "{\n" + ",\n".join(lines) + "\n}"
 
 
-__all__ = ["describe_json"]
+def check_file_against_env(params: FailureParams, env: str | None, env_size: Callable[[], int]) -> int:
+    """The number of sensors a condition file describes; with ``env`` (``--env``) it must be the env's
+    observation size ``env_size()``, else one error naming both."""
+    assert params.dim is not None  # a file lists its sensors
+    if env is not None and (size := env_size()) != params.dim:
+        raise ValueError(f"failure condition {params.label} describes {params.dim} sensors, but {env}'s "
+                         f"observation has {size} features; give a file with one sensor per feature")
+    return params.dim
+
+
+__all__ = ["check_file_against_env", "describe_json"]

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sensorppo.failure.faults import FaultSpec
+from sensorppo.failure.timing import INSTANT, SensorTiming, timing_forms
 
 if TYPE_CHECKING:
     from sensorppo.failure.model import FailureParams
@@ -64,6 +65,35 @@ def normalise_faults(entries: Any, n: int) -> tuple[tuple[int, FaultSpec], ...]:
             raise TypeError(f"group_faults: group {j} needs a FaultSpec, got {spec!r}")
         out[j] = spec
     return tuple(sorted(out.items()))
+
+
+def normalise_timing(entries: Any, n: int | None) -> tuple[tuple[int, SensorTiming], ...]:
+    """``((feature, SensorTiming), ...)`` sorted by feature, each once and in range; instant ones dropped."""
+    out: dict[int, SensorTiming] = {}
+    try:
+        pairs = [(int(i), spec) for i, spec in entries]
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"timing must be a sequence of (feature, SensorTiming) pairs, got {entries!r}") from err
+    for i, spec in pairs:
+        if i < 0 or (n is not None and i >= n):
+            raise ValueError(f"timing: feature {i} is out of range (0..{'?' if n is None else n - 1})")
+        if i in out:
+            raise ValueError(f"timing: feature {i} is given twice")
+        if not isinstance(spec, SensorTiming):
+            raise TypeError(f"timing: feature {i} needs a SensorTiming, got {spec!r}")
+        if not spec.instant:
+            out[i] = spec
+    return tuple(sorted(out.items()))
+
+
+def sensor_timings(params: FailureParams, obs_dim: int) -> list[SensorTiming]:
+    """Each feature's :class:`SensorTiming`, a list of length ``obs_dim``."""
+    out = [INSTANT] * obs_dim
+    for i, spec in params.timing:
+        if i >= obs_dim:
+            raise ValueError(f"timing names feature {i}, but the observation has {obs_dim} features")
+        out[i] = spec
+    return out
 
 
 def sensor_arrays(params: FailureParams, obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -132,6 +162,7 @@ def per_feature(params: FailureParams, obs_dim: int) -> list[dict[str, Any]]:
     feature has pi_x = 0 and no outages to speak of)."""
     hidden = set(params.hidden)
     groups = params.group_index(obs_dim)
+    timings = sensor_timings(params, obs_dim)
     rows = []
     for i, (model, g) in enumerate(zip(feature_models(params, obs_dim), groups, strict=True)):
         row: dict[str, Any] = {"feature": i}
@@ -140,6 +171,10 @@ def per_feature(params: FailureParams, obs_dim: int) -> list[dict[str, Any]]:
         row["group"] = params.group_names[g] if params.group_names else int(g)
         row.update({k: getattr(model, k) for k in PER_FEATURE_FORMS})
         row["fault"] = model.fault.kind
+        if params.timing:  # every row gets the columns, so the table stays rectangular
+            timing = timings[i]
+            row.update({k: getattr(timing, k) for k in ("delay", "delay_max", "period", "phase", "stale_mask")})
+            row.update(timing_forms(timing))
         if i in hidden:
             row.update(hidden=True, pi_x=0.0)
         rows.append(row)
@@ -149,12 +184,17 @@ def per_feature(params: FailureParams, obs_dim: int) -> list[dict[str, Any]]:
 def describe_features(params: FailureParams, obs_dim: int | None) -> dict[str, Any]:
     """What :meth:`FailureParams.describe` adds for a model with names, per-feature rates or per-group
     faults: the per-feature closed forms, and how the scalars and the mixing times are to be read."""
-    if not (params.heterogeneous or params.names or params.group_faults):
+    if not (params.heterogeneous or params.names or params.group_faults or params.timing):
         return {}
     d = obs_dim if obs_dim is not None else params.dim
     out: dict[str, Any] = {}
     if params.label:
         out["source"] = params.label
+    if params.timing:
+        out["timing_note"] = ("delay and period change which reading a sensor reports, not when it fails: the "
+                              "closed forms of the chains hold as they are; per_feature gives each sensor's "
+                              "mean_age and max_age (steps from taking a reading to reporting it, steady state) "
+                              "and fresh_rate (the share of steps that bring a new reading)")
     if params.heterogeneous:
         out["scalar_note"] = ("sensors or groups have rates of their own: p_fail .. p_group_recover above are "
                               "the shared defaults, pi_z .. mean_outage_feature the means over the observed "
@@ -187,5 +227,5 @@ def failure_probabilities(params: FailureParams) -> list[float]:
 
 
 __all__ = ["PER_FEATURE_FORMS", "RATE_NAMES", "describe_features", "feature_mean", "feature_models",
-           "failure_probabilities", "group_arrays", "group_fault", "normalise_faults", "normalise_rates", "per_feature",
-           "scale_failures", "sensor_arrays", "stationary_up"]
+           "failure_probabilities", "group_arrays", "group_fault", "normalise_faults", "normalise_rates",
+           "normalise_timing", "per_feature", "scale_failures", "sensor_arrays", "sensor_timings", "stationary_up"]

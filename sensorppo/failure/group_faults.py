@@ -13,7 +13,7 @@ those paths are exactly what they were), this one otherwise.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,23 +31,30 @@ class GroupFaultModel(FaultModel):
                  fill_value: float = 0.0) -> None:
         specs = list(specs)
         needs_rng = any(s.needs_rng for s in specs)
+        self.specs = specs  # before the base class, which asks :attr:`samples`
         # The base class keeps the arrays and generators; its spec is one that draws iff any column does.
         base = next((s for s in specs if s.needs_rng), specs[0])
         super().__init__(base, n, len(specs), rngs, fill_value)
-        self.specs = specs
         self._needs_rng = needs_rng
         columns: dict[FaultSpec, list[int]] = {}
         for i, spec in enumerate(specs):
             columns.setdefault(spec, []).append(i)
         self._columns = {s: np.asarray(c, dtype=np.int64) for s, c in columns.items()}
 
+    @property
+    def samples(self) -> bool:
+        """Whether some column's mode is ``sample``."""
+        return any(s.kind == "sample" for s in self.specs)
+
     def readings(self, features: np.ndarray, mask: np.ndarray,
-                 rows: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+                 rows: Sequence[int] | np.ndarray | None = None, dist: tuple[Any, Any] | None = None) -> np.ndarray:
         """Readings ``[len(rows), d]`` of faulty sensors, each column by its own mode (see FaultModel)."""
         idx = np.arange(self.n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
         f = np.asarray(features, dtype=np.float64).reshape(len(idx), self.d)
         down = np.asarray(mask).reshape(len(idx), self.d) <= 0
         normals = self._normals(idx) if self._needs_rng else None
+        # The healthy distribution of every column (the running estimate is kept for all alike).
+        healthy = self.distribution(idx, f, down, dist) if self.samples else None
         out = np.full_like(f, self.fill_value)
         for spec, cols in self._columns.items():
             cell = np.ix_(idx, cols)
@@ -59,6 +66,9 @@ class GroupFaultModel(FaultModel):
             elif spec.kind == "noise":
                 assert normals is not None
                 out[:, cols] = fc + spec.scale * normals[:, cols]
+            elif spec.kind == "sample":
+                assert normals is not None and healthy is not None
+                out[:, cols] = healthy[0][:, cols] + healthy[1][:, cols] * normals[:, cols]
             elif spec.kind == "drift":
                 if spec.drift_kind == "walk":
                     assert normals is not None

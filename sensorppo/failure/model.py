@@ -29,6 +29,7 @@ import numpy as np
 from sensorppo.failure import features, mixing
 from sensorppo.failure.faults import FaultSpec
 from sensorppo.failure.mixing import two_state_pi as _two_state_pi
+from sensorppo.failure.timing import SensorTiming
 
 GroupsSpec = int | tuple[tuple[int, ...], ...]
 
@@ -54,7 +55,9 @@ class FailureParams:
     lists ``(feature, p_fail, p_recover)`` exceptions to the shared sensor pair, ``group_rates`` lists
     ``(group, p_group_fail, p_group_recover)``, ``group_faults`` lists ``(group, FaultSpec)``. Such a model
     needs its number of features (explicit groups or ``names``); its scalar closed forms are the means of
-    the per-feature ones over the observed features (:meth:`per_feature` lists them). ``names`` and
+    the per-feature ones over the observed features (:meth:`per_feature` lists them). ``timing`` lists
+    ``(feature, SensorTiming)`` for delayed or slow sensors (:mod:`sensorppo.failure.timing`); it changes
+    what a sensor reports, not when it fails, so no closed form of the chains. ``names`` and
     ``group_names`` label features and groups; ``label`` says where the model came from (a file), for
     messages.
     """
@@ -69,6 +72,7 @@ class FailureParams:
     sensor_rates: tuple[tuple[int, float, float], ...] = ()
     group_rates: tuple[tuple[int, float, float], ...] = ()
     group_faults: tuple[tuple[int, FaultSpec], ...] = ()
+    timing: tuple[tuple[int, SensorTiming], ...] = ()
     names: tuple[str, ...] = ()
     group_names: tuple[str, ...] = ()
     label: str = field(default="", compare=False)
@@ -132,6 +136,7 @@ class FailureParams:
         object.__setattr__(self, "group_rates",
                            features.normalise_rates(self.group_rates, self.n_groups, "group_rates"))
         object.__setattr__(self, "group_faults", features.normalise_faults(self.group_faults, self.n_groups))
+        object.__setattr__(self, "timing", features.normalise_timing(self.timing, dim))
 
     def _check_hidden_and_fault(self) -> None:
         try:
@@ -171,6 +176,10 @@ class FailureParams:
     def sensor_arrays(self, obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
         """Each feature's sensor-chain (p_fail, p_recover), arrays of length ``obs_dim``."""
         return features.sensor_arrays(self, obs_dim)
+
+    def sensor_timings(self, obs_dim: int) -> list[SensorTiming]:
+        """Each feature's timing (instant unless ``timing`` names it), a list of length ``obs_dim``."""
+        return features.sensor_timings(self, obs_dim)
 
     def group_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """Each group's (p_group_fail, p_group_recover), arrays of length G."""

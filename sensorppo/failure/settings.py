@@ -7,8 +7,8 @@ The override names are the dataclass's chain fields; :data:`OVERRIDE_NAMES` is d
 setting is one new field here (plus its flat twin in ``TrainConfig``, which a test keeps in step).
 
 A *failure condition* is ``PRESET[+MODIFIER...]`` (:func:`parse_condition`): a preset name, then at most one
-fault modifier (``hold``, ``noise``, ``drift``) and the visibility modifier ``hidden`` (the 0/1 mask is not
-appended), e.g. ``paper``, ``paper+hold``, ``paper+drift+hidden``. Conditions are accepted wherever a preset
+fault modifier (``hold``, ``noise``, ``drift``, ``sample``) and the visibility modifier ``hidden`` (the 0/1
+mask is not appended), e.g. ``paper``, ``paper+hold``, ``paper+drift+hidden``. Conditions are accepted wherever a preset
 name is: ``TrainConfig.failure``, ``sensorppo evaluate --failure``, grid specs, the wrapper's ``preset``.
 The preset may be a condition file, a path ending in ``.toml`` (:mod:`sensorppo.failure.condition_file`):
 its content is read once into :attr:`FailureSettings.file` and travels with the settings from then on.
@@ -102,7 +102,8 @@ class FailureSettings:
 
     preset: str = "paper"
     """Failure condition: a preset (none, paper, fast-individual, fast-group, mixed, slow-recovery,
-    iid-dropout, flicker, velocity-only, position-only), optionally with +hold, +noise, +drift, +hidden."""
+    iid-dropout, flicker, velocity-only, position-only), optionally with +hold, +noise, +drift, +sample,
+    +hidden."""
     p_fail: float | None = None
     """Override the preset's per-sensor failure probability."""
     p_recover: float | None = None
@@ -119,9 +120,10 @@ class FailureSettings:
     env: str | None = field(default=None, compare=False)
     """Env id, for the presets defined by an env's observation layout (velocity-only, position-only).
     Context, not part of the setting: it takes no part in comparisons."""
-    fault: Literal["zero", "hold", "noise", "drift"] = "zero"
+    fault: Literal["zero", "hold", "noise", "drift", "sample"] = "zero"
     """What a faulty sensor reports: zero (0), hold (its last healthy reading), noise (reading plus
-    Gaussian noise of scale fault_scale), drift (reading plus a bias growing while faulty)."""
+    Gaussian noise of scale fault_scale), drift (reading plus a bias growing while faulty), sample (a draw
+    from the feature's distribution under healthy operation)."""
     fault_scale: float = 0.1
     """noise: standard deviation; drift: step of the random walk or slope of the ramp (normalized units)."""
     drift_kind: Literal["walk", "ramp"] = "walk"

@@ -14,6 +14,7 @@ from gymnasium import spaces
 from sensorppo.failure.faults import fault_rng
 from sensorppo.failure.group_faults import feature_faults, make_fault_model
 from sensorppo.failure.model import FailureParams, GroupsSpec
+from sensorppo.failure.observe import failure_step, finite_readings
 from sensorppo.failure.process import MaskProcess, failure_rng
 from sensorppo.failure.settings import (
     FailureSettings,
@@ -22,6 +23,7 @@ from sensorppo.failure.settings import (
     resolve_mask_visible,
     resolve_params,
 )
+from sensorppo.failure.timing import TIMING_STREAM, make_timing_model
 
 # The wrapper's flat fault arguments and the FaultSpec fields they set.
 _FAULT_FIELDS = {"fault": "kind", "fault_scale": "scale", "drift_kind": "drift_kind", "drift_reset": "drift_reset"}
@@ -34,9 +36,17 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
     dtype (the mask is exactly representable and the agents consume float32). ``reading`` is what a
     faulty sensor reports: ``fill_value`` (0) for the default fault ``zero``; for ``hold`` its last healthy
     reading (``fill_value`` before the first); for ``noise`` and ``drift`` the true reading plus noise or a
-    growing bias, in the units of the observation the wrapper gets (see :mod:`sensorppo.failure.faults`).
-    Feature bounds are widened to include ``fill_value`` (to all reals for noise and drift); the mask
-    part lies in [0, 1]. ``info["sensor_mask"]`` carries the mask of the returned observation.
+    growing bias, in the units of the observation the wrapper gets (see :mod:`sensorppo.failure.faults`);
+    for ``sample`` a draw from a running estimate of the sensor's healthy readings (mean and variance,
+    kept across episodes, restarted by a seeded reset). Feature bounds are widened to include
+    ``fill_value`` (to all reals for noise, drift and sample); the mask part lies in [0, 1].
+    ``info["sensor_mask"]`` carries the failure chains' mask of the returned observation.
+
+    Delayed and slow sensors (a condition file's ``delay``, ``delay_max``, ``period``, ``phase``,
+    ``stale_mask``; :mod:`sensorppo.failure.timing`) report earlier readings. ``nan_as_failure=True``: a
+    non-finite reading from the env counts as that sensor failing at the step it is reported (mask bit 0,
+    the fault's reading); ``info["nan_readings"]`` counts the env's non-finite readings of the episode so
+    far. Without it a non-finite reading passes through as the env gave it.
 
     Parameters: the probabilities, ``groups`` and the fault arguments default to ``None``, meaning "take
     the preset's value"; the preset defaults to ``"paper"`` (0.01 / 0.90 / 0.55 / 0.90, 3 contiguous
@@ -50,7 +60,8 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
     from the env's own, and the fault generator with ``failure_rng(s, stream=1)``. A first reset without a
     seed derives one from a copy of ``env.np_random`` (so it is reproducible whenever the env is, and the
     env's stream is left untouched). Every episode reset redraws the failure state with ``start``
-    ("stationary" or "all_up") and clears the fault state.
+    ("stationary" or "all_up") and clears the fault state. The delay jitter draws from
+    ``failure_rng(s, stream=2)``.
     """
 
     def __init__(
@@ -70,12 +81,13 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
         drift_kind: str | None = None,
         drift_reset: bool | None = None,
         mask_visible: bool | None = None,
+        nan_as_failure: bool = False,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self, p_fail=p_fail, p_recover=p_recover, p_group_fail=p_group_fail,
             p_group_recover=p_group_recover, groups=groups, preset=preset, append_mask=append_mask,
             fill_value=fill_value, start=start, fault=fault, fault_scale=fault_scale, drift_kind=drift_kind,
-            drift_reset=drift_reset, mask_visible=mask_visible,
+            drift_reset=drift_reset, mask_visible=mask_visible, nan_as_failure=nan_as_failure,
         )
         gym.Wrapper.__init__(self, env)
         space = env.observation_space
@@ -108,11 +120,17 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
         # Placeholder generators; replaced at the first reset (seeded or derived from the env).
         self.process = MaskProcess(self.params, self.obs_dim, failure_rng(0), start=start)
         self.faults = make_fault_model(self.params, 1, self.obs_dim, [fault_rng(0)], self.fill_value)
+        self.timing = make_timing_model(self.params.sensor_timings(self.obs_dim), 1,
+                                        [failure_rng(0, TIMING_STREAM)])
+        if not isinstance(nan_as_failure, bool | np.bool_):
+            raise ValueError(f"nan_as_failure must be True or False, got {nan_as_failure!r}")
+        self.nan_as_failure = bool(nan_as_failure)
+        self.nan_readings = 0  # non-finite readings of this episode so far
         self._rng_ready = False
 
         low = np.minimum(space.low.astype(np.float64), self.fill_value)
         high = np.maximum(space.high.astype(np.float64), self.fill_value)
-        if any(s.kind in ("noise", "drift") for s in feature_faults(self.params, self.obs_dim)):
+        if any(s.kind in ("noise", "drift", "sample") for s in feature_faults(self.params, self.obs_dim)):
             # a reading plus noise or bias can leave the env's bounds
             low, high = np.full(self.obs_dim, -np.inf), np.full(self.obs_dim, np.inf)
         if self.append_mask:
@@ -121,10 +139,19 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
         self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32),
                                             dtype=np.float32)
 
-    def _observe(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    def _observe(self, obs: np.ndarray, mask: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         features = np.asarray(obs, dtype=np.float64)
-        fill = self.fill_value if self.faults is None else self.faults.readings(features[None], mask[None])[0]
-        return apply_mask(features, mask, self.append_mask, fill).astype(np.float32)
+        if self.faults is None and self.timing is None and not self.nan_as_failure:
+            return apply_mask(features, mask, self.append_mask, self.fill_value).astype(np.float32)
+        valid = None
+        if self.nan_as_failure:
+            features, valid = finite_readings(features, self.fill_value)
+            self.nan_readings += 0 if valid is None else int((~valid).sum())
+            info["nan_readings"] = self.nan_readings
+        seen = failure_step(features[None], mask[None], append_mask=self.append_mask, faults=self.faults,
+                            timing=self.timing, valid=None if valid is None else valid[None],
+                            fill_value=self.fill_value)
+        return seen[0].astype(np.float32)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -143,10 +170,14 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
         self._rng_ready = True
         mask = self.process.reset()
         if self.faults is not None:  # a new episode: nothing held, no bias; reseeded along with the masks
-            self.faults.reset(rngs=None if fault_seed is None else [fault_rng(fault_seed)])
+            self.faults.reset(rngs=None if fault_seed is None else [fault_rng(fault_seed)],
+                              forget=fault_seed is not None)
+        if self.timing is not None:  # a new episode: no readings yet
+            self.timing.reset(rngs=None if fault_seed is None else [failure_rng(fault_seed, TIMING_STREAM)])
+        self.nan_readings = 0
         info = dict(info)
         info["sensor_mask"] = mask.copy()
-        return self._observe(obs, mask), info
+        return self._observe(obs, mask, info), info
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the env and the failure process together."""
@@ -154,4 +185,4 @@ class SensorFailure(gym.Wrapper[np.ndarray, Any, Any, Any], gym.utils.RecordCons
         mask = self.process.step()
         info = dict(info)
         info["sensor_mask"] = mask.copy()
-        return self._observe(obs, mask), reward, terminated, truncated, info
+        return self._observe(obs, mask, info), reward, terminated, truncated, info

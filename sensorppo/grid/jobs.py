@@ -21,6 +21,7 @@ makes the named jobs SIGKILL their own process as soon as their first checkpoint
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -34,7 +35,7 @@ from typing import Any
 
 from sensorppo import rundir
 from sensorppo.signals import STOP_SIGNALS, RunStopped
-from sensorppo.util import configure_threads, read_json, utc_timestamp
+from sensorppo.util import configure_threads, open_append, read_json, utc_timestamp
 
 JOB_FILE = rundir.JOB
 LOG_FILE = rundir.JOB_LOG
@@ -80,9 +81,39 @@ class Job:
 # ---------------------------------------------------------------- records
 
 
+_RECORD_TYPES: dict[str, tuple[type, ...]] = {
+    "name": (str,), "state": (str,), "attempts": (int,), "error": (str,), "history": (list,), "host": (str,),
+    "pid": (int,), "started": (str,), "ended": (str,), "queued": (str,), "backend": (str,),
+    "resumed_from_step": (int,), "exit_code": (int,), "signal": (str,),
+}
+"""job.json keys read by the grid and their JSON types (each may also be null)."""
+
+
+class JobRecordError(rundir.RunDirError):
+    """A job's records (job.json, status.json, the directory itself) are damaged or hostile."""
+
+
 def read_record(run_dir: str | Path) -> dict[str, Any] | None:
-    """The job's ``job.json``, or None when it has none (or it cannot be read)."""
-    return read_json(Path(run_dir) / JOB_FILE)
+    """The job's ``job.json``, or None when it has none (or it is torn: a write cut short is redone).
+
+    A record that parses but holds the wrong shape (not an object, a wrong-typed key, an unknown state) is
+    :class:`JobRecordError`, naming the file and key: the grid reports that one job and goes on."""
+    path = Path(run_dir) / JOB_FILE
+    if path.is_symlink():
+        raise JobRecordError(f"{path} is a symbolic link; sensorppo reads no record through a link")
+    record = read_json(path)
+    if record is None:
+        return None
+    if not isinstance(record, dict):
+        raise JobRecordError(f"{path} holds a JSON {type(record).__name__}, expected an object")
+    for key, types in _RECORD_TYPES.items():
+        value = record.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, types)):
+            raise JobRecordError(f"{path}: key {key!r} must be {types[0].__name__} or null, got "
+                                 f"{json.dumps(value)[:60]}")
+    if record.get("state") is not None and record["state"] not in STATES:
+        raise JobRecordError(f"{path}: key 'state' must be one of {', '.join(STATES)}, got {record['state']!r}")
+    return record
 
 
 def write_record(run_dir: str | Path, record: dict[str, Any]) -> None:
@@ -151,6 +182,20 @@ def is_complete(job: Job) -> bool:
     return pruned and status.get("state") == "done" and _config_matches(run_dir, job.config)
 
 
+def _refuse_linked_path(job: Job) -> None:
+    """:class:`JobRecordError` when a folder between the grid directory and the job's (``Hopper-v4/``,
+    ``mlp/`` ...) is a symbolic link: a grid directory from elsewhere may route a job's writes out of it."""
+    run_dir, parts = Path(job.run_dir), Path(job.name).parts
+    if len(run_dir.parts) < len(parts) or tuple(run_dir.parts[-len(parts):]) != parts:
+        return  # a job made by hand, not under a grid directory
+    node = Path(*run_dir.parts[: len(run_dir.parts) - len(parts)])
+    for part in parts[:-1]:
+        node = node / part
+        if node.is_symlink():
+            raise JobRecordError(f"{node} is a symbolic link (to {os.readlink(node)!r}); the grid writes only "
+                                 f"into real directories")
+
+
 def classify(job: Job) -> str:
     """What a (re)run should do with ``job``.
 
@@ -158,9 +203,13 @@ def classify(job: Job) -> str:
     asked). stopped: ended on a stop signal; resume it. interrupted: started but its process is gone, or a
     checkpoint exists; resume it. pending: never started.
     """
+    run_dir = Path(job.run_dir)
+    _refuse_linked_path(job)
+    if run_dir.is_dir() or run_dir.is_symlink():
+        rundir.refuse_links(run_dir, "grid")  # a job directory shipped with links is damaged, not resumed
+        rundir.read_status(run_dir)  # a damaged status.json is named here, before any decision
     if is_complete(job):
         return "done"
-    run_dir = Path(job.run_dir)
     if is_live(run_dir):
         return "busy"
     state = (read_record(run_dir) or {}).get("state")
@@ -248,7 +297,7 @@ def run_job(job: Job, backend: str = "local") -> dict[str, Any]:
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
         }
         write_record(run_dir, record)
-        with open(run_dir / LOG_FILE, "a", buffering=1) as log, \
+        with open_append(run_dir / LOG_FILE, buffering=1) as log, \
                 contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
             try:
                 with _stop_on_signal(backend):
@@ -296,8 +345,10 @@ def _run(job: Job, run_dir: Path, record: dict[str, Any], started: float) -> Non
     # end even when the installed package changes while it trains (an editable install under a grid).
     from sensorppo.analysis.evaluate import evaluate_run
     from sensorppo.config import TrainConfig
+    from sensorppo.envs.custom import allow_spec
 
     cfg = TrainConfig.from_dict(job.config)
+    allow_spec(cfg.env_spec)  # the job's config comes from the user's grid spec, not from a record
     finished = training_finished(job)
     step = None if finished else _checkpoint_step(run_dir, job.trust_checkpoint)
     record["resumed_from_step"] = step

@@ -22,7 +22,7 @@ from sensorppo.grid.gpus import MeasureDevice, measure_device
 from sensorppo.grid.jobs import Job, classify, read_json, read_record, update_record
 from sensorppo.rundir import METRICS, STATUS
 from sensorppo.signals import RunStopped, StopSignals
-from sensorppo.util import counted, fmt_duration, utc_timestamp
+from sensorppo.util import counted, fmt_duration, open_append, utc_timestamp
 
 # ---------------------------------------------------------------- planning
 
@@ -35,6 +35,8 @@ class Plan:
     done: list[Job] = field(default_factory=list)
     busy: list[Job] = field(default_factory=list)
     failed_kept: list[Job] = field(default_factory=list)
+    damaged: dict[str, str] = field(default_factory=dict)
+    """Job name -> why its records cannot be used (the job is reported and left alone; the grid goes on)."""
     kinds: dict[str, str] = field(default_factory=dict)
     """Job name -> classify() result (pending, interrupted, failed, done, busy)."""
 
@@ -43,7 +45,12 @@ def plan_jobs(jobs: list[Job], retry_failed: bool = False) -> Plan:
     """Classify every job (done / busy / failed / interrupted / pending) and pick those to run."""
     plan = Plan()
     for job in jobs:
-        kind = classify(job)
+        try:
+            kind = classify(job)
+        except (OSError, ValueError) as err:  # RunDirError, JobRecordError: one bad job, named by its file
+            plan.kinds[job.name] = "damaged"
+            plan.damaged[job.name] = str(err)
+            continue
         plan.kinds[job.name] = kind
         if kind == "done":
             plan.done.append(job)
@@ -114,7 +121,7 @@ class GridLog:
 
     def __call__(self, message: str, echo: bool = True) -> None:
         line = f"{utc_timestamp()} {message}"
-        with self.path.open("a") as f:
+        with open_append(self.path) as f:
             f.write(line + "\n")
         if echo:
             self.echo(line)
@@ -205,6 +212,9 @@ def run_plan(plan: Plan, backend: Backend, out: Path, total_jobs: int, *,
     for job in plan.failed_kept:
         record = read_record(job.run_dir) or {}
         summary.failed[job.name] = f"failed earlier, not retried: {record.get('error')}"
+    for name, why in plan.damaged.items():
+        summary.failed[name] = f"damaged records, left alone: {why}"
+        log(f"damaged {name}: {why}")
     log(f"grid    {len(plan.run)} to run, {len(plan.done)} done, {len(plan.failed_kept)} failed earlier, "
         f"{len(plan.busy)} busy; backend {backend.name}")
     for job in plan.run:

@@ -419,7 +419,7 @@ def check_names(spec: GridSpec) -> None:
     """Every env is registered in gymnasium (after ``[train] env_imports`` and a ``MODULE:ENV_ID`` env's
     module are imported), every encoder and failure preset exists."""
     from sensorppo.encoders import known_encoders
-    from sensorppo.envs.custom import EnvSpec, check_env_names, resolve_env
+    from sensorppo.envs.custom import EnvSpec, allow_spec, check_env_names, resolve_env
 
     imports = spec.train.get("env_imports", [])
     if not isinstance(imports, list | tuple) or not all(isinstance(m, str) for m in imports):
@@ -427,6 +427,7 @@ def check_names(spec: GridSpec) -> None:
     for env in spec.envs:
         try:
             check_env_names(env, imports, spec.train.get("env_kwargs"))
+            allow_spec(EnvSpec(env, tuple(imports)))  # the spec is the user's own file
             resolve_env(EnvSpec(env, tuple(imports)), import_flag="[train] env_imports =")
         except ValueError as err:
             raise SpecError(str(err)) from None

@@ -33,7 +33,9 @@ from sensorppo.rundir.layout import (
     eval_name,
     inspect,
     is_run_dir,
+    links_in,
     mark,
+    refuse_links,
     remove_outputs,
     run_owning,
     snapshot_name,
@@ -51,9 +53,9 @@ from sensorppo.rundir.records import (
 )
 
 __all__ = [
-    "BOUND", "CHECKPOINTS", "CONFIG", "EPISODES", "EVAL", "EVAL_AT", "JOB", "JOB_LOG", "LAST", "LEGACY_LOCK", "LOCK",
-    "MARKER", "METRICS", "MODEL", "PREVIOUS", "SNAPSHOTS", "STATES", "STATUS", "TB", "TRACES", "Contents", "RunDirBusy",
-    "RunDirError", "create", "describe", "eval_name", "holder", "inspect", "is_locked", "is_run_dir", "locked", "mark",
-    "publish", "read_config", "read_json_object", "read_status", "read_table", "remove_outputs", "run_owning",
-    "snapshot_name", "started", "write_json", "writing",
+    "BOUND", "CHECKPOINTS", "CONFIG", "EPISODES", "EVAL", "EVAL_AT", "JOB", "JOB_LOG", "LAST", "LEGACY_LOCK",
+    "LOCK", "MARKER", "METRICS", "MODEL", "PREVIOUS", "SNAPSHOTS", "STATES", "STATUS", "TB", "TRACES", "Contents",
+    "RunDirBusy", "RunDirError", "create", "describe", "eval_name", "holder", "inspect", "is_locked", "is_run_dir",
+    "links_in", "locked", "mark", "publish", "read_config", "read_json_object", "read_status", "read_table",
+    "refuse_links", "remove_outputs", "run_owning", "snapshot_name", "started", "write_json", "writing",
 ]

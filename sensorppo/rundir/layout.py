@@ -38,7 +38,9 @@ LOCK = ".sensorppo.lock"
 LEGACY_LOCK = ".job.lock"
 """The grid's lock file before the run directory had one lock; still honoured, never created."""
 EVAL_BACKUP = "eval.csv.damaged-*"
-"""A damaged eval.csv moved aside by ``evaluate`` (kept by ``--force``: it is evidence, not output)."""
+"""A damaged eval.csv moved aside by ``evaluate`` before it stopped rewriting them (kept by ``--force``)."""
+EVAL_BESIDE = "eval*.csv.new-*"
+"""An evaluation written beside a damaged table, which ``evaluate`` never rewrites (kept by ``--force``)."""
 
 OUTPUT_FILES = (CONFIG, STATUS, METRICS, EPISODES, EVAL, MODEL)
 """Top-level files that ``--force`` removes."""
@@ -57,14 +59,14 @@ class RunDirError(ValueError):
 
 
 def _temporary(name: str, owners: tuple[str, ...] = (*OUTPUT_FILES, *KEPT_FILES)) -> bool:
-    """``config.json.tmp``, ``job.json.1234.tmp``: an atomic write of one of ``owners`` cut short."""
+    """``config.json.tmp``, ``job.json.1234.tmp``, ``eval.csv.k3j_9x2q.tmp``: an atomic write of one of
+    ``owners`` (or of a snapshot evaluation ``eval-at-STEP.csv``) cut short."""
     if not name.endswith(".tmp"):
         return False
     base = name[: -len(".tmp")]
-    for own in owners:
-        if base == own or (base.startswith(own + ".") and base[len(own) + 1:].isdigit()):
-            return True
-    return False
+    stem, _, tag = base.rpartition(".")
+    candidates = [base] + ([stem] if stem and tag and all(c.isalnum() or c == "_" for c in tag) else [])
+    return any(c in owners or _eval_at(c) for c in candidates)
 
 
 def snapshot_name(step: int) -> str:
@@ -83,7 +85,8 @@ def _eval_at(name: str) -> bool:
 
 def _own_file(name: str) -> bool:
     return (name in OUTPUT_FILES or name in KEPT_FILES or fnmatch.fnmatch(name, EVAL_BACKUP)
-            or _temporary(name) or _eval_at(name) or _eval_at(name.removesuffix(".tmp")))
+            or fnmatch.fnmatch(name, EVAL_BESIDE)
+            or _temporary(name) or _eval_at(name))
 
 
 @dataclass
@@ -141,6 +144,39 @@ def _own_inner(folder: Path, name: str, inner: str) -> bool:
     full = folder / inner
     return (full.is_file() and not full.is_symlink()
             and any(fnmatch.fnmatch(inner, p) for p in OUTPUT_DIRS[name]))
+
+
+def links_in(path: str | Path) -> list[str]:
+    """The entries of ``path`` (and of sensorppo's subfolders in it) that are symbolic links, relative to it."""
+    path = Path(path)
+    found = []
+    try:
+        names = sorted(os.listdir(path))
+    except OSError:
+        return []
+    for name in names:
+        full = path / name
+        if full.is_symlink():
+            found.append(name)
+        elif name in OUTPUT_DIRS and full.is_dir():
+            found += [f"{name}/{inner}" for inner in sorted(os.listdir(full)) if (full / inner).is_symlink()]
+    return found
+
+
+def refuse_links(path: str | Path, command: str = "write") -> None:
+    """:class:`RunDirError` when ``path`` itself or any entry of it is a symbolic link: a directory from
+    elsewhere may ship links to files outside it, and a write through one would land there."""
+    path = Path(path)
+    if path.is_symlink():
+        raise RunDirError(f"{path} is a symbolic link (to {os.readlink(path)!r}); sensorppo {command} writes only "
+                          f"into real directories: give the directory it points to, if you trust it")
+    links = links_in(path)
+    if links:
+        shown = ", ".join(links[:8]) + (f" and {len(links) - 8} more" if len(links) > 8 else "")
+        raise RunDirError(f"{path} holds symbolic links ({shown}); sensorppo {command} refuses to write into a "
+                          f"directory with links, since a write could follow one out of it. Remove them "
+                          f"(they are not sensorppo's) or copy the run without links (cp -rL, after checking "
+                          f"where they point)")
 
 
 def is_run_dir(path: str | Path) -> bool:

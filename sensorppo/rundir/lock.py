@@ -27,7 +27,7 @@ from typing import Any
 
 from sensorppo.rundir import layout
 from sensorppo.rundir.layout import JOB, LEGACY_LOCK, LOCK, MARKER, RunDirError
-from sensorppo.util import read_json, utc_timestamp
+from sensorppo.util import open_nofollow, read_json, utc_timestamp
 
 
 class RunDirBusy(RunDirError):
@@ -72,7 +72,7 @@ def holder(run_dir: str | Path) -> dict[str, Any] | None:
     for name in (LOCK, LEGACY_LOCK):
         path = run_dir / name
         try:
-            fd = os.open(path, os.O_RDONLY)
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
         except OSError:
             continue
         try:
@@ -91,7 +91,9 @@ def is_locked(run_dir: str | Path) -> bool:
 
 def _read_holder(path: Path) -> dict[str, Any]:
     try:
-        data = json.loads(path.read_text() or "{}")
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)  # a planted link is not read
+        with os.fdopen(fd, "rb") as f:
+            data = json.loads(f.read(4096).decode("utf-8", "replace") or "{}")
     except (OSError, ValueError):
         data = {}
     return data if isinstance(data, dict) else {}
@@ -119,14 +121,15 @@ def acquire(run_dir: str | Path, command: str) -> None:
     if key in _HELD:
         _HELD[key].count += 1
         return
-    fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    layout.refuse_links(run_dir, command)  # every writer comes through here: no write may follow a link
+    fd = open_nofollow(run_dir / LOCK, os.O_RDWR | os.O_CREAT)  # never truncates: it may be another's lock
     if not _flock(fd):
         info = _read_holder(run_dir / LOCK)
         os.close(fd)
         raise RunDirBusy(busy_message(run_dir, info))
     fds = [fd]
     if (run_dir / LEGACY_LOCK).exists():
-        legacy = os.open(run_dir / LEGACY_LOCK, os.O_RDWR)
+        legacy = open_nofollow(run_dir / LEGACY_LOCK, os.O_RDWR)
         if not _flock(legacy):
             os.close(legacy)
             _unlock(fd)
