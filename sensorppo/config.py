@@ -54,8 +54,10 @@ class TrainConfig(PPOConfig):
     (CleanRL's separate 64-64 tanh actor and critic on the observation only)."""
     failure: str = "paper"
     """Sensor-failure condition: a preset (none, paper, fast-individual, fast-group, mixed, slow-recovery,
-    iid-dropout, flicker, velocity-only, position-only), optionally with +hold, +noise, +drift, +sample,
-    +hidden (e.g. paper+hold; docs/failure-model.md)."""
+    iid-dropout, flicker, velocity-only, position-only) or a condition file (PATH.toml or PATH.json: named
+    sensors, groups, per-sensor rates, faults and timing; its content is recorded with the run), optionally
+    with modifiers: +hold, +noise, +drift, +sample (what a failed sensor reports), +hidden (the mask bits
+    hidden from the policy), e.g. paper+hold or robot.toml+hidden (docs/failure-model.md)."""
     p_fail: float | None = None
     """Override the preset's per-sensor failure probability."""
     p_recover: float | None = None
@@ -265,6 +267,8 @@ class TrainConfig(PPOConfig):
         if not isinstance(d, dict):
             raise ValueError(f"a run's config must be a JSON object, got {type(d).__name__}")
         failure = d.get("failure", "paper")
+        if isinstance(failure, str):
+            check_condition_name(failure)
         if isinstance(failure, str) and is_condition_file(failure.split("+")[0]) and not d.get("failure_file"):
             raise ValueError(f"the record names the condition file {_printable(failure)!r} but holds no "
                              f"failure_file content; sensorppo does not read a local file because a record names "

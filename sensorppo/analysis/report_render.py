@@ -21,11 +21,20 @@ class Block:
     caption: str = ""
 
 
+def md_text(text: Any) -> str:
+    """``text`` safe to embed in Markdown: no raw HTML (``<`` ``>`` ``&`` as entities, so a run file's
+    ``<script>`` or ``<img onerror=...>`` shows as text) and no control characters (escaped)."""
+    out = html_lib.escape(str(text), quote=False)
+    return "".join(c if c.isprintable() or c == "\n" else repr(c)[1:-1] for c in out)
+
+
 def _md_table(df: pd.DataFrame) -> str:
     def cell(v: Any) -> str:
-        return "" if v is None or (isinstance(v, float) and pd.isna(v)) else str(v).replace("|", "\\|")
+        if v is None or (isinstance(v, float) and pd.isna(v)):
+            return ""
+        return md_text(v).replace("|", "\\|").replace("\n", " ")
 
-    lines = ["| " + " | ".join(map(str, df.columns)) + " |", "|" + "---|" * len(df.columns)]
+    lines = ["| " + " | ".join(md_text(c) for c in df.columns) + " |", "|" + "---|" * len(df.columns)]
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
     return "\n".join(lines)
 
@@ -35,9 +44,9 @@ def render_markdown(blocks: Sequence[Block], out_dir: Path) -> str:
     parts = []
     for b in blocks:
         if b.kind in ("h1", "h2", "h3"):
-            parts.append("#" * int(b.kind[1]) + " " + b.content)
+            parts.append("#" * int(b.kind[1]) + " " + md_text(b.content))
         elif b.kind == "p":
-            parts.append(b.content)
+            parts.append(md_text(b.content))
         elif b.kind == "table":
             parts.append(_md_table(b.content) if len(b.content) else "_(no rows)_")
         elif b.kind == "img":

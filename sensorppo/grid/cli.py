@@ -32,7 +32,7 @@ from sensorppo.grid.spec import (
     seeds_per_job,
     with_overrides,
 )
-from sensorppo.rundir import write_json
+from sensorppo.rundir import RunDirError, refuse_links, write_json
 from sensorppo.util import counted
 
 
@@ -222,12 +222,14 @@ def run_grid(args: GridArgs) -> int:
                               total_steps=args.total_steps, sets=args.set_, cpus_per_job=args.cpus_per_job,
                               gpus_per_job=args.gpus_per_job)
         out = Path(args.out) if args.out else default_out(spec.name)
+        if out.is_dir() or out.is_symlink():
+            refuse_links(out, "grid")  # grid.log, grid.json: a grid directory from elsewhere may ship links
         jobs = expand_jobs(spec, out)
         if args.trust_checkpoint:
             jobs = [dataclasses.replace(j, trust_checkpoint=True) for j in jobs]
         for warning in check_gpu_args(args, spec, jobs):
             print(f"[grid] warning: {warning}", file=sys.stderr)
-    except (SpecError, GpuError) as err:
+    except (SpecError, GpuError, RunDirError) as err:
         print(f"sensorppo grid: error: {err}", file=sys.stderr)
         return 2
     workers = args.workers or os.cpu_count() or 1
