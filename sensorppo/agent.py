@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -29,6 +30,9 @@ from torch import Tensor, nn
 from sensorppo.devices import encoder_autocast, to_device
 from sensorppo.encoders import EncoderConfig, State, build_encoder
 from sensorppo.nn.ensemble import EnsembleLinear, SeedInit, constant, orthogonal
+
+if TYPE_CHECKING:  # the config names an agent; the agent only reads the config it is given
+    from sensorppo.config import TrainConfig
 
 LOG_2PI = math.log(2 * math.pi)
 ACTION_SPACES = ("box", "discrete")
@@ -189,3 +193,11 @@ class Agent(nn.Module):
             u = noise.clamp(min=torch.finfo(noise.dtype).tiny, max=1.0 - torch.finfo(noise.dtype).eps)
             return (out - torch.log(-torch.log(u))).argmax(-1)
         return out + std * noise
+
+
+def build_agent(cfg: TrainConfig, in_dim: int, act_dim: int) -> Agent:
+    """The agent a config describes (weights initialized from the config's seeds)."""
+    # UniTS splits its input into features and mask bits only when the mask is appended.
+    arch = dataclasses.replace(cfg.arch, units_has_mask=cfg.mask_appended)
+    return Agent(cfg.seeds, in_dim, act_dim, encoder=cfg.encoder, arch=arch, preset=cfg.preset,
+                 init_log_std=cfg.init_log_std, precision=cfg.precision, action_space=cfg.action_space)

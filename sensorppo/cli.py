@@ -6,6 +6,7 @@ Each subcommand is one dataclass parsed by tyro, so every setting is a documente
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import sys
@@ -15,10 +16,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from sensorppo.cli_parse import EMPTY_DEFAULT, UsageError, parse
-from sensorppo.envs.custom import ENV_KWARGS_FLAG
-from sensorppo.failure.settings import FailureSettings
-from sensorppo.util import configure_threads
+from sensorppo.cli_parse import EMPTY_DEFAULT, UsageError, flag_given, parse
 
 USAGE = """usage: sensorppo COMMAND [OPTIONS]
 
@@ -44,9 +42,13 @@ class EvaluateArgs:
     run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory to evaluate."""
     failure: Annotated[tuple[str, ...], EMPTY_DEFAULT] = ()
-    """Failure conditions to evaluate under (presets, optionally with modifiers), e.g. --failure none paper
-    fast-group paper+hold paper+unannounced (mask bits fed as all ones). Default: none paper, unless
-    --sweep-availability or --fault-matrix is given (then only those)."""
+    """Failure conditions to evaluate under: presets (none, paper, fast-individual, fast-group, mixed,
+    slow-recovery, iid-dropout, flicker, velocity-only, position-only) or condition files (PATH.toml,
+    PATH.json), optionally with modifiers: +hold, +noise, +drift, +sample (what a failed sensor reports),
+    +hidden (mask hidden, for a run trained so), +unannounced (mask bits fed as all ones), e.g. --failure none
+    paper paper+hold robot.toml+unannounced. Default: none paper, unless --sweep-availability or
+    --fault-matrix is given (then only those). A condition already in eval.csv is extended by more
+    --episodes and kept as it is by fewer (--replace replaces it)."""
     sweep_availability: Annotated[tuple[float, ...], EMPTY_DEFAULT] = ()
     """Also evaluate under the training condition's chains (paper for a run trained under none) with p_fail
     and p_group_fail rescaled to each stationary availability pi_x in (0, 1], e.g. --sweep-availability 1.0
@@ -61,7 +63,14 @@ class EvaluateArgs:
     """Also write each traced episode as RUN_DIR/traces/CONDITION.gif (.mp4 with an FFmpeg backend) where
     MuJoCo renders offscreen (MUJOCO_GL=egl or osmesa); skipped with the reason otherwise. Implies --trace."""
     episodes: int = 100
-    """Episodes per seed and condition."""
+    """Episodes per seed and condition. A condition eval.csv already holds with fewer episodes is extended
+    (its episodes are played again and must match, then the new ones are added: the first ones stay as they
+    are); fewer than it holds is an error without --replace (with --trace/--video its rows are kept)."""
+    replace: bool = False
+    """Replace the rows of the conditions asked for that eval.csv already holds (says how many) instead of
+    extending them; needed to evaluate an existing condition with fewer episodes or other settings."""
+    quiet: bool = False
+    """No progress line on stderr (it is shown only where stderr is a terminal)."""
     eval_seed: int = 1_000_000
     """Base of the evaluation seeds (training seed s is evaluated on eval_seed + s)."""
     which: str = "final"
@@ -81,6 +90,10 @@ class EvaluateArgs:
                            tyro.conf.UseAppendAction] = ()
     """Module the run's env needs imported (one that registers it): a run directory never makes sensorppo
     import a module by itself, so name each one you trust (give the flag once per module)."""
+    reference: str | None = None
+    """Also evaluate a reference policy under each named condition, on the same episodes: random (a uniform
+    random policy), rows in RUN_DIR/reference.csv; the report's normalized retention needs it when a
+    full-observability median is not positive (docs/evaluation.md)."""
 
 
 @dataclass(frozen=True)
@@ -94,64 +107,90 @@ class ReportArgs:
     1.5% of the interval's width; docs/statistics.md)."""
 
 
-@dataclass(frozen=True)
-class FailureArgs:
-    """Print the closed forms of a failure condition (with optional overrides; per sensor for a condition
-    file, --preset PATH.toml); --plot draws its masks. `sensorppo failure --fit LOG.csv --help`: fitting."""
+@functools.cache
+def _failure_args() -> type:
+    """``FailureArgs``, defined on first use: its fields need the failure model (numpy, scipy), which
+    ``sensorppo --help`` and the other commands must not pay for at startup."""
+    from sensorppo.envs.custom import ENV_KWARGS_FLAG
+    from sensorppo.failure.settings import FailureSettings
 
-    settings: Annotated[FailureSettings, tyro.conf.arg(name="")] = FailureSettings()
-    env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
-                           tyro.conf.UseAppendAction] = ()
-    """Module to import before --env is made (one that registers it; give the flag once per module)."""
-    env_kwargs: Annotated[dict[str, Any] | None, ENV_KWARGS_FLAG] = None
-    """Keyword arguments of --env's constructor, a JSON object (they can change its observation size)."""
-    obs_dim: int | None = None
-    """Observation size, for the exact mixing time (default: the --env's, else 11 as for Hopper-v4)."""
-    plot: str | None = None
-    """Write a figure to this file (PNG, PDF, SVG by its suffix): one episode's mask as a sensors x time
-    heatmap with the groups marked, and the outage-length histogram against the exact law and eq. 2's."""
-    steps: int = 1000
-    """With --plot: steps of the episode drawn."""
-    hist_steps: int = 100_000
-    """With --plot: steps simulated for the outage-length histogram."""
-    seed: int = 0
-    """With --plot: seed of the simulated masks."""
+    # The annotations are strings (postponed evaluation): tyro resolves them in this module's namespace.
+    globals().update(ENV_KWARGS_FLAG=ENV_KWARGS_FLAG, FailureSettings=FailureSettings)
 
-    def observation_size(self) -> int:
-        """--obs-dim, else the env's observation size, else 11."""
-        if self.obs_dim is not None:
-            if self.obs_dim < 1:
-                raise ValueError(f"obs_dim must be >= 1, got {self.obs_dim}")
-            return self.obs_dim
-        if self.settings.file is not None:  # a condition file lists its sensors; --env must have as many
-            from sensorppo.failure.commands import check_file_against_env
+    @dataclass(frozen=True)
+    class FailureArgs:
+        """Print the closed forms of a failure condition (with optional overrides; per sensor for a condition
+        file, --preset PATH.toml); --plot draws its masks. `sensorppo failure --fit LOG.csv --help`: fitting."""
 
-            return check_file_against_env(self.settings.file.params(), self.settings.env,
-                                          self.env_observation_size)
-        return 11 if self.settings.env is None else self.env_observation_size()
+        settings: Annotated[FailureSettings, tyro.conf.arg(name="")] = FailureSettings()
+        env_imports: Annotated[tuple[str, ...], tyro.conf.arg(name="env_import", metavar="MODULE"),
+                               tyro.conf.UseAppendAction] = ()
+        """Module to import before --env is made (one that registers it; give the flag once per module)."""
+        env_kwargs: Annotated[dict[str, Any] | None, ENV_KWARGS_FLAG] = None
+        """Keyword arguments of --env's constructor, a JSON object (they can change its observation size)."""
+        obs_dim: int | None = None
+        """Observation size, for the exact mixing time (default: the --env's, else 11 as for Hopper-v4)."""
+        plot: str | None = None
+        """Write a figure to this file (PNG, PDF, SVG by its suffix): one episode's mask as a sensors x time
+        heatmap with the groups marked, and the outage-length histogram against the exact law and eq. 2's."""
+        steps: int = 1000
+        """With --plot: steps of the episode drawn."""
+        hist_steps: int = 100_000
+        """With --plot: steps simulated for the outage-length histogram."""
+        seed: int = 0
+        """With --plot: seed of the simulated masks."""
 
-    def env_observation_size(self) -> int:
-        """The observation size of --env (made with --env-kwargs; the four MuJoCo v4 tasks from their layout)."""
-        env = self.settings.env
-        from sensorppo.failure.layouts import LAYOUTS
+        def observation_size(self) -> int:
+            """--obs-dim, else the env's observation size, else 11."""
+            if self.obs_dim is not None:
+                if self.obs_dim < 1:
+                    raise ValueError(f"obs_dim must be >= 1, got {self.obs_dim}")
+                return self.obs_dim
+            if self.settings.file is not None:  # a condition file lists its sensors; --env must have as many
+                from sensorppo.failure.commands import check_file_against_env
 
-        if env in LAYOUTS and not self.env_kwargs:
-            return LAYOUTS[env].dim
-        from sensorppo.envs.custom import EnvSpec, parse_env_kwargs
-        from sensorppo.envs.pipeline import make_env
+                return check_file_against_env(self.settings.file.params(), self.settings.env,
+                                              self.env_observation_size)
+            return 11 if self.settings.env is None else self.env_observation_size()
 
-        kwargs = parse_env_kwargs(self.env_kwargs) if isinstance(self.env_kwargs, str) else self.env_kwargs
-        made = make_env(EnvSpec(env, self.env_imports, kwargs or {}))
-        made.close()
-        return int(made.observation_space.shape[0])
+        def env_observation_size(self) -> int:
+            """The observation size of --env (made with --env-kwargs; the four MuJoCo v4 tasks from their layout)."""
+            env = self.settings.env
+            from sensorppo.failure.layouts import LAYOUTS
+
+            if env in LAYOUTS and not self.env_kwargs:
+                return LAYOUTS[env].dim
+            from sensorppo.envs.custom import EnvSpec, parse_env_kwargs
+            from sensorppo.envs.pipeline import make_env
+
+            kwargs = parse_env_kwargs(self.env_kwargs) if isinstance(self.env_kwargs, str) else self.env_kwargs
+            made = make_env(EnvSpec(env, self.env_imports, kwargs or {}))
+            made.close()
+            return int(made.observation_space.shape[0])
+
+    return FailureArgs
+
+
+def __getattr__(name: str) -> Any:
+    if name == "FailureArgs":  # ``from sensorppo.cli import FailureArgs`` still works
+        return _failure_args()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _parsed(cls: type, args: list[str], prog: str) -> Any:
+    """The command's flags, then the thread count: ``--help`` and usage errors stop before torch loads."""
+    a = parse(cls, args, prog)
+    from sensorppo.util import configure_threads
+
+    configure_threads()  # SENSORPPO_THREADS, default 1 (docs/training.md)
+    return a
 
 
 def _train(args: list[str]) -> int:
-    from sensorppo.config import TrainConfig
     from sensorppo.train import train
 
-    cfg = parse(TrainConfig, args, "sensorppo train")
-    run_dir = Path(train(cfg)).resolve()
+    cfg, trusted = _train_config(args)
+    run_dir = Path(train(cfg, trust_env_imports=trusted)).resolve()
     # Name what this run wrote: tb/ only with TensorBoard on, model.pt only once training finished.
     candidates = ("config.json", "metrics.csv", "episodes.csv", "tb", "model.pt")
     names = [f"{n}/" if (run_dir / n).is_dir() else n for n in candidates if (run_dir / n).exists()]
@@ -159,10 +198,36 @@ def _train(args: list[str]) -> int:
     return 0
 
 
-def _evaluate(args: list[str]) -> int:
-    from sensorppo.analysis.evaluate import evaluate_run, summarize
+def _train_config(args: list[str]) -> tuple[Any, bool]:
+    """The config to train and whether its env's modules may be imported on its word.
 
-    a = parse(EvaluateArgs, args, "sensorppo evaluate")
+    ``--resume`` into a directory holding a run starts from its config.json: a flag given beside it
+    overrides the stored value (and must then match it, or the run directory refuses, listing what differs).
+    A record never chooses what to import: only the modules named on this command line (``--env-import``,
+    ``--env MODULE:ENV_ID``) are allowed, the record's own need ``--env-import``."""
+    from sensorppo.config import TrainConfig
+
+    prog = "sensorppo train"
+    cfg = _parsed(TrainConfig, args, prog)
+    if not cfg.resume or cfg.force or not (Path(cfg.run_dir) / "config.json").is_file():
+        return cfg, True
+    import dataclasses
+
+    from sensorppo.envs.custom import allow_spec
+
+    stored = TrainConfig.load(Path(cfg.run_dir))
+    given = parse(TrainConfig, args, prog, default=stored)
+    if flag_given(args, "--env-import"):  # repeated flags append to the stored list: take them as given
+        given = dataclasses.replace(given, env_imports=cfg.env_imports)
+    if flag_given(args, "--failure"):  # the named condition file is read again, not taken from the record
+        given = dataclasses.replace(given, failure_file=cfg.failure_file)
+    allow_spec(cfg.env_spec)  # what this command line names, and nothing the record names
+    return given, False
+
+
+def _evaluate(args: list[str]) -> int:
+    a = _parsed(EvaluateArgs, args, "sensorppo evaluate")
+    from sensorppo.analysis.evaluate import evaluate_run, summarize
     from sensorppo.envs.custom import allow_env_imports
 
     allow_env_imports(a.env_imports)  # the modules the user named; a run's record alone imports nothing
@@ -170,8 +235,12 @@ def _evaluate(args: list[str]) -> int:
     table = evaluate_run(a.run_dir, list(a.failure) or None, episodes=a.episodes, eval_seed=a.eval_seed,
                          which=a.which, device=a.device, sweep_availability=a.sweep_availability,
                          fault_matrix=a.fault_matrix, trace=a.trace or a.video, video=video,
-                         trust=a.trust_checkpoint, at=a.at, nan_as_failure=a.nan_as_failure)
-    print(summarize(table).to_string(index=False))
+                         trust=a.trust_checkpoint, at=a.at, nan_as_failure=a.nan_as_failure,
+                         reference=a.reference, replace=a.replace,
+                         progress=not a.quiet and sys.stderr.isatty())
+    # The conditions just evaluated, not every one the table holds (evaluate_run returns the merged table).
+    asked = table.attrs.get("evaluated")
+    print(summarize(table if asked is None else table[table.eval_failure.isin(asked)]).to_string(index=False))
     from sensorppo.rundir import eval_name
 
     print(f"per-episode returns in {(Path(a.run_dir) / eval_name(a.at)).resolve()}")
@@ -194,7 +263,7 @@ def _video_possible(run_dir: str) -> bool:
 def _report(args: list[str]) -> int:
     from sensorppo.analysis.report import write_report
 
-    a = parse(ReportArgs, args, "sensorppo report")
+    a = _parsed(ReportArgs, args, "sensorppo report")
     path = write_report(Path(a.dir), n_resamples=a.n_resamples)
     from sensorppo.analysis.report_claims import verdict_lines
 
@@ -206,13 +275,13 @@ def _report(args: list[str]) -> int:
 def _grid(args: list[str]) -> int:
     from sensorppo.grid.cli import GridArgs, run_grid
 
-    return run_grid(parse(GridArgs, args, "sensorppo grid"))
+    return run_grid(_parsed(GridArgs, args, "sensorppo grid"))
 
 
 def _bound(args: list[str]) -> int:
     from sensorppo.bound.cli import BoundArgs, main_bound
 
-    return main_bound(parse(BoundArgs, args, "sensorppo bound"))
+    return main_bound(_parsed(BoundArgs, args, "sensorppo bound"))
 
 
 def _failure(args: list[str]) -> int:
@@ -221,8 +290,8 @@ def _failure(args: list[str]) -> int:
     if "--fit" in args or any(a.startswith("--fit=") for a in args):
         from sensorppo.failure.fit_cli import FitArgs, main_fit
 
-        return main_fit(parse(FitArgs, args, "sensorppo failure"))
-    a = parse(FailureArgs, args, "sensorppo failure")
+        return main_fit(_parsed(FitArgs, args, "sensorppo failure"))
+    a = _parsed(_failure_args(), args, "sensorppo failure")
     obs_dim = a.observation_size()
     params = a.settings.resolve(obs_dim)
     info = params.describe(obs_dim)
@@ -246,13 +315,13 @@ def _failure(args: list[str]) -> int:
 def _export(args: list[str]) -> int:
     from sensorppo.deploy.cli import ExportArgs, main_export
 
-    return main_export(parse(ExportArgs, args, "sensorppo export"))
+    return main_export(_parsed(ExportArgs, args, "sensorppo export"))
 
 
 def _info(args: list[str]) -> int:
     from sensorppo.deploy.cli import InfoArgs, main_info
 
-    return main_info(parse(InfoArgs, args, "sensorppo info"))
+    return main_info(parse(InfoArgs, args, "sensorppo info"))  # reads files only: no torch, no threads
 
 
 COMMANDS = {"train": _train, "evaluate": _evaluate, "report": _report, "grid": _grid, "bound": _bound,
@@ -273,6 +342,16 @@ def main(argv: list[str] | None = None) -> int:
         return 128 + signal.SIGPIPE
 
 
+def _thread_environment() -> None:
+    """``SENSORPPO_THREADS`` into OpenMP's and MKL's variables before any command loads torch (which reads
+    them as it starts); torch's own count is set once the flags are parsed (:func:`_parsed`)."""
+    from sensorppo.util import thread_count
+
+    n = str(thread_count())
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[name] = n
+
+
 def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
@@ -284,11 +363,20 @@ def _main(argv: list[str]) -> int:
     from sensorppo.signals import RunStopped
 
     try:
-        configure_threads()  # SENSORPPO_THREADS, default 1 (docs/training.md)
+        _thread_environment()
         return COMMANDS[command](rest)
     except RunStopped as err:  # SIGTERM/SIGINT: checkpointed; exit 128 + signal number
         print(f"sensorppo {command}: {err}", file=sys.stderr)
         return err.exit_code
+    except RuntimeError as err:
+        # A non-finite reading (NaN from a driver) has a one-line diagnosis naming seed, step and feature;
+        # its traceback adds nothing (train keeps it in status.json). Any other RuntimeError is a bug.
+        pipeline = sys.modules.get("sensorppo.envs.pipeline")  # loaded where such an error can come from
+        if pipeline is None or not isinstance(err, pipeline.NonFiniteError):
+            raise
+        where = " (traceback in RUN_DIR/status.json)" if command == "train" else ""
+        print(f"sensorppo {command}: error: {err}{where}", file=sys.stderr)
+        return 1
     except (UsageError, ValueError, FileNotFoundError) as err:
         # Bad input (a flag tyro could not parse, or a value rejected before work starts, naming what was
         # wrong) is one line; anything else, a TypeError deep in training say, is a bug and keeps its traceback.

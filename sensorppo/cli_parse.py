@@ -23,7 +23,6 @@ import tyro
 T = TypeVar("T")
 
 
-
 def empty_default_hint(label: str) -> str:
     """The help's default note: ``(default: LABEL)``, or ``(optional)`` for an empty default, where tyro
     would print ``(default: )``."""
@@ -38,11 +37,22 @@ class UsageError(Exception):
     """Bad command-line input, as one line; ``sensorppo`` prints it and exits with status 2."""
 
 
-def parse(cls: type[T], args: Sequence[str], prog: str) -> T:
-    """``tyro.cli(cls, args=args, prog=prog)``, raising :class:`UsageError` (one line) on bad input."""
+def parse(cls: type[T], args: Sequence[str], prog: str, default: T | None = None) -> T:
+    """``tyro.cli(cls, args=args, prog=prog)``, raising :class:`UsageError` (one line) on bad input.
+
+    ``default``: an instance whose values stand where a flag is not given (a stored run's config)."""
     args = list(args)
     with _on_parse_error(lambda event: _raise_usage(event, cls, prog)):
+        if default is not None:
+            return tyro.cli(cls, args=args, prog=prog, default=default)
         return tyro.cli(cls, args=args, prog=prog)
+
+
+def flag_given(args: Sequence[str], flag: str) -> bool:
+    """Whether ``flag`` (``--env-import``) is among ``args``, as ``--flag``, ``--flag=VALUE`` or with
+    underscores (``--env_import``)."""
+    want = flag.replace("_", "-")
+    return any(a.split("=", 1)[0].replace("_", "-") == want for a in args if a.startswith("--"))
 
 
 @contextlib.contextmanager
@@ -57,7 +67,25 @@ def _on_parse_error(hook: Any) -> Iterator[None]:
 
 
 def _raise_usage(event: Any, cls: type, prog: str) -> None:
-    raise UsageError(f"{describe(event, cls, prog)}; `{prog} --help` lists the options")
+    text = describe(event, cls, prog)
+    if _value_rejected(event):  # a setting's own check said what is wrong and allowed: no hint to add
+        raise UsageError(text)
+    raise UsageError(f"{text}; `{prog} --help` lists the options")
+
+
+def _value_rejected(event: Any) -> bool:
+    """A parsed value refused by the dataclass's validation (a condition file's mistakes, a range), not a
+    flag misused: a bad number is a misused flag, any other message is the validation's own."""
+    from tyro import _errors as e
+
+    if not isinstance(event, e.InstantiationFailure):
+        return False
+    message = " ".join(str(event.message).split())
+    return not (event.argument is not None and _BAD_NUMBER.match(message))
+
+
+_BAD_NUMBER = re.compile(r"(?:invalid literal for (\w+)\(\)(?: with base \d+)?|could not convert string "
+                         r"to (\w+)): (.*)")
 
 
 def _name(arg: Any) -> str:
@@ -92,8 +120,7 @@ def describe(event: Any, cls: type, prog: str) -> str:
         return f"{_name(event.argument)} expects a value"
     if isinstance(event, e.InstantiationFailure):
         message = " ".join(str(event.message).split())
-        bad_number = re.match(r"(?:invalid literal for (\w+)\(\)(?: with base \d+)?|could not convert string "
-                              r"to (\w+)): (.*)", message)
+        bad_number = _BAD_NUMBER.match(message)
         if bad_number and event.argument is not None:
             kind = {"int": "an integer", "float": "a number"}.get(bad_number[1] or bad_number[2], "a number")
             return f"{_name(event.argument)} expects {kind}, got {bad_number[3]}"

@@ -278,8 +278,6 @@ class TrainConfig(PPOConfig):
     @classmethod
     def load(cls, path: Path) -> TrainConfig:
         """The config in ``path`` (config.json); a torn file or a wrong-typed key is one error naming both."""
-        from sensorppo.rundir import read_config
-
         return read_config(path)
 
 
@@ -312,6 +310,25 @@ OPTIONAL_FIELDS = ("fault", "fault_scale", "drift_kind", "drift_reset", "mask_vi
                    "env_imports", "env_kwargs", "action_space", "normalize", "keep_models_at", "env_workers")
 """Fields left out of ``to_dict`` at their defaults (see there)."""
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in OPTIONAL_FIELDS}
+
+
+def read_config(path: str | Path) -> TrainConfig:
+    """A run's config from ``config.json`` (a run directory or the file), each key's type checked; a torn
+    file or a wrong-typed key is one :class:`~sensorppo.rundir.RunDirError` naming the file and the key."""
+    from sensorppo.rundir import CONFIG, RunDirError, read_json_object
+
+    path = Path(path)
+    if path.is_dir() or not path.name.endswith(".json"):
+        path = path / CONFIG
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist (is {path.parent} a run directory written by "
+                                f"sensorppo train or sensorppo grid?)")
+    try:
+        return TrainConfig.from_record(read_json_object(path))
+    except RunDirError:
+        raise
+    except (TypeError, ValueError) as err:
+        raise RunDirError(f"{path}: {err}") from None
 
 
 def _printable(text: str, limit: int = 80) -> str:

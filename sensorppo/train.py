@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from sensorppo import rundir
-from sensorppo.checkpoint import LAST, build_agent, load_resume_checkpoint, save_checkpoint
+from sensorppo.agent import build_agent
+from sensorppo.checkpoint import LAST, load_resume_checkpoint, save_checkpoint
 from sensorppo.config import TrainConfig
 from sensorppo.devices import resolve_device, resolve_rollout_device, to_device
 from sensorppo.encoders import known_encoders

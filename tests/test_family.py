@@ -44,7 +44,9 @@ def _ten_envs(delta, n_env=10):
 
 
 def test_a_marginal_effect_among_ten_cases_does_not_survive_holm():
-    claim = _by_key(check_claims(_ten_envs(40.0), n_resamples=2000))[KEY_MLP_FULL]
+    # The family is the claim's ten cases (by default the encoder comparison of these custom envs would join it).
+    ten = Plan(family=(KEY_MLP_FULL,))
+    claim = _by_key(check_claims(_ten_envs(40.0), n_resamples=2000, plan=ten))[KEY_MLP_FULL]
     first = claim.cases[0].effect
     assert first.low > 0 and 0.005 < first.p < 0.05  # the unadjusted interval excludes 0 ...
     assert first.raw_verdict == SUPPORTED  # ... so before correction it is supported
@@ -53,7 +55,7 @@ def test_a_marginal_effect_among_ten_cases_does_not_survive_holm():
     assert "does not survive the family's correction" in reading(first)
     assert all(c.effect.verdict == INCONCLUSIVE for c in claim.cases)
     # Alone (a family of one) the same effect is supported.
-    alone = _by_key(check_claims(_ten_envs(40.0, n_env=1), n_resamples=2000))[KEY_MLP_FULL]
+    alone = _by_key(check_claims(_ten_envs(40.0, n_env=1), n_resamples=2000, plan=ten))[KEY_MLP_FULL]
     assert alone.cases[0].effect.verdict == SUPPORTED and alone.verdict == SUPPORTED
 
 

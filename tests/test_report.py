@@ -116,18 +116,21 @@ def test_write_report_writes_everything(tree):
     lines = md.splitlines()
     assert lines[2].startswith("Scale: 0.077% of the paper's training length (768 of 1,000,000 steps), 2 of its 8 "
                                "seeds, 2 of its 4 envs")
-    # Each claim appears as a heading ending in one verdict of the vocabulary (with its lean if inconclusive).
+    # Each claim with a testable case appears as a heading ending in one verdict of the vocabulary (with its
+    # lean if inconclusive); the claims without one are named in one line.
     headings = [line for line in lines if line.startswith("### ")]
     pattern = f": ({'|'.join((*VERDICTS, DESCRIPTIVE))})( \\(leans (toward|against) the claim\\))?$"
     for title in ("Transformer scores the highest median", "MLP frequently achieves", "Every encoder loses return",
-                  "UniTS underperforms", "heavier low-return tails", "Ant is the hardest", "strongest on HalfCheetah"):
+                  "heavier low-return tails", "strongest on HalfCheetah"):
         hits = [h for h in headings if title in h]
         assert hits, title
         assert all(re.search(pattern, h) for h in hits), hits
+    untestable = next(line for line in lines if line.startswith("Not testable here: "))
+    for title in ("UniTS underperforms", "Ant is the hardest"):
+        assert title in untestable and not any(title in h for h in headings), title
     # Synthetic returns: transformer > gru > mlp in every cell, partial = 0.6 x full; 2 seeds per cell, so
     # the clear lead is shown leaning toward the claim but judged inconclusive (too few seeds to decide).
     assert any("Transformer scores the highest median" in h and "inconclusive (leans toward" in h for h in headings)
-    assert any("UniTS underperforms" in h and h.endswith(NOT_TESTABLE) for h in headings)
     paper = [h for h in headings if any(t in h for t in TITLES)]
     assert md.count("Paper: \u201c") == len(paper)  # every claim of the paper quotes the paper
     assert not re.search(r": (holds|does not hold|not enough data)$", md, re.M) and "tied for best" not in md
@@ -276,7 +279,7 @@ def test_report_of_an_empty_tree_says_not_testable(tmp_path, capsys):
     md = (tmp_path / "report.md").read_text()
     assert html.exists() and "bad-config" in md
     assert all(h.endswith(NOT_TESTABLE) for h in md.splitlines() if h.startswith("### ") and "Learning curves" not in h)
-    assert "Scale: no evaluated runs" in md and "Not testable: needs runs trained and evaluated under a partial" in md
+    assert "Scale: no evaluated run on the paper's envs" in md and "Not testable here: " in md
     with pytest.raises(ValueError, match="not a directory"):
         report.collect_runs(tmp_path / "missing")
 

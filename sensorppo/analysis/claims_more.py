@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from sensorppo.analysis import effects
-from sensorppo.analysis.claims import (
+from sensorppo.analysis.claims_core import (
     HARDEST_ENV,
     LATENT_MEMORY,
     NON_LATENT,

@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from sensorppo.analysis import effects
-from sensorppo.analysis.claims import Case, Claim, _cell_ranks, _conditions, _encoders, _envs, _matched, _measure
+from sensorppo.analysis.claims_core import Case, Claim, _cell_ranks, _conditions, _encoders, _envs, _matched, _measure
 from sensorppo.analysis.conditions import split_unannounced
 from sensorppo.analysis.effects import ratio
 from sensorppo.analysis.names import FULL, condition_order, encoder_label

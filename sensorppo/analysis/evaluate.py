@@ -7,7 +7,9 @@
   from a stream of its own, keyed by ``(eval_seed, s, k)``, so the k-th episode of every encoder faces
   the same masks however long the earlier episodes lasted (common random numbers).
 - Seeds that failed during training (``failed_seeds`` in status.json) are left out.
-- Per-episode returns and lengths go to ``RUN_DIR/eval.csv`` (rows of re-evaluated conditions replaced).
+- Per-episode returns and lengths go to ``RUN_DIR/eval.csv``. A condition it already holds is extended by
+  more episodes, kept by as many, and refused with fewer (``replace`` replaces it); a trace alone never
+  touches its rows (:mod:`sensorppo.analysis.eval_update`).
   An existing eval.csv is checked before any episode is played; a damaged one (unreadable, empty, wrong
   columns, a cell that is not a number) is moved aside to ``eval.csv.damaged-<time>`` with a warning, so
   neither its rows nor the new episodes are lost. The run directory's lock is held throughout.
@@ -18,6 +20,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -34,6 +37,7 @@ from sensorppo.analysis.conditions import (
     split_unannounced,
     sweep_conditions,
 )
+from sensorppo.analysis.eval_update import EvalProgress, merge_condition, plan_conditions
 from sensorppo.analysis.traces import (
     TraceRecorder,
     render_unavailable,
@@ -126,11 +130,13 @@ def make_eval_pipeline(run: LoadedRun, eval_failure: str | EvalCondition, eval_s
 
 def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: int | None = None,
                  skip: set[int] | frozenset[int] = frozenset(),
-                 trace: TraceRecorder | None = None) -> list[list[tuple[float, int]]]:
+                 trace: TraceRecorder | None = None,
+                 on_episode: Callable[[int], None] | None = None) -> list[list[tuple[float, int]]]:
     """Play ``episodes`` deterministic episodes per seed; returns per-seed lists of (return, length).
 
     Seed indices in ``skip`` (failed in training) act with zeros and their episodes are not counted.
-    ``trace`` (on an :class:`EvalPipeline`) records the first episode of its env index.
+    ``trace`` (on an :class:`EvalPipeline`) records the first episode of its env index. ``on_episode(n)``
+    is called with the episodes counted so far (all seeds) whenever one ends (progress).
     """
     agent, k = run.agent, pipe.k
     dev = agent.device
@@ -160,6 +166,8 @@ def run_episodes(run: LoadedRun, pipe: EnvPipeline, episodes: int, max_steps: in
             for i, ret, length in res.episodes:
                 if len(results[i]) < episodes:
                     results[i].append((ret, length))
+            if on_episode is not None and res.episodes:
+                on_episode(sum(len(r) for i, r in enumerate(results) if i not in skip))
             obs = torch.as_tensor(res.obs, device=dev)
             start = torch.as_tensor(res.done, device=dev)
             steps += 1
@@ -183,6 +191,9 @@ def evaluate_run(
     at: int | None = None,
     env_imports: Sequence[str] = (),
     nan_as_failure: bool = False,
+    reference: str | None = None,
+    replace: bool = False,
+    progress: bool = False,
 ) -> pd.DataFrame:
     """Evaluate a trained run under each failure condition; writes and returns the tidy eval table.
 
@@ -204,9 +215,17 @@ def evaluate_run(
     - ``env_imports``: modules the run's env needs imported, named by the caller: a run directory's record
       alone never makes sensorppo import a module (docs/security.md);
     - ``nan_as_failure``: a non-finite reading from the env counts as that sensor failing (always so for a
-      run trained with it); without it such a reading stops the evaluation with an error.
+      run trained with it); without it such a reading stops the evaluation with an error;
+    - ``reference``: ``"random"`` also plays a uniform random policy under each named condition and writes
+      its rows to ``RUN_DIR/reference.csv`` (:mod:`sensorppo.analysis.reference`);
+    - a condition the table holds already is extended by more ``episodes`` (the stored episodes are played
+      again, must match and stay as they are), kept by as many and refused with fewer unless ``replace``; a
+      ``trace`` never changes its rows (:mod:`sensorppo.analysis.eval_update`; what is done is said on stderr);
+    - ``progress``: a progress line on stderr (episodes per condition, time left).
+
+    The returned table is the whole file; ``table.attrs["evaluated"]`` lists the conditions asked for here.
     """
-    from sensorppo.envs.custom import allow_env_imports
+    from sensorppo.envs.custom import allow_env_imports, check_imports_named
 
     allow_env_imports(list(env_imports))
     run_dir = Path(run_dir)
@@ -216,19 +235,32 @@ def evaluate_run(
     names = list(eval_failures or ([] if extra else DEFAULT_EVAL_FAILURES))
     for name in names:
         split_unannounced(name)  # rejects unknown presets and modifiers before any work
+    from sensorppo.analysis import reference as reference_policy
+
+    reference_policy.check_reference(reference)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir} is not a directory (a run directory written by sensorppo train)")
     with rundir.writing(run_dir, "evaluate", create=False):
         target = run_dir / rundir.eval_name(at)
         old, target = existing_eval(target)  # checked before any episode is played
         run = load_run(run_dir, which, device=device, trust=trust, at=at)
+        check_imports_named(run.config.env_spec)  # refused before any plan, even one that plays nothing
+        labels = [c.label for c in _conditions(run, names, sweep_availability, fault_matrix)]
+        failed = failed_seeds(run_dir)
+        plans = plan_conditions(old, labels, episodes, [s for s in run.config.seeds if s not in failed], replace,
+                                trace or video, target.name)  # before any episode: nothing stored is dropped
+        for plan in plans.values():
+            if plan.note is not None:
+                print(f"sensorppo evaluate: {plan.note}", file=sys.stderr, flush=True)
         done: list[pd.DataFrame] = []
         merged = old
 
         def write(label: str, rows: pd.DataFrame) -> None:
             # Each finished condition is on disk at once: a kill loses at most the condition in progress.
             nonlocal merged
-            done.append(rows)
+            if not plans[label].writes:  # kept as stored (the episodes played were for a trace)
+                return
+            done.append(merge_condition(plans[label], old, rows))
             merged = pd.concat(done, ignore_index=True)
             if old is not None:
                 merged = pd.concat([old[~old.eval_failure.isin(merged.eval_failure.unique())], merged],
@@ -236,8 +268,15 @@ def evaluate_run(
             table = merged
             atomic_write(target, lambda tmp: table.to_csv(tmp, index=False))
 
-        _evaluate(run, names, episodes, eval_seed, sweep_availability, fault_matrix, trace, video,
-                  on_condition=write, nan_as_failure=nan_as_failure)
+        _evaluate(run, names, {label: plan.play for label, plan in plans.items()}, eval_seed, sweep_availability,
+                  fault_matrix, trace, video, on_condition=write, nan_as_failure=nan_as_failure, progress=progress)
+        if reference is not None:  # the named conditions (and the matrix), not the sweep's levels
+            skip = {i for i, s in enumerate(run.config.seeds) if s in failed_seeds(run_dir)}
+            reference_policy.evaluate_reference(run, _conditions(run, names, (), fault_matrix), episodes, eval_seed,
+                                                skip, nan_as_failure, make_pipeline=make_eval_pipeline,
+                                                columns=EVAL_COLUMNS, read_existing=existing_eval)
+    merged = merged if merged is not None else pd.DataFrame(columns=EVAL_COLUMNS)
+    merged.attrs["evaluated"] = labels
     return merged
 
 
@@ -267,12 +306,13 @@ def read_eval_table(path: Path) -> tuple[pd.DataFrame | None, str | None]:
                              integers=EVAL_INTEGERS, nan_ok=())
 
 
-def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, sweep_availability: Sequence[float],
-              fault_matrix: bool, trace: bool, video: bool,
+def _evaluate(run: LoadedRun, names: list[str], episodes: int | dict[str, int], eval_seed: int,
+              sweep_availability: Sequence[float], fault_matrix: bool, trace: bool, video: bool,
               on_condition: Callable[[str, pd.DataFrame], None] | None = None,
-              nan_as_failure: bool = False) -> tuple[pd.DataFrame, list[str]]:
+              nan_as_failure: bool = False, progress: bool = False) -> tuple[pd.DataFrame, list[str]]:
     """Play every condition's episodes; the tidy table of this evaluation's rows and the conditions' labels.
 
+    ``episodes``: per seed, for every condition or per label (0: the condition is skipped).
     ``on_condition(label, rows)`` is called as each condition finishes (evaluate writes it at once)."""
     run_dir = run.run_dir
     cfg = run.config
@@ -286,15 +326,25 @@ def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, s
         warnings.warn(f"video skipped: {reason}", RuntimeWarning, stacklevel=2)
         video = False
     traced = next(i for i in range(len(cfg.seeds)) if i not in skip)
+    count = {c.label: episodes if isinstance(episodes, int) else episodes.get(c.label, 0) for c in conditions}
+    conditions = [c for c in conditions if count[c.label] > 0]
+    seeds_played = len(cfg.seeds) - len(skip)
+    bar = (EvalProgress(sum(count[c.label] for c in conditions) * seeds_played, len(conditions))
+           if progress and conditions else None)
     rows = []
     for cond in conditions:
         recorder = TraceRecorder(traced) if trace else None
         pipe = make_eval_pipeline(run, cond, eval_seed, nan_as_failure)
+        if bar is not None:
+            bar.begin(cond.label, count[cond.label], seeds_played)
         try:
-            per_seed = run_episodes(run, pipe, episodes, skip=skip, trace=recorder)
+            per_seed = run_episodes(run, pipe, count[cond.label], skip=skip, trace=recorder,
+                                    on_episode=None if bar is None else bar.update)
             groups = pipe.group_index
         finally:
             pipe.close()
+            if bar is not None:
+                bar.end_condition()
         if recorder is not None:
             _save_trace(run, cond, recorder, groups, eval_seed, video)
         mine = []
@@ -308,6 +358,8 @@ def _evaluate(run: LoadedRun, names: list[str], episodes: int, eval_seed: int, s
         rows += mine
         if on_condition is not None:
             on_condition(cond.label, pd.DataFrame(mine, columns=EVAL_COLUMNS))
+    if bar is not None:
+        bar.close()
     return pd.DataFrame(rows, columns=EVAL_COLUMNS), [c.label for c in conditions]
 
 

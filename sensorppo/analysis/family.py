@@ -18,7 +18,7 @@ from dataclasses import replace
 import numpy as np
 
 from sensorppo.analysis import inference
-from sensorppo.analysis.claims import Claim
+from sensorppo.analysis.claims_core import Claim
 from sensorppo.analysis.effects import FAMILY, PRIMARY, Effect, Stability
 from sensorppo.analysis.plan import Plan
 from sensorppo.analysis.recipes import recheck

@@ -73,6 +73,15 @@ def _legend(fig: plt.Figure, encoders: list[str], kind: str = "patch") -> None:
                bbox_to_anchor=(0.5, 1.0))
 
 
+def mark_empty(ax, text: str = "no runs") -> None:
+    """An empty panel: a word in its middle and no ticks, so an unused 0-1 range shows no (milli-)ticks.
+    ``tick_params`` acts on this panel only, also where the panels of a row share their y axis."""
+    ax.tick_params(left=False, bottom=False, labelleft=False, labelbottom=False)
+    ax.set_xticks([])
+    ax.grid(False)
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=9, color="gray")
+
+
 # ------------------------------------------------------------------------------------------ violins
 
 
@@ -114,16 +123,19 @@ def violin_figure(
                 if rows.empty:
                     continue
                 _violin(ax, i, rows, enc, summary, n_resamples, seed)
-            ax.set_xticks(range(len(encoders)), [encoder_label(e) for e in encoders], rotation=30, ha="right")
-            ax.set_xlim(-0.6, len(encoders) - 0.4)
-            ax.grid(axis="y", alpha=0.3)
+            if cell.empty:
+                mark_empty(ax, "no evaluation")
+            else:
+                ax.set_xticks(range(len(encoders)), [encoder_label(e) for e in encoders], rotation=30, ha="right")
+                ax.set_xlim(-0.6, len(encoders) - 0.4)
+                ax.grid(axis="y", alpha=0.3)
             if r == 0:
                 # Wrapped to the panel: long conditions (paper+hold+unannounced) would run into the next one.
                 ax.set_title(textwrap.fill(condition_title(cond, "evaluated under"), int(11 * panel_width)),
                              fontsize=10)
             if c == 0:
                 ax.set_ylabel(f"{env}\nepisodic return")
-            if r < len(envs) - 1:
+            if r < len(envs) - 1 and not cell.empty:
                 ax.tick_params(labelbottom=False)
     if train_failure is not None:
         fig.suptitle("agents " + condition_title(train_failure, "trained under"), fontsize=11)
@@ -195,8 +207,11 @@ def training_curves_figure(
                 color = encoder_color(enc)
                 ax.plot(steps, med, color=color, lw=1.6)
                 ax.fill_between(steps, q25, q75, color=color, alpha=0.2, lw=0)
-            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-            ax.grid(alpha=0.3)
+            if cell.empty:  # an EngFormatter on the empty 0-1 range would print milli-steps
+                mark_empty(ax)
+            else:
+                ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+                ax.grid(alpha=0.3)
             if r == 0:
                 ax.set_title(condition_title(cond, "trained under"), fontsize=10)
             if c == 0:
@@ -222,14 +237,22 @@ def _curve(rows: pd.DataFrame, smooth: int | None) -> tuple[np.ndarray, ...]:
 # ------------------------------------------------------------------------------------------ retention
 
 
-def retention_figure(table: pd.DataFrame, path: Path | str) -> list[Path]:
-    """Retention (partial / full) as bars per env and encoder with CI error bars, one panel per condition.
+def retention_figure(table: pd.DataFrame, path: Path | str, ylabel: str = "retention (partial / full)",
+                     null: float = 1.0) -> list[Path]:
+    """Retention as bars per env and encoder with CI error bars, one panel per condition.
 
     ``table`` has columns env, encoder, estimate, low, high and optionally condition (the partial
-    failure condition); NaN estimates (undefined ratios) are left out.
+    failure condition) and measure (``normalized`` bars are hatched: (partial − random) / (full − random)
+    where the ratio is undefined). NaN estimates (undefined) are left out, and so is a condition with none
+    defined: no panel is drawn empty. ``ylabel`` and ``null`` (the dashed line) serve another measure
+    (the return loss: null 0).
     """
     _require(table, ["env", "encoder", "estimate", "low", "high"], "retention table")
     table = table if "condition" in table.columns else table.assign(condition="partial")
+    table = table if "measure" in table.columns else table.assign(measure="ratio")
+    table = table[np.isfinite(table["estimate"].to_numpy(float))]
+    if table.empty:
+        raise ValueError("no defined retention to draw (every estimate is undefined)")
     conds = condition_order(table["condition"])
     envs, encoders = env_order(table["env"]), encoder_order(table["encoder"])
     width = 0.8 / len(encoders)
@@ -244,16 +267,19 @@ def retention_figure(table: pd.DataFrame, path: Path | str) -> list[Path]:
             x = np.arange(len(envs)) + (i - (len(encoders) - 1) / 2) * width
             est, low, high = (rows[k].to_numpy(float) for k in ("estimate", "low", "high"))
             ok = np.isfinite(est)
-            ax.bar(x[ok], est[ok], width * 0.9, color=encoder_color(enc), alpha=0.8)
+            hatch = (rows["measure"] == "normalized").to_numpy()
+            for sel, pattern in ((ok & ~hatch, None), (ok & hatch, "//")):
+                ax.bar(x[sel], est[sel], width * 0.9, color=encoder_color(enc), alpha=0.8, hatch=pattern,
+                       edgecolor="white" if pattern else None)
             err = np.isfinite(low) & np.isfinite(high) & ok
             ax.errorbar(x[err], est[err], yerr=[est[err] - low[err], high[err] - est[err]], fmt="none",
                         ecolor="black", capsize=2, lw=1)
-        ax.axhline(1.0, color="gray", ls="--", lw=1)
+        ax.axhline(null, color="gray", ls="--", lw=1)
         ax.set_xticks(range(len(envs)), envs)
-        ax.set_title(condition_title(cond), fontsize=10)
+        ax.set_title(textwrap.fill(condition_title(cond), int(11 * panel_width)), fontsize=10)
         ax.grid(axis="y", alpha=0.3)
         if c == 0:
-            ax.set_ylabel("retention (partial / full)")
+            ax.set_ylabel(ylabel)
     _legend(fig, encoders)
     fig.tight_layout()
     return save_figure(fig, path)

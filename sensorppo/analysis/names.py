@@ -7,6 +7,7 @@ without matplotlib.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 
 FULL = "none"
@@ -19,6 +20,11 @@ ENCODER_LABELS = {
 }
 # Paper order: task complexity roughly increasing.
 ENV_ORDER = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4")
+PAPER_TASKS = ("HalfCheetah", "Hopper", "Walker2d", "Ant")
+"""The paper's four MuJoCo tasks (Section 5); any version of one, without constructor kwargs, is the paper's."""
+PAPER_ENCODERS = ("mlp", "gru", "lru", "transformer", "gtrxl", "units")
+"""The encoders the paper trains (LSTM, Mamba and LinOSS are this package's additions)."""
+_PAPER_ENV = re.compile(r"(" + "|".join(PAPER_TASKS) + r")-v[0-9]+")
 
 _TAB10 = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
           "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
@@ -58,7 +64,20 @@ def encoder_color(name: str) -> tuple[float, float, float]:
     return PALETTE[sum(map(ord, name)) % len(PALETTE)]
 
 
+def is_paper_env(label: str) -> bool:
+    """Whether an env label (:func:`sensorppo.analysis.runs.env_label`) is one of the paper's tasks: a
+    registered id such as ``Hopper-v4`` with no constructor kwargs (a label with kwargs is another env)."""
+    return bool(_PAPER_ENV.fullmatch(str(label)))
+
+
+def short_condition(failure: str) -> str:
+    """A condition as a figure names it: a condition file's path shortened to its file name
+    (``/long/path/arm.toml+hold`` -> ``arm.toml+hold``), so long paths do not run into the next title."""
+    return re.split(r"[/\\]", str(failure))[-1]
+
+
 def condition_title(failure: str, verb: str = "") -> str:
-    """Panel title: "full observability" or "partial observability (<failure preset>)", after ``verb``."""
-    what = "full observability" if failure == FULL else f"partial observability ({failure})"
+    """Panel title: "full observability" or "partial observability (<failure preset>)", after ``verb``; a
+    condition file is named by its file name (:func:`short_condition`)."""
+    what = "full observability" if failure == FULL else f"partial observability ({short_condition(failure)})"
     return f"{verb} {what}".strip()

@@ -30,10 +30,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sensorppo.analysis.names import PAPER_TASKS
 from sensorppo.analysis.verdicts import ALPHA, DECISIVE_SEEDS
 
 PLAN_FILE = "analysis.toml"
-DEFAULT_DESCRIPTIVE = ("transformer-vs-each", "mlp-vs-each")
+
+# The encoder comparison on the paper's envs is descriptive by default: the paper's claims (and their
+# pairwise cases) carry the question there; on any other env it is judged in the family.
+DEFAULT_DESCRIPTIVE = ("transformer-vs-each", "mlp-vs-each", *(f"encoders/*/{task}-v[0-9]: *" for task in PAPER_TASKS))
 _KEYS = {"preregistration", "alpha", "decisive_seeds", "primary", "family", "descriptive", "n_resamples"}
 
 

@@ -20,15 +20,18 @@ import pandas as pd
 
 from sensorppo.analysis import figures, lengths, robustness
 from sensorppo.analysis.claims import check_claims
+from sensorppo.analysis.claims_encoders import KEY_ENCODERS
 from sensorppo.analysis.claims_paired import KEY_HOLD, KEY_MASK, paired_table
 from sensorppo.analysis.family import correction
-from sensorppo.analysis.names import FULL
+from sensorppo.analysis.names import FULL, is_paper_env
 from sensorppo.analysis.plan import load_plan
 from sensorppo.analysis.report_claims import claim_sections, claims_table, scale_of
+from sensorppo.analysis.report_encoders import encoder_blocks
 from sensorppo.analysis.report_lengths import length_sections
 from sensorppo.analysis.report_missing import missing_evaluations, summary_line
 from sensorppo.analysis.report_paired import paired_blocks
 from sensorppo.analysis.report_render import Block, render_html, render_markdown
+from sensorppo.analysis.report_retention import figure_table, interval_text, retention_blocks
 from sensorppo.analysis.runs import (  # noqa: F401  (the report's reading, re-exported)
     EVAL_COLUMNS,
     FAILED_COLUMNS,
@@ -44,7 +47,6 @@ from sensorppo.analysis.runs import (  # noqa: F401  (the report's reading, re-e
 )
 from sensorppo.analysis.tables import (
     CELL,
-    PER_SEED_RETENTION_METHOD,
     cell_resampler,
     check_pooling,
     evaluation_summary,
@@ -91,7 +93,9 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
     eval_df, sweep_df = robustness.split_sweep(eval_df)  # sweep rows have their own curves and AUC
     summary = evaluation_summary(eval_df, n_resamples, seed)
     cells = cell_resampler(eval_df, n_resamples, seed)  # one bootstrap for retention and every claim
-    retention = retention_table(eval_df, resampler=cells)
+    refs = [r.reference for r in records if r.reference is not None]
+    reference_df = pd.concat(refs, ignore_index=True) if refs else None
+    retention = retention_table(eval_df, resampler=cells, reference_df=reference_df)
     poi = probability_of_improvement_table(eval_df, summary, n_resamples, seed)
     claims = check_claims(eval_df, resampler=cells, plan=plan)  # one family over every judged case
     by_key = {cl.key: cl for cl in claims}
@@ -110,6 +114,8 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
                         ("claims_by_length", by_length), ("learning_curves", learning)):
         table.to_csv(out / "tables" / f"{name}.csv", index=False)
     figs = _draw_figures(out / "figures", eval_df, summary, retention, metrics, n_resamples, seed)
+    if reference_df is not None:
+        reference_df.to_csv(out / "tables" / "reference.csv", index=False)
     blocks = _blocks(root, records, runs, failed, summary, retention, paired, poi, claims, figs,
                      f"{correction(claims, plan)}; {n_resamples:,} bootstrap resamples", plan.decisive_seeds)
     blocks.insert(1, Block("p", scale_of(records, eval_df)))  # the Scale line opens every report
@@ -139,10 +145,8 @@ def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics, n_resampl
                                                                       seed=seed))
         if (not eval_df.empty and eval_df[eval_df["train_failure"] == FULL]["eval_failure"].nunique() > 1)
         else "no agents trained under full observability and evaluated under failures",
-        "retention": (lambda p: figures.retention_figure(retention[retention["trained"] == "matched"], p))
-        if not retention.empty and (retention["trained"] == "matched").any()
-        else "no env x encoder evaluated under both full and partial observability (the Retention section "
-             "lists which runs lack which evaluation)",
+        "retention": (lambda p: figures.retention_figure(drawn[0], p, ylabel=drawn[1], null=drawn[2]))
+        if not isinstance(drawn := figure_table(retention), str) else drawn,
     }
     for name, job in jobs.items():
         if isinstance(job, str):
@@ -155,16 +159,22 @@ def _draw_figures(fig_dir: Path, eval_df, summary, retention, metrics, n_resampl
     return out
 
 
-def _ci(df: pd.DataFrame, est: str, low: str, high: str, digits: int = 1) -> pd.Series:
-    return df.apply(lambda r: f"{r[est]:.{digits}f} [{r[low]:.{digits}f}, {r[high]:.{digits}f}]", axis=1)
+def _ci(df: pd.DataFrame, est: str, low: str, high: str, digits: int = 1, seeds: str | None = None) -> pd.Series:
+    """"est [low, high]" per row; with ``seeds`` (a column of seed counts) a one-seed row gets a note instead
+    of its zero-width interval."""
+    n = df[seeds].astype(int).to_list() if seeds else [2] * len(df)
+    return pd.Series([interval_text(e, lo, hi, k, digits) for e, lo, hi, k in zip(df[est], df[low], df[high], n,
+                                                                                   strict=True)], index=df.index,
+                     dtype=object)
 
 
 def _summary_view(summary: pd.DataFrame) -> pd.DataFrame:
     view = summary[CELL].rename(columns={"train_failure": "trained", "eval_failure": "evaluated"})
     view["median [CI] pooled"] = _ci(summary, "median", "median_low", "median_high")
-    view["median [CI] stratified"] = _ci(summary, "median", "median_strat_low", "median_strat_high")
-    view["IQM of run scores [CI] (rliable)"] = _ci(summary, "iqm_runs", "iqm_runs_low", "iqm_runs_high")
-    view["mean [CI] stratified"] = _ci(summary, "mean", "mean_low", "mean_high")
+    view["median [CI] stratified"] = _ci(summary, "median", "median_strat_low", "median_strat_high", seeds="n_seeds")
+    view["IQM of run scores [CI] (rliable)"] = _ci(summary, "iqm_runs", "iqm_runs_low", "iqm_runs_high",
+                                                   seeds="n_seeds")
+    view["mean [CI] stratified"] = _ci(summary, "mean", "mean_low", "mean_high", seeds="n_seeds")
     view["seeds"], view["episodes"] = summary["n_seeds"], summary["n_episodes"]
     return view
 
@@ -210,35 +220,30 @@ def _blocks(root, records, runs, failed, summary, retention, paired, poi, claims
         b.append(Block("p", "Needs finished runs evaluated under both full and partial observability."))
     if not missing.empty:
         b += [Block("p", summary_line(missing)), Block("table", missing)]
-    if not retention.empty:
-        view = retention[["env", "encoder", "condition", "trained"]].copy()
-        view["retention of median [CI]"] = _ci(retention, "estimate", "low", "high", 3)
-        view["median of per-seed retentions [CI]"] = [
-            "" if pd.isna(m) else f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
-            for m, lo, hi in zip(retention["per_seed_median"], retention["per_seed_low"], retention["per_seed_high"],
-                                 strict=True)]
-        view["seeds (partial, full)"] = [f"{p}, {f}" for p, f in zip(retention["n_seeds_partial"],
-                                                                   retention["n_seeds_full"], strict=True)]
-        b += [Block("p", f"Method: {retention['method'].iloc[0]}. trained = matched: agents trained under "
-                         "the partial condition; full: agents trained under full observability. For the latter "
-                         "(the same agents in both cells) the median of per-seed retentions is shown beside the "
-                         f"ratio of pooled medians, which mixes the seeds' composition with the loss: "
-                         f"{PER_SEED_RETENTION_METHOD}."),
-              Block("table", view)]
+    b += retention_blocks(retention)
     b += paired_blocks(KEY_MASK, paired[KEY_MASK]) + paired_blocks(KEY_HOLD, paired[KEY_HOLD])
     b.append(Block("h2", "Probability of improvement under partial observability"))
     if poi.empty:
         b.append(Block("p", "Needs at least two encoders evaluated under a partial condition."))
     else:
         view = poi[["env", "condition", "best", "other"]].copy()
-        view["P(best > other) [CI]"] = _ci(poi, "estimate", "low", "high", 2)
+        view["P(best > other) [CI]"] = [
+            f"{e:.2f} (one seed in a cell: no interval)" if min(map(int, n.split(", "))) < 2
+            else f"{e:.2f} [{lo:.2f}, {hi:.2f}]" for e, lo, hi, n in zip(poi["estimate"], poi["low"], poi["high"],
+                                                                         poi["seeds"], strict=True)]
         view["seeds (best, other)"] = poi["seeds"]
         b += [Block("p", f"best = highest pooled median. Method: {poi['method'].iloc[0]}."),
               Block("table", view)]
     b.append(Block("h2", "The paper's claims on these data"))
-    own = {KEY_MASK, KEY_HOLD}  # in their own sections above (the same family)
+    own = {KEY_MASK, KEY_HOLD, KEY_ENCODERS}  # in their own sections (the same family)
     b += [Block(*s) for s in claim_sections([c for c in claims if c.key not in own], correction_text,
                                              decisive_seeds)]
+    comparison = encoder_blocks([c for c in claims if c.key == KEY_ENCODERS], summary, decisive_seeds, KEY_ENCODERS)
+    if any(not is_paper_env(r.env) for r in records if r.env):  # a study of its own envs: its question first
+        at = next(i for i, blk in enumerate(b) if blk.kind == "h2" and blk.content.startswith("Retention"))
+        b[at:at] = comparison
+    else:
+        b += comparison
     b.append(Block("h2", "Figures"))
     captions = {
         "training_curves": "Training curves: median episodic return across seeds (line) and inter-quartile "
@@ -249,8 +254,10 @@ def _blocks(root, records, runs, failed, summary, retention, paired, poi, claims
         "eval_violins_trained_full": "Agents trained under full observability, evaluated under each "
                                      "condition; black: median with its 95% stratified bootstrap interval "
                                      "over seeds.",
-        "retention": "Retention of the median (partial / full), agents trained and evaluated under the "
-                     "partial condition; error bars: stratified bootstrap over seeds, 95%.",
+        "retention": "Retention, agents trained and evaluated under the partial condition: the ratio of medians "
+                     "(partial / full) where the full-observability median is positive, else the normalized "
+                     "retention against a random policy (hatched), else (no retention defined anywhere) the "
+                     "return loss; error bars: stratified bootstrap over seeds, 95%.",
     }
     for name, value in figs.items():
         b.append(Block("img", value, captions[name]) if isinstance(value, Path)

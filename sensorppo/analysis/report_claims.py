@@ -16,6 +16,7 @@ import pandas as pd
 
 from sensorppo.analysis.claims import Claim
 from sensorppo.analysis.effects import DETECTABLE_METHOD, Effect
+from sensorppo.analysis.names import PAPER_ENCODERS, PAPER_TASKS, is_paper_env
 from sensorppo.analysis.verdicts import (
     ABOVE,
     CONTRADICTED,
@@ -29,6 +30,7 @@ from sensorppo.util import counted
 
 # The paper's design (Section 5): 1M steps per agent, 8 seeds, 4 MuJoCo envs.
 PAPER_STEPS, PAPER_SEEDS, PAPER_ENVS = 1_000_000, 8, 4
+PAPER_ENCODER_COUNT = len(PAPER_ENCODERS)
 
 INTRO = (
     "Each claim is checked through its own effect (a difference or ratio of cell statistics, or a per-seed "
@@ -60,41 +62,74 @@ def _span(values: Sequence[float], fmt) -> str:
     return fmt(low) if low == high else f"{fmt(low)}–{fmt(high)}"
 
 
-def scale_line(total_steps: Sequence[int], seeds_per_agent: Sequence[int], envs: Collection[str]) -> str:
-    """"Scale: ...": the runs' training length, seeds per agent and envs against the paper's design.
+def scale_line(total_steps: Sequence[int], seeds_per_agent: Sequence[int], envs: Collection[str],
+               encoders: Collection[str] | None = None, custom: Sequence[str] = ()) -> str:
+    """"Scale: ...": the runs on the paper's envs against the paper's design (training length, seeds per
+    agent, envs, encoders), then "Custom envs: ..." for the rest.
 
     ``total_steps``: each run's configured steps per seed; ``seeds_per_agent``: the seeds of each env x
-    encoder x training condition; ``envs``: the envs. Ranges where runs differ."""
+    encoder x training condition; ``envs`` and ``encoders`` (None: not counted): those of the paper's envs
+    only; ``custom``: one description per other env, which the paper's design says nothing about."""
+    tail = f" Custom envs: {'; '.join(custom)}." if custom else ""
     if not total_steps or not seeds_per_agent:
-        return (f"Scale: no evaluated runs to compare with the paper's {PAPER_STEPS:,} steps, {PAPER_SEEDS} seeds "
-                f"and {PAPER_ENVS} envs.")
+        head = ("Scale: no evaluated run on the paper's envs (" + ", ".join(PAPER_TASKS) + "), so none to compare "
+                f"with its {PAPER_STEPS:,} steps, {PAPER_SEEDS} seeds, {PAPER_ENVS} envs and "
+                f"{PAPER_ENCODER_COUNT} encoders.")
+        return head + tail
     length = _span([s / PAPER_STEPS for s in total_steps], _percent)
     steps = _span(list(total_steps), lambda s: f"{s:,}")
     seeds = _span(list(seeds_per_agent), lambda n: f"{n:d}")
+    encs = "" if encoders is None else (f", {len(set(encoders) & set(PAPER_ENCODERS))} of its "
+                                        f"{PAPER_ENCODER_COUNT} encoders")
     return (f"Scale: {length} of the paper's training length ({steps} of {PAPER_STEPS:,} steps), {seeds} of its "
-            f"{PAPER_SEEDS} seeds, {len(set(envs))} of its {PAPER_ENVS} envs — verdicts describe these runs.")
+            f"{PAPER_SEEDS} seeds, {len(set(envs))} of its {PAPER_ENVS} envs{encs} — verdicts describe these runs."
+            + tail)
+
+
+def _custom_env(env: str, steps: Sequence[int], seeds: Sequence[int], encoders: Collection[str]) -> str:
+    """"Arm-v0 (2 encoders, 3 seeds, 20,000 steps)": what was run on an env outside the paper's design."""
+    parts = [counted(len(set(encoders)), "encoder")]
+    if seeds:
+        parts.append(f"{_span(list(seeds), lambda n: f'{n:d}')} seed{'' if max(seeds) == 1 else 's'}")
+    if steps:
+        parts.append(f"{_span(list(steps), lambda s: f'{s:,}')} steps")
+    return f"{env} ({', '.join(parts)})"
 
 
 def scale_of(records: Sequence[Any], eval_df: pd.DataFrame) -> str:
     """The Scale line of a report: from the evaluated runs (their config's total_steps, the seeds of each
-    agent in ``eval_df``, its envs); from every run's config when nothing is evaluated."""
+    agent in ``eval_df``, its envs and encoders); from every run's config when nothing is evaluated. Only
+    the paper's envs are compared with its design; any other env is listed after "Custom envs:"."""
     evaluated = [r for r in records if r.eval is not None] or list(records)
-    steps = [int(r.total_steps) for r in evaluated if r.total_steps]
-    if eval_df.empty:
-        seeds = [len(r.seeds) for r in evaluated if r.seeds]
-        envs = {r.env for r in evaluated if r.env}
-    else:
+    by_env: dict[str, dict[str, Any]] = {}
+    for r in evaluated:
+        if r.env:
+            d = by_env.setdefault(r.env, {"steps": [], "seeds": [], "encoders": set()})
+            d["steps"] += [int(r.total_steps)] if r.total_steps else []
+            d["encoders"].add(r.encoder)
+            if eval_df.empty and r.seeds:
+                d["seeds"].append(len(r.seeds))
+    if not eval_df.empty:
         matched = eval_df[eval_df["train_failure"] == eval_df["eval_failure"]]
-        per_agent = (matched if not matched.empty else eval_df).groupby(["env", "encoder", "train_failure"])
-        seeds = [len(g[["run", "seed"]].drop_duplicates()) for _, g in per_agent]
-        envs = set(eval_df["env"])
-    return scale_line(steps, seeds, envs)
+        for (env, _, _), g in (matched if not matched.empty else eval_df).groupby(["env", "encoder", "train_failure"]):
+            by_env.setdefault(env, {"steps": [], "seeds": [], "encoders": set()})["seeds"].append(
+                len(g[["run", "seed"]].drop_duplicates()))
+    paper = {e: d for e, d in by_env.items() if is_paper_env(e)}
+    custom = [_custom_env(e, d["steps"], d["seeds"], d["encoders"]) for e, d in sorted(by_env.items())
+              if not is_paper_env(e)]
+    return scale_line([s for d in paper.values() for s in d["steps"]], [n for d in paper.values() for n in d["seeds"]],
+                      set(paper), {e for d in paper.values() for e in d["encoders"]}, custom)
 
 
 # ------------------------------------------------------------------------------------------ claims
 
 
 def _interval(e: Effect, low: float, high: float) -> str:
+    """The estimate with its interval; a cell of one seed gives no interval (it would have zero width)."""
+    if not math.isfinite(e.estimate):
+        return "undefined"
+    if e.cells and e.min_seeds < 2:
+        return f"{e.estimate:.{e.digits}f} (one seed in {', '.join(e.thin_cells)}: no interval)"
     if not (math.isfinite(low) and math.isfinite(high)):
         return f"{e.estimate:.{e.digits}f} [undefined]"
     return f"{e.estimate:.{e.digits}f} [{low:.{e.digits}f}, {high:.{e.digits}f}]"
@@ -238,12 +273,22 @@ def summary_view(claims: Sequence[Claim]) -> pd.DataFrame:
 def claim_sections(claims: Sequence[Claim], correction: str = "",
                    decisive_seeds: int = DECISIVE_SEEDS) -> list[tuple[str, Any]]:
     """The claims section: the rules and the correction, the summary table, then each claim with its
-    evidence."""
-    out: list[tuple[str, Any]] = [("p", INTRO.format(seeds=decisive_seeds))]
-    if correction:
-        out.append(("p", f"Correction: {correction}."))
-    out.append(("table", summary_view(claims)))
-    for cl in claims:
+    evidence. Only claims with a testable case are shown; the rest are named in one line (what each
+    needs is in tables/claims.csv)."""
+    shown = [cl for cl in claims if cl.tested]
+    untestable = [cl.title for cl in claims if not cl.tested]
+    out: list[tuple[str, Any]] = []
+    if not shown:
+        out.append(("p", "No claim has a testable case on these runs."))
+    else:
+        out.append(("p", INTRO.format(seeds=decisive_seeds)))
+        if correction:
+            out.append(("p", f"Correction: {correction}."))
+        out.append(("table", summary_view(shown)))
+    if untestable:
+        out.append(("p", f"Not testable here: {'; '.join(untestable)} (tables/claims.csv names the runs each "
+                         "needs)."))
+    for cl in shown:
         out.append(("h3", f"{cl.title}: {cl.headline}"))
         if cl.quote:
             out.append(("p", f"Paper: \u201c{cl.quote}\u201d"))

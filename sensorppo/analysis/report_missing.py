@@ -9,6 +9,7 @@ a run trained under none), each with the ``sensorppo`` command that produces it.
 
 from __future__ import annotations
 
+import json
 import shlex
 from collections.abc import Sequence
 from typing import Any
@@ -16,10 +17,35 @@ from typing import Any
 import pandas as pd
 
 from sensorppo.analysis.names import FULL
+from sensorppo.envs.custom import EnvSpec, needed_imports, record_fields
 
 MISSING_COLUMNS = ("run", "env", "encoder", "trained under", "lacks", "command")
 DEFAULT_PARTIAL = "paper"
 """The partial condition suggested for full-trained runs when no run says which one the study uses."""
+
+
+def env_flags(config: dict[str, Any] | None, train: bool) -> str:
+    """The flags that make a run's env again, exactly as its config.json records it: ``--env ID``
+    (``MODULE:ENV_ID`` kept), ``--env-import`` per module and ``--env-kwargs`` as JSON for train; for
+    evaluate, ``--env-import`` for every module the env needs (a record alone never imports one)."""
+    cfg = config or {}
+    env = cfg.get("env")
+    if not isinstance(env, str):
+        return ""
+    spec = EnvSpec(env, tuple(cfg.get("env_imports") or ()), cfg.get("env_kwargs") or {})
+    fields = record_fields(spec)
+    if train:
+        flags = ["--env", shlex.quote(env), *(f"--env-import {shlex.quote(m)}" for m in fields.get("env_imports", ()))]
+        if "env_kwargs" in fields:
+            flags.append("--env-kwargs " + shlex.quote(json.dumps(fields["env_kwargs"], sort_keys=True)))
+        return " ".join(flags)
+    return " ".join(f"--env-import {shlex.quote(m)}" for m in needed_imports(spec))
+
+
+def _evaluate_command(rec: Any, conditions: Sequence[str]) -> str:
+    flags = env_flags(rec.config, train=False)
+    return (f"sensorppo evaluate {shlex.quote(str(rec.path))}" + (f" {flags}" if flags else "") + " --failure "
+            + " ".join(map(shlex.quote, conditions)))
 
 
 def _evaluated(rec: Any) -> set[str]:
@@ -45,17 +71,19 @@ def missing_evaluations(records: Sequence[Any]) -> pd.DataFrame:
             if lacks:
                 rows.append({"run": rec.name, "env": env, "encoder": encoder, "trained under": rec.failure,
                              "lacks": "evaluation under " + ", ".join(lacks),
-                             "command": f"sensorppo evaluate {shlex.quote(str(rec.path))} --failure "
-                                        + " ".join(map(shlex.quote, lacks))})
+                             "command": _evaluate_command(rec, lacks)})
         if not full:
             cfg = recs[0].config or {}
             preset = cfg.get("preset", "paper")
             base_encoder = cfg.get("encoder", encoder)
+            evaluate = env_flags(cfg, train=False)
             rows.append({"run": "", "env": env, "encoder": encoder, "trained under": "",
                          "lacks": "a run trained under none",
-                         "command": f"sensorppo train --env {shlex.quote(env)} --encoder {shlex.quote(base_encoder)}"
+                         "command": f"sensorppo train {env_flags(cfg, train=True) or '--env ' + shlex.quote(env)} "
+                                    f"--encoder {shlex.quote(base_encoder)}"
                                     + (f" --preset {shlex.quote(preset)}" if preset != "paper" else "")
-                                    + " --failure none, then sensorppo evaluate RUN_DIR --failure none "
+                                    + " --failure none, then sensorppo evaluate RUN_DIR"
+                                    + (f" {evaluate}" if evaluate else "") + " --failure none "
                                     + " ".join(map(shlex.quote, partial))})
     return pd.DataFrame(rows, columns=MISSING_COLUMNS)
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import pandas as pd
 
+from sensorppo.analysis.reference import REFERENCE_FILE, read_reference
 from sensorppo.envs.custom import EnvSpec
 from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.rundir import read_table
@@ -57,6 +58,9 @@ class RunRecord:
     failed_seeds: dict[int, str] = field(default_factory=dict)
     evals_at: dict[int, pd.DataFrame] = field(default_factory=dict)
     """The evaluations of models kept along training (``eval-at-STEP.csv``), by STEP."""
+    reference: pd.DataFrame | None = None
+    """A reference policy's rows (``reference.csv``, ``evaluate --reference``), with the run's agent in
+    ``agent``; a damaged file is a note, never fatal to the run's own results."""
 
     @property
     def final_step(self) -> int | None:
@@ -126,8 +130,14 @@ def read_run(path: Path, root: Path) -> RunRecord:
         at = _drop_failed_seeds(rec, _read_table(rec, filename, EVAL_COLUMNS), filename)
         if at is not None:
             rec.evals_at[step] = at.assign(env=rec.env, encoder=agent, run=name)
+    ref, problem = read_reference(path)
+    if problem:
+        rec.notes.append(problem)
+    ref = _drop_failed_seeds(rec, ref, REFERENCE_FILE)
+    if ref is not None:
+        rec.reference = ref.assign(env=rec.env, agent=agent, run=name)
     if rec.state == "bad-data":  # a damaged table: the whole run is left out, not half of it
-        rec.metrics = rec.eval = None
+        rec.metrics = rec.eval = rec.reference = None
         rec.evals_at = {}
     return rec
 

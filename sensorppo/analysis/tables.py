@@ -14,13 +14,23 @@ import pandas as pd
 from sensorppo.analysis import effects, inference, stats
 from sensorppo.analysis.names import FULL, condition_order, encoder_label, encoder_order, env_order
 from sensorppo.analysis.recipes import CellRecipe, SeedRecipe, measure
-from sensorppo.analysis.verdicts import BELOW
+from sensorppo.analysis.verdicts import ABOVE, BELOW
 
 CELL = ["env", "encoder", "train_failure", "eval_failure"]
 # One trained policy: the same key found in two run directories would pool one seed twice.
 AGENT_SEED = ["env", "encoder", "train_failure", "seed"]
 RETENTION_COLUMNS = ["env", "encoder", "condition", "trained", "estimate", "low", "high", "method",
-                     "n_seeds_partial", "n_seeds_full", "per_seed_median", "per_seed_low", "per_seed_high"]
+                     "n_seeds_partial", "n_seeds_full", "per_seed_median", "per_seed_low", "per_seed_high",
+                     "full_median", "loss", "loss_low", "loss_high", "normalized", "normalized_low",
+                     "normalized_high", "reference_median", "measure", "note"]
+RATIO, NORMALIZED, LOSS = "ratio", "normalized", "loss"
+"""The robustness measures of a retention row; ``measure`` names the one the figure draws."""
+LOSS_METHOD = ("return loss = median under none − median under the condition (return units), the cells' one "
+               "bootstrap over seeds, percentile 95%")
+NORMALIZED_METHOD = ("normalized retention = (partial − random) / (full − random), medians, random = a uniform "
+                     "random policy under the same condition on the same episodes (reference.csv), the cells' one "
+                     "bootstrap over seeds, percentile 95%")
+REFERENCE_KEYS = ["env", "agent", "train_failure", "eval_failure"]
 RETENTION_METHOD = ("retention of median (partial / full), stratified bootstrap over seeds (each cell's seeds "
                     "drawn with replacement; cells of the same seeds drawn alike, i.e. paired), percentile 95%")
 PER_SEED_RETENTION_METHOD = ("median over seeds of each seed's own retention (its median under the condition / "
@@ -64,14 +74,19 @@ def check_pooling(eval_df: pd.DataFrame) -> None:
                          + "; ".join(dups) + ". Move one copy out of the report's tree or give it other seeds")
 
 
+def cell_arrays(df: pd.DataFrame, keys: list[str] = CELL, tag: tuple = ()) -> dict[tuple, tuple[list, list]]:
+    """Cell key (``tag`` + the values of ``keys``) -> (returns per seed, seed ids (run, seed))."""
+    cells = {}
+    for key, cell in df.groupby(keys, sort=False):
+        groups = list(cell.groupby(["run", "seed"]))
+        cells[(*tag, *key)] = ([g["return"].to_numpy(float) for _, g in groups],
+                               [(str(run), int(s)) for (run, s), _ in groups])
+    return cells
+
+
 def cell_resampler(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0) -> effects.Resampler:
     """The one bootstrap of every cell in ``eval_df`` (:class:`sensorppo.analysis.effects.Resampler`)."""
-    cells = {}
-    for key, cell in eval_df.groupby(CELL, sort=False):
-        groups = list(cell.groupby(["run", "seed"]))
-        cells[tuple(key)] = ([g["return"].to_numpy(float) for _, g in groups],
-                             [(str(run), int(s)) for (run, s), _ in groups])
-    return effects.Resampler(cells, n_resamples, seed)
+    return effects.Resampler(cell_arrays(eval_df), n_resamples, seed)
 
 
 # -------------------------------------------------------------------------------------------- tables
@@ -135,9 +150,79 @@ def per_seed_retention(rs: effects.Resampler, env: str, encoder: str, cond: str)
                    1.0, BELOW, digits=3)
 
 
+def loss_effect(rs: effects.Resampler, env: str, encoder: str, trained: str, cond: str) -> effects.Effect:
+    """Return loss: the median under none minus the median under ``cond`` (return units; any reward scale)."""
+    part, full = f"{encoder_label(encoder)} ({cond})", f"{encoder_label(encoder)} full"
+    recipe = CellRecipe(((part, (env, encoder, trained, cond), "median"), (full, (env, encoder, FULL, FULL), "median")),
+                        lambda v: v[full] - v[part])
+    return measure(rs, recipe, f"return loss of {encoder_label(encoder)} (none − {cond})", 0.0, ABOVE)
+
+
+def normalized_effect(rs: effects.Resampler, env: str, encoder: str, trained: str, cond: str) -> effects.Effect:
+    """(partial − random) / (full − random) of medians, random = the reference cells (``("reference", env,
+    encoder, training condition, condition)``, the same seeds); NaN where full − random is not positive."""
+    cells = (("p", (env, encoder, trained, cond), "median"), ("f", (env, encoder, FULL, FULL), "median"),
+             ("rp", ("reference", env, encoder, trained, cond), "median"),
+             ("rf", ("reference", env, encoder, FULL, FULL), "median"))
+    recipe = CellRecipe(cells, lambda v: effects.ratio(v["p"] - v["rp"], v["f"] - v["rf"]))
+    return measure(rs, recipe, f"normalized retention of {encoder_label(encoder)} ({cond})", 1.0, BELOW, digits=3)
+
+
+def reference_resampler(eval_df: pd.DataFrame, reference_df: pd.DataFrame | None,
+                        rs: effects.Resampler) -> effects.Resampler | None:
+    """The cells of ``eval_df`` and the reference cells in one bootstrap with ``rs``'s resamples and seed (a
+    cell's draws are keyed by its seeds, so the shared cells resample exactly as in ``rs``); None without
+    reference rows."""
+    if reference_df is None or reference_df.empty:
+        return None
+    cells = {**cell_arrays(eval_df), **cell_arrays(reference_df, REFERENCE_KEYS, ("reference",))}
+    return effects.Resampler(cells, rs.n_resamples, rs.seed)
+
+
+def _robustness(rs: effects.Resampler, ref: effects.Resampler | None, env: str, enc: str, trained: str,
+                cond: str, ratio_defined: bool) -> dict:
+    """A retention row's return loss, normalized retention, the measure the figure draws and why."""
+    full = rs.stat((env, enc, FULL, FULL)).point
+    loss = loss_effect(rs, env, enc, trained, cond)
+    row = {"full_median": full, "loss": loss.estimate, "loss_low": loss.low, "loss_high": loss.high,
+           "normalized": np.nan, "normalized_low": np.nan, "normalized_high": np.nan, "reference_median": np.nan}
+    keys = [("reference", env, enc, trained, cond), ("reference", env, enc, FULL, FULL)]
+    has_ref = ref is not None and all(k in ref for k in keys)
+    if has_ref:
+        n = normalized_effect(ref, env, enc, trained, cond)
+        row.update(normalized=n.estimate, normalized_low=n.low, normalized_high=n.high,
+                   reference_median=ref.stat(keys[1]).point)
+    notes = []
+    if full > 0:
+        measure_ = RATIO
+        if not ratio_defined:
+            notes.append("ratio interval undefined: a resample's full-observability median is not positive")
+    else:
+        notes.append(f"full-observability median {full:.1f} is not positive: the ratio partial / full is undefined")
+        if not has_ref:
+            measure_ = LOSS
+            notes.append("no reference policy (sensorppo evaluate RUN_DIR --reference random gives the normalized "
+                         "retention): the return loss is drawn")
+        elif not np.isfinite(row["normalized"]):
+            measure_ = LOSS
+            notes.append(f"the policy's full-observability median is not above the random policy's "
+                         f"({row['reference_median']:.1f}): the normalized retention is undefined, the return loss "
+                         "is drawn")
+        else:
+            measure_ = NORMALIZED
+            notes.append(f"normalized against the random policy (full-observability median "
+                         f"{row['reference_median']:.1f})")
+    return {**row, "measure": measure_, "note": "; ".join(notes)}
+
+
 def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 0,
-                    resampler: effects.Resampler | None = None) -> pd.DataFrame:
-    """Retention of the median, partial / full, per env x encoder x partial condition.
+                    resampler: effects.Resampler | None = None,
+                    reference_df: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Retention of the median, partial / full, per env x encoder x partial condition, with the return loss
+    (full − partial) and, where ``reference_df`` (reference.csv rows with the run's agent in ``agent``) has
+    the cells, the normalized retention (partial − random) / (full − random); ``measure`` names the one for
+    the figure (the ratio where the full-observability median is positive, else the normalized retention,
+    else the loss) and ``note`` why.
 
     ``trained`` says which agents give the partial returns: ``matched`` = trained and evaluated under the
     partial condition (what the paper compares); ``full`` = trained under full observability, evaluated
@@ -146,6 +231,7 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
     from ``eval_df`` when not given), the claims' own.
     """
     rs = resampler or cell_resampler(eval_df, n_resamples, seed)
+    ref = reference_resampler(eval_df, reference_df, rs)
     rows = []
     for (env, enc), g in eval_df.groupby(["env", "encoder"], sort=False):
         if (env, enc, FULL, FULL) not in rs:
@@ -167,7 +253,8 @@ def retention_table(eval_df: pd.DataFrame, n_resamples: int = 2000, seed: int = 
                              "n_seeds_partial": e.cells[0][1], "n_seeds_full": e.cells[1][1],
                              "per_seed_median": per_seed.estimate if per_seed else np.nan,
                              "per_seed_low": per_seed.low if per_seed else np.nan,
-                             "per_seed_high": per_seed.high if per_seed else np.nan})
+                             "per_seed_high": per_seed.high if per_seed else np.nan,
+                             **_robustness(rs, ref, env, enc, train_cond, cond, bool(np.isfinite(e.low)))})
     return sort_rows(pd.DataFrame(rows, columns=RETENTION_COLUMNS))
 
 

@@ -237,13 +237,18 @@ def main_bound(args: BoundArgs) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sensorppo.bound.cli``: ``sensorppo bound`` (parse ``BoundArgs``, run :func:`main_bound`)."""
-    import sys
+    """``sensorppo bound`` from Python: parse ``argv`` as ``BoundArgs`` and run :func:`main_bound`."""
+    from sensorppo.cli_parse import UsageError, parse
 
-    from sensorppo.cli import main as sensorppo_main
+    try:
+        args = parse(BoundArgs, sys.argv[1:] if argv is None else list(argv), "sensorppo bound")
+    except UsageError as err:
+        print(f"sensorppo bound: error: {err}", file=sys.stderr)
+        return 2
+    return main_bound(args)
 
-    return sensorppo_main(["bound", *(sys.argv[1:] if argv is None else argv)])
 
+if __name__ == "__main__":  # ``python -m sensorppo.bound.cli``: the ``sensorppo bound`` command itself
+    from sensorppo.cli import main as sensorppo_main  # run as a script, this module is the command floor
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(sensorppo_main(["bound", *sys.argv[1:]]))

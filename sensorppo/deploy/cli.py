@@ -22,7 +22,7 @@ class ExportArgs:
     run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory to export from."""
     format: Literal["onnx", "torchscript"]
-    """onnx (needs pip install 'sensorppo[export]') or torchscript."""
+    """onnx (needs onnx and onnxruntime: pip install -e '.[export]' from a checkout) or torchscript."""
     out: str
     """The file to write, e.g. policy.onnx or policy.pt."""
     seed: int | None = None
@@ -78,7 +78,9 @@ def main_export(a: ExportArgs) -> int:
         try:
             runner = load_exported(path, a.format)
         except ImportError:
-            print("verify: skipped (onnxruntime is not installed: pip install 'sensorppo[export]')")
+            from sensorppo.deploy.export import EXPORT_EXTRA_HINT
+
+            print(f"verify: skipped (onnxruntime is not installed: {EXPORT_EXTRA_HINT})")
             return 0
         worst = compare_with_policy(policy, {a.format: runner}, steps=200)[a.format]
         print("verify: max |exported - policy| over 200 random steps: "

@@ -194,7 +194,10 @@ class NamedPolicyStep(nn.Module):
         self.shapes = [[step.obs_dim], [step.obs_dim], [], *([*step.state_shapes[k]] for k in step.state_keys)]
 
     def forward(self, inputs: dict[str, Tensor]) -> dict[str, Tensor]:
-        outs = self.step(check_named_inputs(inputs, self.names, self.shapes))
+        # An exported step is for acting, never for training: its outputs carry no autograd graph (without
+        # this they require grad, through the traced parameters, wherever the caller did not disable it).
+        with torch.no_grad():
+            outs = self.step(check_named_inputs(inputs, self.names, self.shapes))
         result: dict[str, Tensor] = {}
         for i in range(len(self.output_names)):
             result[self.output_names[i]] = outs[i]
@@ -220,6 +223,11 @@ def metadata(policy: Policy, step: PolicyStep, fmt: str) -> dict[str, str]:
         # Likewise only when set: a non-finite reading counts as a failed sensor.
         **({"nan_as_failure": "True"} if step.nan_as_failure else {}),
     }
+
+
+EXPORT_EXTRA_HINT = ("pip install -e '.[export]' from a sensorppo checkout (pip install 'sensorppo[export]' where "
+                     "sensorppo is installed from a package index)")
+"""How to install onnx and onnxruntime (the ``export`` extra of pyproject.toml)."""
 
 
 def export_policy(policy: Policy, out: str | Path, fmt: str = "onnx", value: bool = False,
@@ -273,7 +281,7 @@ def _export_onnx(step: PolicyStep, example: tuple[Tensor, ...], out: Path, meta:
     try:
         import onnx
     except ImportError as err:
-        raise ValueError("ONNX export needs the onnx package: pip install 'sensorppo[export]'") from err
+        raise ValueError(f"ONNX export needs the onnx package: {EXPORT_EXTRA_HINT}") from err
     names, outputs = step.input_names, step.output_names
     torch.onnx.export(step, example, str(out), dynamo=False, input_names=names, output_names=outputs,
                       dynamic_axes={name: {0: "n"} for name in names + outputs}, opset_version=OPSET)

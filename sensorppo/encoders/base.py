@@ -23,6 +23,7 @@ Class attributes that the trainer reads:
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -210,8 +211,9 @@ def compose_encoder_config() -> type[CommonConfig]:
 
 
 def _import_all() -> None:
-    # Encoders register themselves on import; importing the package pulls every module in.
-    import sensorppo.encoders  # noqa: F401
+    # Encoders are plugins that register themselves on import; the package's __init__ discovers and imports
+    # them. Named by string: this module is below the plugins (they import it), so it never imports them.
+    importlib.import_module("sensorppo.encoders")
 
 
 def default(value, fallback):

@@ -222,13 +222,38 @@ def make_gym_env(env: str | EnvSpec, **extra: Any) -> gym.Env:
     env_id = resolve_env(spec)
     kwargs = {**spec.kwargs, **extra}
     try:
-        return gym.make(env_id, **kwargs)
-    except TypeError as err:
-        if not spec.kwargs:  # without the user's kwargs a TypeError is a bug: keep its traceback
+        made = gym.make(env_id, **kwargs)
+    except Exception as err:
+        # The user's kwargs are the likely cause of any error: name the env, the kwargs and the flag.
+        # Without kwargs only a ValueError (a value the env refuses) is named; anything else keeps its traceback.
+        if not spec.kwargs and not isinstance(err, ValueError):
             raise
-        first = str(err).strip().splitlines()[0]
-        raise ValueError(f"env {spec.id}: its constructor refused env_kwargs (--env-kwargs) "
-                         f"{json.dumps(spec.kwargs)}: {first}") from None
+        first = (str(err).strip().splitlines() or [""])[0]
+        kwargs = json.dumps(spec.kwargs)
+        if isinstance(err, TypeError):  # a keyword it does not take
+            raise ValueError(f"env {spec.id}: its constructor refused env_kwargs (--env-kwargs) {kwargs}: "
+                             f"{first}") from None
+        given = f"with env_kwargs (--env-kwargs) {kwargs}" if spec.kwargs else "without env_kwargs (--env-kwargs)"
+        raise ValueError(f"env {spec.id}: its constructor raised {type(err).__name__} {given}: {first}") from None
+    try:
+        check_observation_space(made.observation_space, spec.id)
+    except ValueError:
+        made.close()
+        raise
+    return made
+
+
+def check_observation_space(space: gym.Space, env_id: str) -> None:
+    """A flat (1-D) Box observation, else one line naming the space and how to flatten it."""
+    if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+        return
+    kind = type(space).__name__ if not isinstance(space, gym.spaces.Box) else f"Box of shape {space.shape}"
+    hint = ""
+    if isinstance(space, gym.spaces.Dict | gym.spaces.Tuple | gym.spaces.Box):
+        hint = (": flatten it with gymnasium.wrappers.FlattenObservation, e.g. register an entry point that "
+                "returns FlattenObservation(YourEnv(**kwargs)) (docs/training.md, custom envs)")
+    shown = str(space) if len(str(space)) <= 100 else str(space)[:97] + "..."
+    raise ValueError(f"env {env_id}: observation space must be a flat Box, got a {kind} ({shown}){hint}")
 
 
 def record_fields(spec: EnvSpec) -> dict[str, Any]:
@@ -242,5 +267,5 @@ def record_fields(spec: EnvSpec) -> dict[str, Any]:
 
 
 __all__ = ["EnvImportRefused", "EnvSpec", "allow_env_imports", "allow_spec", "check_env_names",
-           "check_imports_named", "check_kwargs", "import_env_module", "make_gym_env", "needed_imports",
-           "parse_env_kwargs", "record_fields", "resolve_env", "unknown_env_message"]
+           "check_imports_named", "check_kwargs", "check_observation_space", "import_env_module", "make_gym_env",
+           "needed_imports", "parse_env_kwargs", "record_fields", "resolve_env", "unknown_env_message"]

@@ -20,16 +20,15 @@ are updated with both the final and the reset observation.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import gymnasium as gym
 import numpy as np
 
 from sensorppo.envs.batched_mujoco import make_batched_stepper
-from sensorppo.envs.custom import EnvSpec, make_gym_env
+from sensorppo.envs.custom import EnvSpec
 from sensorppo.envs.fast_mujoco import make_fast_stepper
+from sensorppo.envs.making import action_space_kind, make_env  # noqa: F401 - re-exported: their long-time home
 from sensorppo.envs.running_stats import BatchedRunningMeanStd
 from sensorppo.envs.snapshot import restore_env, snapshot_env
 from sensorppo.envs.workers import WorkerEnvs
@@ -45,32 +44,6 @@ NORMALIZATIONS = ("cleanrl-continuous", "none")
 
 class NonFiniteError(RuntimeError):
     """An env (or, with ``check_finite``, the policy) produced NaN/inf; the message names where."""
-
-
-def make_env(env_id: str | EnvSpec) -> gym.Env:
-    """``gym.make(env_id)`` with the MuJoCo-v4 deprecation chatter silenced; checks the spaces."""
-    # An id, MODULE:ENV_ID, or an EnvSpec with the modules to import and the constructor's kwargs.
-    spec, env_id = EnvSpec.of(env_id), str(env_id)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = make_gym_env(spec)
-    obs_space, act_space = env.observation_space, env.action_space
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise ValueError(f"{env_id}: observation space must be a flat Box, got {obs_space}")
-    action_space_kind(act_space, env_id)  # a flat Box or Discrete(n), else one clear error
-    return env
-
-
-def action_space_kind(space: gym.Space, env_id: str = "the env") -> str:
-    """``box`` for a flat Box action space, ``discrete`` for ``Discrete(n)`` starting at 0; else an error."""
-    if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
-        return "box"
-    if isinstance(space, gym.spaces.Discrete):
-        if int(space.start) != 0:
-            raise ValueError(f"{env_id}: a Discrete action space must start at 0, got {space}")
-        return "discrete"
-    raise ValueError(f"{env_id}: action space must be a flat Box (continuous actions) or Discrete(n), "
-                     f"got {space}")
 
 
 @dataclass

@@ -52,10 +52,10 @@ class EnvGroup(gym.Env):
     def _ready(self) -> None:
         if self._envs is not None:
             return
-        # Imported here: the worker is a fresh process, and the pipeline module imports this one.
+        # Imported here: the worker is a fresh process that needs them only once it makes its envs.
         from sensorppo.envs.batched_mujoco import make_batched_stepper
         from sensorppo.envs.fast_mujoco import make_fast_stepper
-        from sensorppo.envs.pipeline import make_env
+        from sensorppo.envs.making import make_env
 
         allow_spec(self.env_id)  # the training process made this env already: its imports were named there
         self._envs = [make_env(self.env_id) for _ in self.ids]

@@ -3,9 +3,9 @@
 from sensorppo.failure.condition_file import ConditionFile, read_condition_file
 from sensorppo.failure.faults import FaultModel, FaultSpec
 from sensorppo.failure.model import FailureParams
-from sensorppo.failure.presets import BASELINES, PRESETS, get_preset, preset_names, resolve_failure
+from sensorppo.failure.presets import BASELINES, PRESETS, get_preset, preset_names
 from sensorppo.failure.process import MaskProcess, failure_rng
-from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, apply_mask, parse_condition
+from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, apply_mask, parse_condition, resolve_failure
 from sensorppo.failure.timing import SensorTiming
 from sensorppo.failure.wrapper import SensorFailure
 

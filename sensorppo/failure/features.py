@@ -131,13 +131,12 @@ def group_fault(params: FailureParams, group: int) -> FaultSpec:
 def feature_models(params: FailureParams, obs_dim: int) -> list[FailureParams]:
     """Feature ``i``'s own model: the paper's model with ``i``'s sensor rates, its group's rates and fault,
     one group holding it (and nothing hidden). Its closed forms are feature ``i``'s."""
-    from sensorppo.failure.model import FailureParams
-
+    model = type(params)  # FailureParams, without importing its module (which imports this one)
     groups = params.group_index(obs_dim)
     spf, spr = sensor_arrays(params, obs_dim)
     gpf, gpr = group_arrays(params)
-    return [FailureParams(float(spf[i]), float(spr[i]), float(gpf[g]), float(gpr[g]), groups=1,
-                          fault=group_fault(params, int(g)))
+    return [model(float(spf[i]), float(spr[i]), float(gpf[g]), float(gpr[g]), groups=1,
+                  fault=group_fault(params, int(g)))
             for i, g in enumerate(groups)]
 
 

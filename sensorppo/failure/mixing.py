@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from functools import reduce
 
 import numpy as np
-from scipy.stats import binom
 
 EXACT_BUDGET = 2_000_000
 """Most (start tuples x count-tuple cells) the exact sum may visit before the union bound is used."""
@@ -70,6 +69,8 @@ class Layer:
     def block_pmfs(self, k: int, n: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         """Joint pmf of (up-count among the k started up, up-count among the n-k started down) at time t,
         and the same under the stationary law; both shaped ``[k+1, n-k+1]``."""
+        from scipy.stats import binom  # here, not at import: scipy.stats takes a second to load
+
         decay = self.lam**t
         p_up = min(max(self.pi + (1.0 - self.pi) * decay, 0.0), 1.0)
         p_down = min(max(self.pi - self.pi * decay, 0.0), 1.0)

@@ -16,7 +16,7 @@ import dataclasses
 from types import MappingProxyType
 
 from sensorppo.failure.layouts import STATIC_PRESETS, static_hidden
-from sensorppo.failure.model import FailureParams, GroupsSpec
+from sensorppo.failure.model import FailureParams
 
 PRESETS: MappingProxyType[str, FailureParams] = MappingProxyType({
     # No failures: the mask is identically 1.
@@ -73,20 +73,3 @@ def get_preset(name: str, env_id: str | None = None, obs_dim: int | None = None)
     if name in BASELINES:
         return BASELINES[name]
     return dataclasses.replace(_STATIC_CHAINS, hidden=static_hidden(name, env_id, obs_dim))
-
-
-def resolve_failure(preset: str | FailureParams = "paper", **overrides: float | GroupsSpec | None) -> FailureParams:
-    """Start from ``preset`` (a failure condition such as ``paper`` or ``paper+hold``, or a FailureParams)
-    and replace every override given as non-None.
-
-    The override names are :data:`sensorppo.failure.settings.OVERRIDE_NAMES` (p_fail, p_recover,
-    p_group_fail, p_group_recover, groups); others are rejected with that list. A condition's fault
-    modifier sets the fault (default parameters); its visibility modifier concerns the observation, not
-    the process, and is not part of the result.
-    """
-    from sensorppo.failure.settings import FailureSettings, resolve_params  # settings imports this module
-
-    base = FailureSettings(preset=preset).resolve() if isinstance(preset, str) else preset
-    if not isinstance(base, FailureParams):
-        raise TypeError(f"preset must be a preset name or FailureParams, got {preset!r}")
-    return resolve_params(base, overrides)

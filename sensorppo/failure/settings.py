@@ -310,4 +310,19 @@ def describe_settings(settings: FailureSettings) -> str:
 __all__ = ["DRIFT_KINDS", "FAULT_KINDS", "FAULT_MODIFIERS", "FAULT_NAMES", "HIDDEN_MODIFIER", "OVERRIDE_NAMES",
            "UNANNOUNCED_MODIFIER",
            "Condition", "FailureSettings", "GroupsSpec", "apply_mask", "describe_settings", "parse_condition",
-           "parse_groups", "resolve_mask_visible", "resolve_params"]
+           "parse_groups", "resolve_failure", "resolve_mask_visible", "resolve_params"]
+
+
+def resolve_failure(preset: str | FailureParams = "paper", **overrides: float | GroupsSpec | None) -> FailureParams:
+    """Start from ``preset`` (a failure condition such as ``paper`` or ``paper+hold``, or a FailureParams)
+    and replace every override given as non-None.
+
+    The override names are :data:`sensorppo.failure.settings.OVERRIDE_NAMES` (p_fail, p_recover,
+    p_group_fail, p_group_recover, groups); others are rejected with that list. A condition's fault
+    modifier sets the fault (default parameters); its visibility modifier concerns the observation, not
+    the process, and is not part of the result.
+    """
+    base = FailureSettings(preset=preset).resolve() if isinstance(preset, str) else preset
+    if not isinstance(base, FailureParams):
+        raise TypeError(f"preset must be a preset name or FailureParams, got {preset!r}")
+    return resolve_params(base, overrides)

@@ -266,12 +266,7 @@ def run_grid(args: GridArgs) -> int:
     return summary.exit_code
 
 
-def main() -> None:
-    """Entry point: ``python -m sensorppo.grid.cli --spec smoke`` (as ``sensorppo grid --spec smoke``)."""
-    from sensorppo.cli import main as sensorppo_main
+if __name__ == "__main__":  # ``python -m sensorppo.grid.cli --spec smoke``, as ``sensorppo grid --spec smoke``
+    from sensorppo.cli import main as sensorppo_main  # run as a script, this module is the command floor
 
     sys.exit(sensorppo_main(["grid", *sys.argv[1:]]))
-
-
-if __name__ == "__main__":
-    main()

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from sensorppo.agent import Agent
 from sensorppo.encoders import State
 from sensorppo.nn.dropout import DropoutStreams, dropout_streams
 from sensorppo.nn.ensemble import per_seed_grad_clip_
@@ -24,6 +24,9 @@ from sensorppo.ppo.config import PPOConfig
 from sensorppo.ppo.loss import LossTerms, ppo_loss
 from sensorppo.ppo.optim import SeedAdam
 from sensorppo.seeds import dropout_seed
+
+if TYPE_CHECKING:  # the agent is above the PPO core: it is only named in annotations here
+    from sensorppo.agent import Agent
 
 
 class NonFiniteLossError(RuntimeError):

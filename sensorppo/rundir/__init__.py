@@ -6,6 +6,8 @@ file and key (:mod:`~sensorppo.rundir.records`). Checkpoints are read by :mod:`s
 (``torch.load(weights_only=True)``: loading a file never runs code from it). docs/security.md.
 """
 
+import importlib
+
 from sensorppo.rundir.layout import (
     BOUND,
     CHECKPOINTS,
@@ -45,7 +47,6 @@ from sensorppo.rundir.lock import RunDirBusy, holder, is_locked, locked, writing
 from sensorppo.rundir.records import (
     STATES,
     publish,
-    read_config,
     read_json_object,
     read_status,
     read_table,
@@ -56,6 +57,14 @@ __all__ = [
     "BOUND", "CHECKPOINTS", "CONFIG", "EPISODES", "EVAL", "EVAL_AT", "JOB", "JOB_LOG", "LAST", "LEGACY_LOCK",
     "LOCK", "MARKER", "METRICS", "MODEL", "PREVIOUS", "SNAPSHOTS", "STATES", "STATUS", "TB", "TRACES", "Contents",
     "RunDirBusy", "RunDirError", "create", "describe", "eval_name", "holder", "inspect", "is_locked", "is_run_dir",
-    "links_in", "locked", "mark", "publish", "read_config", "read_json_object", "read_status", "read_table",
+    "links_in", "locked", "mark", "publish", "read_json_object", "read_status", "read_table",
     "refuse_links", "remove_outputs", "run_owning", "snapshot_name", "started", "write_json", "writing",
 ]
+
+
+def __getattr__(name: str):
+    # ``sensorppo.rundir.read_config`` predates the floor plan; the config lives above the run directory,
+    # so it is looked up on first use (docs/architecture.md) instead of imported by this package.
+    if name == "read_config":
+        return importlib.import_module("sensorppo.config").read_config
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -24,6 +24,8 @@ from sensorppo.util import atomic_write_text, utc_timestamp
 
 CONFIG, STATUS, METRICS, EPISODES, EVAL, MODEL = (
     "config.json", "status.json", "metrics.csv", "episodes.csv", "eval.csv", "model.pt")
+REFERENCE = "reference.csv"
+"""A reference policy's returns under the run's conditions (``evaluate --reference random``)."""
 CHECKPOINTS, LAST, PREVIOUS = "checkpoints", "last.pt", "prev.pt"
 TB, TRACES, BOUND = "tb", "traces", "bound"
 SNAPSHOTS = "snapshots"
@@ -42,7 +44,7 @@ EVAL_BACKUP = "eval.csv.damaged-*"
 EVAL_BESIDE = "eval*.csv.new-*"
 """An evaluation written beside a damaged table, which ``evaluate`` never rewrites (kept by ``--force``)."""
 
-OUTPUT_FILES = (CONFIG, STATUS, METRICS, EPISODES, EVAL, MODEL)
+OUTPUT_FILES = (CONFIG, STATUS, METRICS, EPISODES, EVAL, MODEL, REFERENCE)
 """Top-level files that ``--force`` removes."""
 OUTPUT_DIRS = {CHECKPOINTS: ("last.pt", "prev.pt", "*.tmp"), TB: ("events.out.tfevents.*",),
                TRACES: ("*.npz", "*.gif", "*.mp4", "*.tmp*"), BOUND: ("*.json", "*.png", "*.pdf", "*.svg"),

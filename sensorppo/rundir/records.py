@@ -20,13 +20,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sensorppo.rundir.layout import CONFIG, STATUS, RunDirError
+from sensorppo.rundir.layout import STATUS, RunDirError
 from sensorppo.util import atomic_write_text, check_writable_target, make_dir
 
 if TYPE_CHECKING:
     import pandas as pd
-
-    from sensorppo.config import TrainConfig
 
 STATES = ("running", "stopped", "done", "failed")
 """status.json's ``state`` values."""
@@ -92,24 +90,6 @@ def read_status(run_dir: str | Path) -> dict[str, Any]:
 
 def _json_type(t: type) -> str:
     return {str: "a string", int: "an integer", dict: "an object", float: "a number"}.get(t, t.__name__)
-
-
-def read_config(path: str | Path) -> TrainConfig:
-    """A run's config from ``config.json`` (a run directory or the file), each key's type checked."""
-    from sensorppo.config import TrainConfig
-
-    path = Path(path)
-    if path.is_dir() or not path.name.endswith(".json"):
-        path = path / CONFIG
-    if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist (is {path.parent} a run directory written by "
-                                f"sensorppo train or sensorppo grid?)")
-    try:
-        return TrainConfig.from_record(read_json_object(path))
-    except RunDirError:
-        raise
-    except (TypeError, ValueError) as err:
-        raise RunDirError(f"{path}: {err}") from None
 
 
 # ---------------------------------------------------------------- tables

@@ -9,8 +9,13 @@ written. The rules, each with the one line it prints or raises:
   is an error when there is none, and on a finished run does nothing and says so. A run that never
   reached its first checkpoint (it failed at once, e.g. ``--device cuda`` without CUDA) does not block a
   corrected retry: the retry takes its directory over.
-- no config.json: a directory holding results (eval.csv, metrics.csv, model.pt, checkpoints) is refused;
+- no config.json: a directory holding results (eval.csv, metrics.csv, model.pt, checkpoints) is refused,
+  and so is any other non-empty directory sensorppo did not create (no marker, files of someone else's);
   ``--resume`` is an error.
+- no message suggests ``--force`` for a run that ``--resume`` can continue: it would remove the run.
+
+Training always leaves the marker (:data:`~sensorppo.rundir.layout.MARKER`), so ``--force`` works later in
+any directory a run was trained in (a directory written before the marker existed is marked on resume).
 """
 
 from __future__ import annotations
@@ -27,10 +32,11 @@ from sensorppo.rundir.layout import (
     RunDirError,
     describe,
     inspect,
+    mark,
     remove_outputs,
     started,
 )
-from sensorppo.rundir.records import read_config, read_status
+from sensorppo.rundir.records import read_status
 
 if TYPE_CHECKING:
     from sensorppo.config import TrainConfig
@@ -68,9 +74,20 @@ def prepare_training(cfg: TrainConfig) -> bool:
             raise RunDirError(f"{run_dir} holds {describe(results)} but no {CONFIG}: results of some run, not "
                               f"overwritten; use another --run-dir, or move them away (--force cleans only a "
                               f"directory sensorppo created)")
+        if not contents.marked and contents.foreign:
+            raise RunDirError(f"{run_dir} is not empty and sensorppo did not create it (it holds "
+                              f"{_shown(contents.foreign)}); use another --run-dir, or empty it")
     (run_dir / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
     cfg.save(run_dir / CONFIG)
+    if not contents.marked:  # every run directory carries the marker, so --force can clean it later
+        mark(run_dir, "sensorppo train")
     return resuming
+
+
+def _shown(names: list[str], limit: int = 5) -> str:
+    """The first ``limit`` names and how many more."""
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
 
 
 def _never_started(run_dir: Path) -> bool:
@@ -90,30 +107,48 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def config_diff(stored: dict[str, Any], given: dict[str, Any]) -> str:
     """Only the settings that differ, ``key: stored → given`` (nested ones dotted, ``arch.hidden_size``),
-    joined by ``; ``; a key one side lacks shows as ``(unset)``."""
+    joined by ``; ``; a key one side lacks shows as ``(unset)``, a long value (a condition file's text) by
+    its start and length."""
     old, new = _flat(stored), _flat(given)
     missing = object()
     parts = []
     for key in sorted(old.keys() | new.keys()):
         a, b = old.get(key, missing), new.get(key, missing)
         if a != b:
-            show = [("(unset)" if v is missing else repr(v)) for v in (a, b)]
+            show = [("(unset)" if v is missing else _short(v)) for v in (a, b)]
             parts.append(f"{key}: {show[0]} → {show[1]}")
     return "; ".join(parts)
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def _continue(cfg: TrainConfig, run_dir: Path) -> bool:
     """A directory that holds a run: same config, and ``--resume`` with something to resume."""
-    old = read_config(run_dir)
+    old = type(cfg).load(Path(run_dir))  # the config class reads its own file: no import up the floors
     given, stored = cfg.comparable(), old.comparable()
-    if stored != given:
-        raise RunDirError(f"{run_dir} already holds a run with a different config (stored → given: "
-                          f"{config_diff(stored, given)}); use another --run-dir or --force to start over")
-    if not cfg.resume:
-        raise RunDirError(f"{run_dir} already holds this run; pass --resume to continue it or --force to start "
-                          f"over")
     status = read_status(run_dir)
-    if status.get("state") == "done":
+    finished = status.get("state") == "done"
+    if stored != given:
+        diff = config_diff(stored, given)
+        if cfg.resume:
+            raise RunDirError(f"{run_dir}: the settings given with --resume differ from the run's {CONFIG} "
+                              f"(stored → given: {diff}); `sensorppo train --run-dir {run_dir} --resume` alone "
+                              f"resumes it with its own settings, another --run-dir starts a new run")
+        what = "a finished run" if finished else "a run"
+        raise RunDirError(f"{run_dir} already holds {what} with a different config (stored → given: {diff}); "
+                          f"use another --run-dir for a new run" + ("" if finished else
+                                                                     f", or --run-dir {run_dir} --resume alone "
+                                                                     f"to continue that one"))
+    if not cfg.resume:
+        if finished:
+            raise RunDirError(f"{run_dir} already holds this run, finished; its results are kept: use another "
+                              f"--run-dir for a new run")
+        raise RunDirError(f"{run_dir} already holds this run; pass --resume to continue it (another --run-dir "
+                          f"starts a new run)")
+    if finished:
         raise AlreadyFinished(f"{run_dir} is finished (iteration {status.get('iteration')}/{cfg.num_iterations}); "
                               f"--resume has nothing to do, every file is kept")
     if not any((run_dir / CHECKPOINTS / n).is_file() for n in (LAST, PREVIOUS)):

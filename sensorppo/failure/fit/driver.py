@@ -6,7 +6,7 @@ The model: sensor ``i`` has its chain ``z_i`` (p_fail, p_recover), group ``g`` i
 layer (``x_i = z_i``). Rates are shared by all sensors and by all groups (4 parameters) or, with
 ``per_sensor``, one pair per sensor and one per group. Each episode starts in the stationary law.
 
-The E-step is exact for any group size (:mod:`sensorppo.failure.fit_em`: a forward-backward over the
+The E-step is exact for any group size (:mod:`sensorppo.failure.fit.em`: a forward-backward over the
 blackout steps at which the group is up); EM then climbs the exact likelihood. Intervals: the fit
 repeated on episodes drawn with replacement (percentile bootstrap; the episodes are the independent
 units). Pure functions of numpy arrays; reading, plotting and the command are elsewhere.
@@ -14,12 +14,13 @@ units). Pure functions of numpy arrays; reading, plotting and the command are el
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from sensorppo.failure.fit_data import SensorLog, blackout_starts, chain_stats, group_stats, outage_starts
-from sensorppo.failure.fit_em import Chains, group_estep, m_step
+from sensorppo.failure.fit.data import GroupStats, SensorLog, blackout_starts, chain_stats, group_stats, outage_starts
+from sensorppo.failure.fit.em import Chains, group_estep, m_step
 
 PARAMS = ("p_fail", "p_recover", "p_group_fail", "p_group_recover")
 MIN_OUTAGES = 10
@@ -28,6 +29,9 @@ MIN_BLACKOUTS = 3
 """Fewer group blackouts (every sensor of a group down) than this is too few to fit a group layer."""
 MIN_PER_SENSOR = 3
 """With per-sensor rates: fewest outages of one sensor (or blackouts of one group), unless none at all."""
+MAX_BLACKOUT = 10_000
+"""Longest blackout (every sensor of a group down) fitted: memory is O(length x sensors), but each E-step
+takes O(length x mixing horizon) time in a loop over the steps (about 1.5 s at this length)."""
 
 
 @dataclass(frozen=True)
@@ -51,13 +55,41 @@ class Problem:
         return int(self.log.masks.shape[0])
 
 
-def prepare(log: SensorLog, groups: tuple[tuple[int, ...], ...], group_names: tuple[str, ...]) -> Problem:
-    """Compute the statistics once; a bootstrap then only reweights episodes."""
+def check_information(log: SensorLog) -> None:
+    """Refuse at once a log in which no sensor ever changes state within an episode: it holds no transition,
+    so no rate can be estimated (and an all-down log would be one blackout as long as the log)."""
+    changes = sum(int((x[1:] != x[:-1]).sum()) for x in log.episodes)
+    if changes:
+        return
+    what = ("every sensor is down on every row" if not log.masks.any() else
+            "every sensor is up on every row" if log.masks.all() else "no sensor changes state within an episode")
+    raise ValueError(f"{log.source}: nothing to fit: {what} ({log.masks.shape[0]} rows, {len(log.names)} sensors); "
+                     "the rates need sensors that fail and recover inside the log")
+
+
+def check_blackouts(log: SensorLog, groups: tuple[tuple[int, ...], ...], group_names: tuple[str, ...],
+                    stats: tuple[GroupStats, ...]) -> None:
+    """Refuse a blackout longer than :data:`MAX_BLACKOUT`, naming the group, its length and its first line."""
+    for name, st in zip(group_names, stats, strict=True):
+        if len(st.runs.length) and (longest := int(st.runs.length.max())) > MAX_BLACKOUT:
+            r = int(np.argmax(st.runs.length))
+            first = int(log.starts[st.runs.episode[r]]) + int(st.runs.offset[r])
+            raise ValueError(f"{log.source}: group {name!r} is down as a whole for {longest} steps from line "
+                             f"{first + 2}; the fitter takes blackouts of at most {MAX_BLACKOUT} steps (leave the "
+                             "group out of --groups, or cut the blackout out of the log)")
+
+
+def prepare(log: SensorLog, groups: tuple[tuple[int, ...], ...] = (), group_names: tuple[str, ...] = ()) -> Problem:
+    """Compute the statistics once; a bootstrap then only reweights episodes. No groups: the one-layer
+    model (every sensor its own chain). A log without information or with a blackout past the bound is
+    refused here, before any E-step."""
+    check_information(log)
     owned = {i for g in groups for i in g}
     ungrouped = tuple(i for i in range(len(log.names)) if i not in owned)
     everyone = tuple(range(len(log.names)))
-    return Problem(log, groups, group_names, tuple(group_stats(log, g) for g in groups), ungrouped,
-                   chain_stats(log, ungrouped), chain_stats(log, everyone))
+    stats = tuple(group_stats(log, g) for g in groups)
+    check_blackouts(log, groups, group_names, stats)
+    return Problem(log, groups, group_names, stats, ungrouped, chain_stats(log, ungrouped), chain_stats(log, everyone))
 
 
 @dataclass
@@ -102,6 +134,8 @@ def _maximise(zc: np.ndarray, yc: np.ndarray, est: Estimate, per_sensor: bool) -
         y = m_step(yc, Chains(est.p_group_fail, est.p_group_recover))
         return Estimate(z.fail, z.recover, y.fail, y.recover)
     z = m_step(zc.sum(0, keepdims=True), Chains(est.p_fail[:1], est.p_recover[:1]))
+    if not n_groups:  # the one-layer model: no group chain
+        return Estimate(np.full(d, z.fail[0]), np.full(d, z.recover[0]), np.zeros(0), np.zeros(0))
     y = m_step(yc.sum(0, keepdims=True), Chains(est.p_group_fail[:1], est.p_group_recover[:1]))
     return Estimate(np.full(d, z.fail[0]), np.full(d, z.recover[0]), np.full(n_groups, y.fail[0]),
                     np.full(n_groups, y.recover[0]))
@@ -155,6 +189,10 @@ def fit_one_layer(problem: Problem, per_sensor: bool = False,
 # --------------------------------------------------------------------------- checks and the whole fit
 
 
+def model_name(two_layer: bool, per_sensor: bool) -> str:
+    return f"{'two' if two_layer else 'one'}-layer, {'per-sensor' if per_sensor else 'shared'} rates"
+
+
 @dataclass
 class Fit:
     """The estimate, its bootstrap intervals, the one-layer comparison and notes for the reader."""
@@ -170,12 +208,23 @@ class Fit:
     level: float
     fixed: dict[str, list[int]] = field(default_factory=dict)  # "sensors"/"groups" never down: not fitted
     notes: list[str] = field(default_factory=list)
+    models: list = field(default_factory=list)  # the candidates compared by BIC (sensorppo.failure.fit.select)
+    recommended: str = ""
+    recommendation: str = ""
+
+    @property
+    def name(self) -> str:
+        """Which model this is, as the comparison names it."""
+        return model_name(bool(self.problem.groups), self.per_sensor)
 
     @property
     def n_params(self) -> tuple[int, int]:
         """Free parameters of the two-layer and the one-layer model."""
         d, n_groups = len(self.problem.log.names), len(self.problem.groups)
-        return (2 * d + 2 * n_groups, 2 * d) if self.per_sensor else (4, 2)
+        if not self.per_sensor:
+            return (4 if n_groups else 2), 2
+        pinned = 2 * len(self.fixed.get("sensors", [])) + 2 * len(self.fixed.get("groups", []))
+        return 2 * d + 2 * n_groups - pinned, 2 * d - 2 * len(self.fixed.get("sensors", []))
 
     def comparison(self) -> dict[str, float]:
         """Log-likelihoods and information criteria of both models (lower AIC/BIC: preferred)."""
@@ -201,7 +250,7 @@ def check_events(problem: Problem, per_sensor: bool) -> tuple[dict[str, list[int
                          "'episode' column, or cut the log into pieces with --blocks N)")
     blackouts = [blackout_starts(st) for st in problem.stats]
     if not per_sensor:
-        if sum(blackouts) < MIN_BLACKOUTS:
+        if problem.groups and sum(blackouts) < MIN_BLACKOUTS:
             raise ValueError(f"{src}: too few events to fit the group layer: {sum(blackouts)} steps on which every "
                              f"sensor of a group is down begin a blackout (at least {MIN_BLACKOUTS} are needed); "
                              "as far as this log shows, the sensors fail independently (the one-layer model)")
@@ -238,19 +287,23 @@ def _pin(est: Estimate, fixed: dict[str, list[int]]) -> Estimate:
 
 
 def fit_log(problem: Problem, per_sensor: bool = False, n_boot: int = 200, level: float = 0.95,
-            seed: int = 0) -> Fit:
-    """The whole fit: checks, the estimate, ``n_boot`` bootstrap refits over episodes, the one-layer fit."""
+            seed: int = 0, estimate: Estimate | None = None,
+            progress: Callable[[int, int], None] | None = None) -> Fit:
+    """The whole fit: checks, the estimate (``estimate`` when already fitted), ``n_boot`` bootstrap refits
+    over episodes, the one-layer fit. ``progress(done, n_boot)`` is called after each resample."""
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must be in (0, 1), got {level}")
     if n_boot < 2:
         raise ValueError(f"n_boot must be >= 2 (bootstrap resamples), got {n_boot}")
     fixed, notes = check_events(problem, per_sensor)
-    est = fit_two_layer(problem, per_sensor)
+    est = fit_two_layer(problem, per_sensor) if estimate is None else estimate
     rng = np.random.default_rng(seed)
     boots = []
-    for _ in range(n_boot):
+    for b in range(n_boot):
         w = rng.multinomial(problem.n_episodes, np.full(problem.n_episodes, 1.0 / problem.n_episodes))
         boots.append(_pin(fit_two_layer(problem, per_sensor, w, start=est, tol=1e-8), fixed))
+        if progress is not None:
+            progress(b + 1, n_boot)
     est = _pin(est, fixed)
     q = (1 - level) / 2
     lows, highs = ({name: np.quantile(np.stack([getattr(b, name) for b in boots]), p, axis=0) for name in PARAMS}
@@ -261,5 +314,6 @@ def fit_log(problem: Problem, per_sensor: bool = False, n_boot: int = 200, level
     return Fit(problem, per_sensor, est, Estimate(**lows), Estimate(**highs), one, ll1, n_boot, level, fixed, notes)
 
 
-__all__ = ["MIN_BLACKOUTS", "MIN_OUTAGES", "MIN_PER_SENSOR", "PARAMS", "Estimate", "Fit", "Problem",
-           "check_events", "fit_log", "fit_one_layer", "fit_two_layer", "initial", "prepare"]
+__all__ = ["MAX_BLACKOUT", "MIN_BLACKOUTS", "MIN_OUTAGES", "MIN_PER_SENSOR", "PARAMS", "Estimate", "Fit", "Problem",
+           "check_blackouts", "check_events", "check_information", "fit_log", "fit_one_layer", "fit_two_layer",
+           "initial", "model_name", "prepare"]
