@@ -244,10 +244,11 @@ def test_a_record_never_makes_evaluate_import_a_module(run, tmp_path, monkeypatc
     assert not marker.exists()
 
 
-def test_a_record_never_makes_bound_import_a_module(run, tmp_path, monkeypatch):
+def test_a_record_never_makes_bound_import_a_module(run, tmp_path, monkeypatch, capsys):
     name, marker = _marker_module(tmp_path, monkeypatch)
     _with_config(run, env_imports=[name])
-    assert main(["bound", "--run", str(run), "--episodes", "1"]) != 0
+    assert main(["bound", "--run", str(run), "--episodes", "2"]) == 2
+    assert f"--env-import {name}" in capsys.readouterr().err
     assert not marker.exists()
 
 
@@ -297,11 +298,67 @@ def _load_in_subprocess(path: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
 
 
+def _patched_pickle(path: Path, old: bytes, new: bytes) -> None:
+    """Replace ``old`` by ``new`` (same length) in the pickle of a format-2 file, header recomputed."""
+    import zipfile
+
+    raw = path.read_bytes()
+    src = zipfile.ZipFile(io.BytesIO(raw[len(_MAGIC) + _HEADER.size:]))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename.endswith("data.pkl"):
+                assert old in data
+                data = data.replace(old, new)
+            dst.writestr(info, data)
+    body = out.getvalue()
+    path.write_bytes(_MAGIC + _HEADER.pack(2, len(body), hashlib.sha256(body).digest()) + body)
+
+
+class _ObjectDtype:
+    def __reduce__(self):
+        return np.dtype, ("O8", False, True)  # an object dtype, built without its class's BUILD
+
+
+class _FloatWithHiddenObject:
+    def __reduce__(self):  # a float64 dtype whose state adds a field of that object dtype
+        return np.dtype, ("f8", False, True), (3, "|", None, ("x",), {"x": (_ObjectDtype(), 0)}, 8, 1, 0x3F)
+
+
+class _ForgedArray:
+    def __reduce__(self):
+        from numpy._core.multiarray import _reconstruct
+
+        return _reconstruct, (np.ndarray, (0,), b"b"), (1, (2,), _FloatWithHiddenObject(), False, b"A" * 16)
+
+
+def test_a_float_dtype_given_a_hidden_object_field_is_refused(tmp_path, finished):
+    """What an attacker writes by hand: allowed names only (numpy.dtype, _reconstruct), whose states make a
+    float dtype carry an object field over raw bytes: read, those bytes are dereferenced as pointers."""
+    path = tmp_path / "last.pt"
+    payload = load_checkpoint(finished / "checkpoints" / "last.pt")
+    _format2(path, {**payload, "forged": _ForgedArray()})
+    done = _load_in_subprocess(path)
+    assert done.returncode == 3 and "REFUSED" in done.stdout, (done.returncode, done.stdout, done.stderr)
+
+
+def test_a_dtype_forged_with_a_hidden_object_field_is_refused(tmp_path, finished):
+    """Raw bytes read as an object field are pointers: reading them crashed the interpreter before."""
+    path = tmp_path / "last.pt"
+    payload = load_checkpoint(finished / "checkpoints" / "last.pt")
+    value = np.full(2, 0x4141414141414141, dtype=[("a", "f8"), ("zz", "i8")])
+    _format2(path, {**payload, "forged": value})
+    _patched_pickle(path, b"X\x02\x00\x00\x00i8", b"X\x02\x00\x00\x00O8")  # the field's dtype: i8 -> object
+    done = _load_in_subprocess(path)
+    assert done.returncode == 3 and "REFUSED" in done.stdout, (done.returncode, done.stdout, done.stderr)
+
+
 @pytest.mark.parametrize("value", [
     np.array([object(), 1], dtype=object),  # an object array
-    np.zeros(2, dtype=[("a", "f8"), ("b", "O")]),  # a structured dtype hiding an object field
+    np.zeros(2, dtype=[("a", "f8"), ("b", "O")]),  # a structured dtype with an object field
     np.zeros(2, dtype=[("a", "f8"), ("b", "i8")]),  # any structured dtype
-], ids=["object", "hidden-object-field", "structured"])
+], ids=["object", "object-field", "structured"])
 def test_earlier_formats_admit_plain_numeric_arrays_only(tmp_path, finished, value):
     path = tmp_path / "last.pt"
     payload = load_checkpoint(finished / "checkpoints" / "last.pt")

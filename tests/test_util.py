@@ -32,7 +32,14 @@ def test_atomic_write_uses_the_temporary_names_readers_expect(tmp_path):
 
     util.atomic_write(tmp_path / "eval.csv", write)
     util.atomic_write(tmp_path / "job.json", write, per_process=True)
-    assert seen == ["eval.csv.tmp", f"job.json.{os.getpid()}.tmp"]
+    util.atomic_write(tmp_path / "eval.csv", write)
+    # <name>.<unpredictable>.tmp, a new name each time (a planted <name>.tmp link is never opened)
+    assert all(s.startswith(n + ".") and s.endswith(".tmp") for s, n in zip(seen, ["eval.csv", "job.json", "eval.csv"],
+                                                                            strict=True))
+    assert len(set(seen)) == 3 and "eval.csv.tmp" not in seen
+    from sensorppo.rundir.layout import _own_file
+
+    assert all(_own_file(s) for s in seen)  # --force still knows them as sensorppo's
 
 
 def test_a_failed_write_keeps_the_old_file(tmp_path):
