@@ -237,7 +237,10 @@ def _env_rows() -> Any:
     """The env-only rows' module beside this file (whether this file runs as a script or as a module)."""
     if __package__:
         from benchmarks import env_rows
-    else:
+    else:  # a script, or loaded from its path (the tests): its folder holds the module
+        here = str(Path(__file__).resolve().parent)
+        if here not in sys.path:
+            sys.path.insert(0, here)
         import env_rows
     return env_rows
 

@@ -222,13 +222,16 @@ def test_export_gives_the_policy_action_and_logits(runs, encoder, fmt, tmp_path)
     path = export_policy(policy, tmp_path / f"p.{'onnx' if fmt == 'onnx' else 'pt'}", fmt, value=True)
     run = load_exported(path, fmt)
     worst = compare_with_policy(policy, {fmt: run}, steps=200, n=3)[fmt]
-    assert worst["action"] == 0.0 and worst["logits"] <= 1e-5 and worst["value"] <= 1e-5, worst
     # The outputs' names, dtypes and shapes; both actions occur (the comparison is not vacuous).
     obs = np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32) * 3
     state = policy.initial_state(64)
     feeds = {"obs": obs, "mask": np.ones_like(obs), "episode_start": np.ones(64, bool),
              **{f"state_in.{k}": v for k, v in state.items()}}
     outs = run(feeds)
+    # float32 rounding, relative to the value's size: ONNX Runtime orders a recurrence's sums its own way, and
+    # by how much depends on the CPU (LinOSS's value differed by 1.1e-5 on an AMD EPYC, on every version).
+    value_scale = max(1.0, float(np.abs(outs["value"]).max()))
+    assert worst["action"] == 0.0 and worst["logits"] <= 1e-5 and worst["value"] <= 1e-5 * value_scale, worst
     assert outs["action"].dtype == np.int64 and outs["action"].shape == (64,)
     assert outs["logits"].shape == (64, 2) and set(np.unique(outs["action"])) == {0, 1}
     np.testing.assert_array_equal(outs["action"], outs["logits"].argmax(-1))

@@ -122,7 +122,7 @@ def test_sigterm_to_the_grid_process_alone_stops_it(tmp_path):
 
 
 def test_a_second_signal_stops_at_once_and_the_checkpoint_stays_whole(tmp_path):
-    cmd, out = _grid(tmp_path, num_steps=1024)  # iterations of about a second: the second signal lands in one
+    cmd, out = _grid(tmp_path, num_steps=8192)  # iterations of over a second: the second signal lands in one
     proc = _start(cmd, sigint_ignored=True)  # SIGINT to the grid alone, even started in the background
     _wait_for_iteration(out / FIRST, 2, proc)
     proc.send_signal(signal.SIGINT)

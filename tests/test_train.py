@@ -59,7 +59,7 @@ def test_different_config_in_run_dir_is_rejected(tmp_path):
     train(_cfg(tmp_path, total_steps=256))
     with pytest.raises(ValueError, match="different config"):
         train(_cfg(tmp_path, total_steps=256, gamma=0.9))
-    with pytest.raises(ValueError, match="--resume"):
+    with pytest.raises(ValueError, match="already holds this run, finished"):  # nothing to resume: no --resume hint
         train(_cfg(tmp_path, total_steps=256))
     train(_cfg(tmp_path, total_steps=256, gamma=0.9, force=True))  # --force overwrites
 
@@ -156,7 +156,7 @@ def test_bootstrap_truncated_adds_the_discounted_value_of_the_final_observation(
 def test_cli_keeps_the_traceback_of_an_unexpected_error(tmp_path, monkeypatch):
     import sensorppo.train as train_module
 
-    def broken(cfg, max_iterations=None):
+    def broken(cfg, max_iterations=None, **kwargs):
         raise TypeError("deep inside training")
 
     monkeypatch.setattr(train_module, "train", broken)

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sensorppo.util import counted
+
 EPISODE = "episode"
 """The optional column that numbers the episodes."""
 TIME_NAMES = ("t", "time")
@@ -153,8 +155,8 @@ def read_log(path: str | Path, blocks: int | None = None, time_column: str | Non
             raise ValueError(f"--blocks must be in 1..{n} (the log's rows), got {blocks}")
         starts = [int(v) for v in np.linspace(0, n, n_blocks + 1)[:-1].round()]
     if len(starts) * len(sensors) > MAX_EPISODE_CELLS:
-        raise ValueError(f"{path}: {len(starts)} episodes of {len(sensors)} sensors; the fitter takes at most "
-                         f"{MAX_EPISODE_CELLS} (episodes x sensors)")
+        raise ValueError(f"{path}: {counted(len(starts), 'episode')} of {counted(len(sensors), 'sensor')}; the "
+                         f"fitter takes at most {MAX_EPISODE_CELLS:,} (episodes x sensors)")
     masks = np.frombuffer(bytes(bits), dtype=np.uint8).reshape(n, len(sensors)).astype(bool)
     return SensorLog(tuple(header[i] for i in sensors), masks, np.asarray([*starts, n], dtype=np.int64), str(path),
                      header[t_col] if t_col is not None else None, np.asarray(times) if times else None)
