@@ -20,17 +20,23 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from sensorppo.grid.gpus import GpuError, check_gpu_count
 from sensorppo.grid.jobs import Job
+from sensorppo.grid.spec_values import (  # the value checks of a spec's keys, and its error
+    SpecError,
+    _gpus,
+    _int,
+    _levels,
+    _order,
+    _per_encoder_ints,
+    _steps,
+    _str_list,
+)
 from sensorppo.typecheck import describe as _describe
 from sensorppo.typecheck import type_ok as _type_ok
 
 SPEC_KEYS = ("name", "description", "envs", "encoders", "failures", "seeds", "seed_start", "seeds_per_job",
              "seeds_per_job_by_encoder", "total_steps", "order", "train", "eval", "resources")
 EVAL_KEYS = ("episodes", "failures", "seed", "sweep_availability", "at_steps", "at_episodes", "at_failures")
-ORDERS = ("env", "failure")
-"""Job order: ``env`` (env, encoder, failure, seeds: the default) or ``failure`` (failure outermost, then env,
-encoder, seeds: every cell of the first failure condition runs before the next's)."""
 RESOURCE_KEYS = ("cpus_per_job", "gpus_per_job")
 # TrainConfig fields the grid itself sets for every job.
 GRID_OWNED = {
@@ -49,10 +55,6 @@ GRID_OWNED = {
 
 MAX_SEEDS = 10_000
 """The most seeds a grid takes (a larger count is a typo, and would not fit in memory as a job list)."""
-
-
-class SpecError(ValueError):
-    """A grid spec or override is invalid; the message says what and what is allowed."""
 
 
 @dataclass(frozen=True)
@@ -114,64 +116,6 @@ def load_spec(spec: str | Path) -> GridSpec:
     except tomllib.TOMLDecodeError as err:
         raise SpecError(f"{source}: invalid TOML: {err}") from None
     return parse_spec(data, source=source, default_name=default_name)
-
-
-def _str_list(value: Any, key: str, source: str) -> tuple[str, ...]:
-    if isinstance(value, str):
-        value = [value]
-    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-        raise SpecError(f"{source}: {key} must be a list of strings, got {value!r}")
-    if not value:
-        raise SpecError(f"{source}: axis {key} is empty; give at least one value")
-    if len(set(value)) != len(value):
-        raise SpecError(f"{source}: {key} lists a value twice: {value}")
-    return tuple(value)
-
-
-def _levels(value: Any, key: str, source: str) -> tuple[float, ...]:
-    """Availability levels in (0, 1]."""
-    if not isinstance(value, list) or not all(isinstance(v, int | float) and not isinstance(v, bool)
-                                              and 0 < v <= 1 for v in value):
-        raise SpecError(f"{source}: {key} must be a list of availabilities in (0, 1], got {value!r}")
-    return tuple(float(v) for v in value)
-
-
-def _steps(value: Any, key: str, source: str, kept: Any) -> tuple[int, ...]:
-    """Snapshot steps to evaluate: each one the spec's ``[train] keep_models_at`` keeps."""
-    if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
-                                              for v in value):
-        raise SpecError(f"{source}: {key} must be a list of step counts, got {value!r}")
-    missing = [v for v in value if not isinstance(kept, list | tuple) or v not in kept]
-    if missing:
-        raise SpecError(f"{source}: {key} {missing} not kept: add them to [train] keep_models_at "
-                        f"(now {kept!r})")
-    return tuple(value)
-
-
-def _order(value: Any, source: str) -> str:
-    if value not in ORDERS:
-        raise SpecError(f"{source}: order must be one of {', '.join(ORDERS)}, got {value!r}")
-    return value
-
-
-def _int(value: Any, key: str, source: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise SpecError(f"{source}: {key} must be an integer >= {minimum}, got {value!r}")
-    return value
-
-
-def _per_encoder_ints(value: Any, key: str, source: str) -> dict[str, int]:
-    if not isinstance(value, dict):
-        raise SpecError(f"{source}: {key} must be a table of encoder = integer (e.g. {{ transformer = 1 }}), "
-                        f"got {value!r}")
-    return {str(name): _int(n, f"{key}.{name}", source, 1) for name, n in value.items()}
-
-
-def _gpus(value: Any, key: str, source: str) -> float:
-    try:
-        return check_gpu_count(value, key)
-    except GpuError as err:
-        raise SpecError(f"{source}: {err}") from None
 
 
 def parse_seeds(value: Any, start: int = 1, source: str = "spec") -> tuple[int, ...]:
