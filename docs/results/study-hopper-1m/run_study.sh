@@ -4,7 +4,8 @@
 # skips finished jobs, evaluates jobs whose training finished (model.pt committed), restarts the rest.
 #   bash docs/results/study-hopper-1m/run_study.sh            # from the repository root
 #   bash docs/results/study-hopper-1m/run_study.sh --encoders mlp --failures none --workers 1   # a slice
-# Extra arguments go to `sensorppo grid` after the defaults (a later --workers replaces the default 2).
+# Extra arguments go to `sensorppo grid` after the defaults (a later --workers replaces the default 2). The
+# grid writes no report: the report is the current code's (`sensorppo report docs/results/study-hopper-1m`).
 set -euo pipefail
 COMMIT=c9ad828
 ROOT=$(git rev-parse --show-toplevel)
@@ -17,7 +18,7 @@ if [ ! -d "$WT" ]; then git worktree add --detach "$WT" "$COMMIT"; fi
 mkdir -p "$ROOT/runs"
 # The grid runs the worktree's code (PYTHONPATH first on sys.path), writing into this folder.
 (cd "$WT" && PYTHONPATH="$WT" nohup "$PY" -m sensorppo.cli grid --spec "$WT/$STUDY/spec.toml" \
-    --out "$ROOT/$STUDY" --workers 2 "$@" >> "$ROOT/runs/study-hopper-1m-grid.log" 2>&1) &
+    --out "$ROOT/$STUDY" --workers 2 --no-report "$@" >> "$ROOT/runs/study-hopper-1m-grid.log" 2>&1) &
 GRID=$!
 commit_landed() {
     # A job is committed once its training finished (status.json done: model.pt and snapshots are final),
