@@ -198,7 +198,11 @@ def test_a_killed_reports_staging_directories_are_cleaned(tmp_path):
 
     stale = tmp_path / f".staging-{socket.gethostname()}-999999999-abc"
     stale.mkdir()
+    (stale / ".sensorppo-staging").write_text("")  # what publish writes first
     (stale / "report.md").write_text("half")
+    unmarked = tmp_path / f".staging-{socket.gethostname()}-999999998-xyz"  # same shape, not sensorppo's
+    unmarked.mkdir()
+    (unmarked / "notes.md").write_text("mine")
     live = tmp_path / f".staging-{socket.gethostname()}-{os.getpid()}-def"
     live.mkdir()
     foreign = tmp_path / ".staging-notes"
@@ -206,6 +210,7 @@ def test_a_killed_reports_staging_directories_are_cleaned(tmp_path):
     assert remove_stale_staging is not None
     assert remove_stale_staging(tmp_path) == [stale.name]
     assert live.exists() and foreign.exists() and not stale.exists()
+    assert (unmarked / "notes.md").read_text() == "mine"
 
 
 # ------------------------------------------------------------------ a record never chooses what to import or read

@@ -188,6 +188,7 @@ def publish(target: str | Path, names: Iterable[str], build: Callable[[Path], An
     remove_stale_staging(target)
     prefix = f"{_STAGING}{socket.gethostname()}-{os.getpid()}-"
     staging = Path(tempfile.mkdtemp(prefix=prefix, dir=target))
+    (staging / _STAGING_MARK).write_text("")  # only a directory holding this is ever removed as stale
     try:
         result = build(staging)
         for name in names:
@@ -199,18 +200,21 @@ def publish(target: str | Path, names: Iterable[str], build: Callable[[Path], An
 
 
 _STAGING = ".staging-"
+_STAGING_MARK = ".sensorppo-staging"
 
 
 def remove_stale_staging(target: Path) -> list[str]:
     """Remove staging directories a killed :func:`publish` left in ``target``: ``.staging-HOST-PID-*`` of this
-    host whose process is gone (real directories only, never a link). Returns their names."""
+    host whose process is gone, real directories (never a link) holding the marker publish writes first, so a
+    directory sensorppo did not create is never removed, whatever its name. Returns their names."""
     host = socket.gethostname()
     removed = []
     for entry in os.scandir(target):
         if not entry.name.startswith(f"{_STAGING}{host}-") or not entry.is_dir(follow_symlinks=False):
             continue
         pid = entry.name[len(f"{_STAGING}{host}-"):].split("-", 1)[0]
-        if not pid.isdigit() or _alive(int(pid)):
+        mark = Path(entry.path) / _STAGING_MARK
+        if not pid.isdigit() or _alive(int(pid)) or mark.is_symlink() or not mark.is_file():
             continue
         with contextlib.suppress(OSError):
             shutil.rmtree(entry.path)  # rmtree never follows links inside it
