@@ -25,6 +25,7 @@ from sensorppo.failure.condition_file import ConditionFile, is_condition_file, r
 from sensorppo.failure.settings import OVERRIDE_NAMES, FailureSettings, parse_condition, resolve_mask_visible
 from sensorppo.ppo.config import PPOConfig, flag, validate_ppo
 from sensorppo.typecheck import describe, type_ok
+from sensorppo.util import printable
 
 PRESETS = ("paper", "cleanrl")
 DEVICE_PATTERN = re.compile(r"cpu|auto|cuda(:\d+)?")
@@ -270,7 +271,7 @@ class TrainConfig(PPOConfig):
         if isinstance(failure, str):
             check_condition_name(failure)
         if isinstance(failure, str) and is_condition_file(failure.split("+")[0]) and not d.get("failure_file"):
-            raise ValueError(f"the record names the condition file {_printable(failure)!r} but holds no "
+            raise ValueError(f"the record names the condition file {printable(failure, 80)!r} but holds no "
                              f"failure_file content; sensorppo does not read a local file because a record names "
                              f"it (the run is damaged or was not written by sensorppo)")
         return cls.from_dict({**RECORD_DEFAULTS, **d})
@@ -331,11 +332,6 @@ def read_config(path: str | Path) -> TrainConfig:
         raise RunDirError(f"{path}: {err}") from None
 
 
-def _printable(text: str, limit: int = 80) -> str:
-    """``text`` with control characters escaped and cut to ``limit``: safe to print from a file."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))[:limit]
-
-
 _SHELL_CHARACTERS = set(";|&$`<>*?!\"'\\{}()[]#\n\r\t")
 
 
@@ -344,7 +340,7 @@ def check_condition_name(name: str, field_name: str = "failure") -> None:
     shell characters, since it becomes file names (traces), table cells and suggested commands."""
     bad = sorted({c for c in name if not c.isprintable() or c in _SHELL_CHARACTERS})
     _check(not bad and len(name) <= 512,
-           f"{field_name} {_printable(name)!r} holds characters a condition name never has "
+           f"{field_name} {printable(name, 80)!r} holds characters a condition name never has "
            f"({' '.join(repr(c) for c in bad[:6]) or 'too long'}); allowed: letters, digits and . _ - + / @ : = , ~ "
            f"and spaces (a preset such as paper+hold, or a condition file's path)")
 

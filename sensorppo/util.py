@@ -189,6 +189,13 @@ def configure_threads(n: int | None = None) -> int:
     return n
 
 
+def printable(text: object, limit: int | None = None) -> str:
+    """``text`` with control characters (terminal escapes included) shown escaped, cut to ``limit``: safe to
+    print or embed when it came from a file."""
+    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+    return out if limit is None else out[:limit]
+
+
 def counted(n: int, noun: str, plural: str | None = None) -> str:
     """``n`` with its noun in the right number: ``counted(1, "seed")`` is "1 seed", ``counted(4, "seed")``
     "4 seeds" (``plural`` for nouns that do not take an s)."""

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from sensorppo import rundir
+from sensorppo.util import printable
 
 RECENT_EPISODES = 10
 """Training episodes per seed averaged into "recent return" (the progress line's window)."""
@@ -52,11 +53,6 @@ def _int(text: str, path: Path, column: str) -> int:
         return int(text)
     except ValueError:
         raise rundir.RunDirError(f"{path}: column {column!r} holds {printable(text)!r}, not an integer") from None
-
-
-def printable(text: Any) -> str:
-    """``text`` with control characters (terminal escapes included) shown escaped: safe to print."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
 
 
 def _float(text: str | None) -> float:
