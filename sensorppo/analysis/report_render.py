@@ -11,6 +11,8 @@ from typing import Any
 
 import pandas as pd
 
+from sensorppo.util import printable
+
 
 @dataclass(frozen=True)
 class Block:
@@ -24,8 +26,7 @@ class Block:
 def md_text(text: Any) -> str:
     """``text`` safe to embed in Markdown: no raw HTML (``<`` ``>`` ``&`` as entities, so a run file's
     ``<script>`` or ``<img onerror=...>`` shows as text) and no control characters (escaped)."""
-    out = html_lib.escape(str(text), quote=False)
-    return "".join(c if c.isprintable() or c == "\n" else repr(c)[1:-1] for c in out)
+    return "\n".join(printable(line) for line in html_lib.escape(str(text), quote=False).split("\n"))
 
 
 def _md_table(df: pd.DataFrame) -> str:
