@@ -13,6 +13,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from sensorppo import _moved
+
+_moved.install()  # modules that moved stay importable under their former names (sensorppo/_moved.py)
+
 __all__ = ["FailureParams", "SensorFailure", "get_preset", "load", "resolve_failure"]
 __version__ = "0.1.0"
 

@@ -265,7 +265,7 @@ def _report(args: list[str]) -> int:
 
     a = _parsed(ReportArgs, args, "sensorppo report")
     path = write_report(Path(a.dir), n_resamples=a.n_resamples)
-    from sensorppo.analysis.report_claims import verdict_lines
+    from sensorppo.analysis.report.claims import verdict_lines
 
     print("\n".join(verdict_lines(Path(path).parent)))  # the scale first: verdicts describe these runs
     print(f"report: {Path(path).resolve()}")
@@ -288,7 +288,7 @@ def _failure(args: list[str]) -> int:
     from sensorppo.failure.commands import describe_json
 
     if "--fit" in args or any(a.startswith("--fit=") for a in args):
-        from sensorppo.failure.fit_cli import FitArgs, main_fit
+        from sensorppo.failure.fit.cli import FitArgs, main_fit
 
         return main_fit(_parsed(FitArgs, args, "sensorppo failure"))
     a = _parsed(_failure_args(), args, "sensorppo failure")

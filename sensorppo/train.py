@@ -28,7 +28,8 @@ from sensorppo.ppo.buffer import RolloutBuffer
 from sensorppo.ppo.gae import compute_gae
 from sensorppo.ppo.optim import SeedAdam
 from sensorppo.ppo.update import UpdateStats, ppo_update
-from sensorppo.runlog import RunLogger, truncate_csv, write_status
+from sensorppo.rundir.logs import truncate_csv, write_status
+from sensorppo.runlog import RunLogger
 from sensorppo.seeds import env_seed, minibatch_rng, noise_generator
 from sensorppo.signals import RunStopped, StopSignals
 

@@ -18,7 +18,7 @@ from sensorppo.checkpoint import (
     save_checkpoint,
 )
 from sensorppo.config import TrainConfig
-from sensorppo.runlog import CsvAppender
+from sensorppo.rundir.logs import CsvAppender
 from sensorppo.train import train
 
 

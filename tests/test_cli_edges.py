@@ -144,7 +144,7 @@ def test_report_says_which_run_lacks_which_evaluation_and_how_to_produce_it(tmp_
 
 def test_report_with_every_evaluation_lists_nothing_missing(tmp_path):
     from sensorppo.analysis.report import collect_runs
-    from sensorppo.analysis.report_missing import missing_evaluations
+    from sensorppo.analysis.report.missing import missing_evaluations
 
     _write_run(tmp_path / "mlp-none", "mlp", "none", ("none", "paper"))
     _write_run(tmp_path / "mlp-paper", "mlp", "paper", ("paper",))

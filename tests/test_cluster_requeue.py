@@ -82,7 +82,7 @@ def test_a_preempted_job_requeues_and_resumes(tmp_path):
 
 
 def test_grid_driver_killed_mid_grid_is_finished_by_rerunning_it(tmp_path):
-    spec = _spec(tmp_path, 64 * 60)
+    spec = _spec(tmp_path, 64 * 30)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "sensorppo.cli", "grid", "--spec", spec, "--failures", "none", "paper",
            "--workers", "2", "--no-report"]
@@ -93,11 +93,11 @@ def test_grid_driver_killed_mid_grid_is_finished_by_rerunning_it(tmp_path):
                               stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
     runs = [out / "Pendulum-v1" / "mlp" / f / "seeds-1-1" for f in ("none", "paper")]
-    while max(_iteration(r) for r in runs) < 5 and time.time() < deadline:
+    while max(_iteration(r) for r in runs) < 3 and time.time() < deadline:
         time.sleep(0.1)
     os.killpg(driver.pid, signal.SIGKILL)  # the driver and its workers, as a lost login node would
     driver.wait()
-    assert any(_iteration(r) < 60 for r in runs)  # really interrupted
+    assert any(_iteration(r) < 30 for r in runs)  # really interrupted
     rerun = subprocess.run([*cmd, "--out", str(out)], env=env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     for r in runs:

@@ -238,13 +238,9 @@ def test_bad_numbers_name_their_flag(tmp_path, capsys, flags, message):
     assert pytest.importorskip("re").search(message, err), err
 
 
-def test_old_import_paths_give_the_same_objects_and_modules_stay_small():
-    pairs = {"fit_cli": "cli", "fit_data": "data", "fit_em": "em", "fit_report": "report", "fit_plot": "plot"}
-    for old, new in pairs.items():
-        a = importlib.import_module(f"sensorppo.failure.{old}")
-        b = importlib.import_module(f"sensorppo.failure.fit.{new}")
-        assert set(a.__all__) == set(b.__all__)
-        assert all(getattr(a, name) is getattr(b, name) for name in b.__all__)
+def test_the_fit_modules_stay_small_and_the_package_re_exports_the_driver():
+    # The former module names (sensorppo.failure.fit_em, ...) are checked with every move in
+    # tests/test_moved_modules.py.
     fit = importlib.import_module("sensorppo.failure.fit")
     assert all(getattr(fit, name) is getattr(driver, name) for name in fit.__all__)
     folder = Path(fit.__file__).parent

@@ -13,7 +13,7 @@ from sensorppo.analysis import report
 from sensorppo.analysis.claims import KEY_MLP_FULL, KEY_TAILS_P10, KEY_TRANSFORMER, check_claims
 from sensorppo.analysis.claims_paired import KEY_HOLD
 from sensorppo.analysis.plan import Plan, load_plan, matches
-from sensorppo.analysis.report_claims import reading
+from sensorppo.analysis.report.claims import reading
 from sensorppo.analysis.verdicts import CONTRADICTED, DESCRIPTIVE, INCONCLUSIVE, SUPPORTED, combine
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -46,10 +46,10 @@ failures = ["none"]
 FIRST, SECOND = "Pendulum-v1/mlp/none/seeds-1-1", "Pendulum-v1/mlp/paper/seeds-1-1"
 
 
-def _grid(tmp_path: Path, num_steps: int = 64) -> tuple[list[str], Path]:
+def _grid(tmp_path: Path, num_steps: int = 64, iterations: int = 40) -> tuple[list[str], Path]:
     spec = tmp_path / "tiny.toml"
     spec.write_text(SPEC.replace("num_steps = 64", f"num_steps = {num_steps}")
-                    .replace("total_steps = 6400", f"total_steps = {100 * num_steps}"))
+                    .replace("total_steps = 6400", f"total_steps = {iterations * num_steps}"))
     out = tmp_path / "out"
     return [sys.executable, "-m", "sensorppo.cli", "grid", "--spec", str(spec), "--out", str(out), "--workers", "1",
             "--no-report", "--poll", "0.2"], out
@@ -122,7 +122,8 @@ def test_sigterm_to_the_grid_process_alone_stops_it(tmp_path):
 
 
 def test_a_second_signal_stops_at_once_and_the_checkpoint_stays_whole(tmp_path):
-    cmd, out = _grid(tmp_path, num_steps=8192)  # iterations of over a second: the second signal lands in one
+    # Iterations of over a second: the second signal lands in one.
+    cmd, out = _grid(tmp_path, num_steps=8192, iterations=100)
     proc = _start(cmd, sigint_ignored=True)  # SIGINT to the grid alone, even started in the background
     _wait_for_iteration(out / FIRST, 2, proc)
     proc.send_signal(signal.SIGINT)

@@ -519,7 +519,7 @@ def test_evaluate_keeps_each_finished_condition_when_killed(run, monkeypatch):
 
 
 def test_report_markdown_shows_html_from_run_files_as_text():
-    from sensorppo.analysis.report_render import Block, render_markdown
+    from sensorppo.analysis.report.render import Block, render_markdown
 
     evil = '<img src=x onerror="alert(1)"> \x1b[2J'
     md = render_markdown([Block("p", f"error: {evil}"), Block("table", pd.DataFrame({"error": [evil]}))], Path("."))

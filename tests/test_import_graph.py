@@ -15,9 +15,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "sensorppo"
 # Lower floors never import higher ones (by module-name prefix). A module of a floor may import its own
 # floor and those below.
 FLOORS: tuple[tuple[str, ...], ...] = (
-    ("sensorppo.util", "sensorppo.typecheck", "sensorppo.seeds", "sensorppo.signals", "sensorppo.torch_support",
-     "sensorppo.devices"),
-    ("sensorppo.rundir.layout", "sensorppo.rundir.lock", "sensorppo.rundir.records", "sensorppo.rundir.safe_pickle"),
+    ("sensorppo._moved", "sensorppo.util", "sensorppo.typecheck", "sensorppo.seeds", "sensorppo.signals",
+     "sensorppo.torch_support", "sensorppo.devices"),
+    ("sensorppo.rundir.layout", "sensorppo.rundir.lock", "sensorppo.rundir.records", "sensorppo.rundir.safe_pickle",
+     "sensorppo.rundir.logs"),
     ("sensorppo.nn", "sensorppo.encoders", "sensorppo.ppo", "sensorppo.failure"),
     ("sensorppo.envs",),
 )

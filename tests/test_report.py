@@ -23,7 +23,7 @@ from sensorppo.analysis.claims import (
     TITLES,
     check_claims,
 )
-from sensorppo.analysis.report_claims import scale_line
+from sensorppo.analysis.report.claims import scale_line
 from sensorppo.analysis.verdicts import CONTRADICTED, DESCRIPTIVE, INCONCLUSIVE, NOT_TESTABLE, SUPPORTED, VERDICTS
 from sensorppo.config import TrainConfig
 
@@ -338,13 +338,16 @@ def test_report_command_honours_n_resamples_and_prints_the_verdicts(tmp_path, mo
         for cond in CONDITIONS:
             _write_run(tmp_path / f"{enc}-{cond}", "Hopper-v4", enc, cond, rng)
     seen = []
-    check = S._check_common  # every bootstrap in sensorppo.analysis.stats passes its resample count through here
+    from sensorppo.analysis.stats import comparisons, estimates
+
+    check = estimates._check_common  # every bootstrap in sensorppo.analysis.stats passes its count through here
 
     def spy(confidence, n_resamples):
         seen.append(n_resamples)
         check(confidence, n_resamples)
 
-    monkeypatch.setattr(S, "_check_common", spy)
+    monkeypatch.setattr(estimates, "_check_common", spy)
+    monkeypatch.setattr(comparisons, "_check_common", spy)
     assert cli._report([str(tmp_path), "--n-resamples", "37"]) == 0
     assert seen and set(seen) == {37}
     printed = capsys.readouterr().out.splitlines()

@@ -9,9 +9,9 @@ import pytest
 from sensorppo.analysis import figures, report
 from sensorppo.analysis.names import condition_title, is_paper_env, short_condition
 from sensorppo.analysis.reference import REFERENCE_FILE, random_actions
-from sensorppo.analysis.report_claims import scale_line
-from sensorppo.analysis.report_missing import env_flags
-from sensorppo.analysis.report_retention import interval_text
+from sensorppo.analysis.report.claims import scale_line
+from sensorppo.analysis.report.missing import env_flags
+from sensorppo.analysis.report.retention import interval_text
 from sensorppo.config import TrainConfig
 
 ENV = "my_arm_env:Arm-v0"

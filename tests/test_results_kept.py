@@ -109,7 +109,7 @@ def test_a_report_that_fails_leaves_the_previous_one(tmp_path, runs, monkeypatch
     def broken(*args, **kwargs):
         raise RuntimeError("disk full while rendering")
 
-    monkeypatch.setattr(report, "render_html", broken)
+    monkeypatch.setattr(report.build, "render_html", broken)
     with pytest.raises(RuntimeError, match="disk full"):
         write_report(root, n_resamples=20)
     after = {p: p.read_bytes() for p in root.rglob("*") if p.is_file() and "mlp-" not in str(p)}

@@ -5,6 +5,7 @@ import pytest
 from scipy.stats import trim_mean
 
 from sensorppo.analysis import stats as S
+from sensorppo.analysis.stats import estimates as E
 
 SMALL = 400  # resamples: enough for stable intervals on these tiny samples, fast
 
@@ -28,10 +29,10 @@ def test_rowwise_iqm_matches_trim_mean():
     padded = np.full((4, 20), np.nan)
     padded[:, :13] = x
     expected = [trim_mean(row, 0.25) for row in x]
-    np.testing.assert_allclose(S._nan_iqm(x), expected)
-    np.testing.assert_allclose(S._nan_iqm(padded), expected)
-    np.testing.assert_allclose(S._iqm_rows(x), expected)
-    np.testing.assert_allclose(S._iqm_rows(x[:, :3]), x[:, :3].mean(axis=1))  # int(0.75) = 0: nothing cut
+    np.testing.assert_allclose(E._nan_iqm(x), expected)
+    np.testing.assert_allclose(E._nan_iqm(padded), expected)
+    np.testing.assert_allclose(E._iqm_rows(x), expected)
+    np.testing.assert_allclose(E._iqm_rows(x[:, :3]), x[:, :3].mean(axis=1))  # int(0.75) = 0: nothing cut
 
 
 @pytest.mark.parametrize("statistic", S.STATISTICS)

@@ -23,7 +23,7 @@ from sensorppo.analysis.reference import REFERENCE_FILE, read_reference
 from sensorppo.envs.custom import EnvSpec
 from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.rundir import read_table
-from sensorppo.runlog import METRIC_COLUMNS
+from sensorppo.rundir.logs import METRIC_COLUMNS
 from sensorppo.util import fmt_duration
 
 EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")

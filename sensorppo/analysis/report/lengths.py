@@ -8,7 +8,7 @@ from pathlib import Path
 import pandas as pd
 
 from sensorppo.analysis.lengths import CURVE_METHOD
-from sensorppo.analysis.report_render import Block
+from sensorppo.analysis.report.render import Block
 
 
 def _cell(r: pd.Series) -> str:

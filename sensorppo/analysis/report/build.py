@@ -1,12 +1,12 @@
-"""Report over a tree of run directories: runs, evaluation statistics, retention, figures and claims.
+"""Builds the report over a tree of run directories: runs, evaluation statistics, retention, figures, claims.
 
 ``write_report(root)`` walks every run directory under ``root`` (a directory holding config.json),
 reads what each holds (a failed, unfinished or empty run is listed with its state, never fatal; so is
 a seed that failed inside a finished run, whose rows are left out of the statistics),
 computes the tables with :mod:`sensorppo.analysis.stats`, draws the figures from those tables with
 :mod:`sensorppo.analysis.figures`, checks the paper's claims with :mod:`sensorppo.analysis.claims`
-(rendered by :mod:`sensorppo.analysis.report_claims`, which also writes the opening ``Scale:`` line), and
-writes report.md, a self-contained report.html (:mod:`sensorppo.analysis.report_render`), figures/ and
+(rendered by :mod:`sensorppo.analysis.report.claims`, which also writes the opening ``Scale:`` line), and
+writes report.md, a self-contained report.html (:mod:`sensorppo.analysis.report.render`), figures/ and
 tables/ (CSV) under ``root``. One seed of one agent found in two run directories is an error.
 """
 
@@ -25,13 +25,13 @@ from sensorppo.analysis.claims_paired import KEY_HOLD, KEY_MASK, paired_table
 from sensorppo.analysis.family import correction
 from sensorppo.analysis.names import FULL, is_paper_env
 from sensorppo.analysis.plan import load_plan
-from sensorppo.analysis.report_claims import claim_sections, claims_table, scale_of
-from sensorppo.analysis.report_encoders import encoder_blocks
-from sensorppo.analysis.report_lengths import length_sections
-from sensorppo.analysis.report_missing import missing_evaluations, summary_line
-from sensorppo.analysis.report_paired import paired_blocks
-from sensorppo.analysis.report_render import Block, render_html, render_markdown
-from sensorppo.analysis.report_retention import figure_table, interval_text, retention_blocks
+from sensorppo.analysis.report.claims import claim_sections, claims_table, scale_of
+from sensorppo.analysis.report.encoders import encoder_blocks
+from sensorppo.analysis.report.lengths import length_sections
+from sensorppo.analysis.report.missing import missing_evaluations, summary_line
+from sensorppo.analysis.report.paired import paired_blocks
+from sensorppo.analysis.report.render import Block, render_html, render_markdown
+from sensorppo.analysis.report.retention import figure_table, interval_text, retention_blocks
 from sensorppo.analysis.runs import (  # noqa: F401  (the report's reading, re-exported)
     EVAL_COLUMNS,
     FAILED_COLUMNS,
@@ -276,7 +276,3 @@ def main(argv: Sequence[str] | None = None) -> Path:
     path = write_report(args.root, args.out, args.n_resamples, args.seed)
     print(path)
     return path
-
-
-if __name__ == "__main__":
-    main()

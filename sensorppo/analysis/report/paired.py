@@ -12,8 +12,8 @@ import math
 import pandas as pd
 
 from sensorppo.analysis.claims_paired import KEY_HOLD, KEY_MASK
-from sensorppo.analysis.report_claims import p_text
-from sensorppo.analysis.report_render import Block
+from sensorppo.analysis.report.claims import p_text
+from sensorppo.analysis.report.render import Block
 
 PAIRED_METHOD = ("judged: the median over seeds of each seed's retention under the condition minus under the "
                  "baseline (each over that seed's own median under none), bootstrap over seeds with the seeds' one "

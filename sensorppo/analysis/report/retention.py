@@ -14,7 +14,7 @@ import math
 
 import pandas as pd
 
-from sensorppo.analysis.report_render import Block
+from sensorppo.analysis.report.render import Block
 from sensorppo.analysis.tables import LOSS, LOSS_METHOD, NORMALIZED, NORMALIZED_METHOD, PER_SEED_RETENTION_METHOD
 
 ONE_SEED = "one seed: no interval"

@@ -9,9 +9,9 @@ import pandas as pd
 
 from sensorppo.analysis.claims import Claim
 from sensorppo.analysis.names import FULL, encoder_label, env_order, is_paper_env
-from sensorppo.analysis.report_claims import _cells, _detectable, _interval, _permutation, _stability, p_text
-from sensorppo.analysis.report_render import Block
-from sensorppo.analysis.report_retention import interval_text
+from sensorppo.analysis.report.claims import _cells, _detectable, _interval, _permutation, _stability, p_text
+from sensorppo.analysis.report.render import Block
+from sensorppo.analysis.report.retention import interval_text
 from sensorppo.analysis.tables import setting
 
 INTRO = ("Per env and condition (trained and evaluated under it), the encoders ranked by pooled median, with the "
