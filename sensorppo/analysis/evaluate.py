@@ -48,16 +48,12 @@ from sensorppo.analysis.traces import (
 )
 from sensorppo.checkpoint import LoadedRun, load_run
 from sensorppo.envs.pipeline import EnvPipeline, NonFiniteError, StepResult
+from sensorppo.rundir.logs import EVAL_COLUMNS, EVAL_ID_INTEGERS, EVAL_NUMERIC
 from sensorppo.seeds import episode_failure_rng, eval_env_seed
 from sensorppo.util import atomic_write, utc_timestamp
 
-EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length",
-                "availability"]
-"""eval.csv's columns. ``availability`` is the sweep's pi_x, empty for named conditions; files written
-before it existed lack it and still load (the report reads it when present)."""
-EVAL_REQUIRED = EVAL_COLUMNS[:-1]
-EVAL_NUMERIC = ("seed", "episode", "return", "length", "availability")
-EVAL_INTEGERS = ("seed", "episode", "length")
+EVAL_REQUIRED = EVAL_COLUMNS[:-1]  # what evaluate itself writes always (availability: files before it lack it)
+EVAL_INTEGERS = (*EVAL_ID_INTEGERS, "length")
 DEFAULT_EVAL_FAILURES = ("none", "paper")
 
 

@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from sensorppo import rundir
+from sensorppo.rundir.logs import EVAL_ID_INTEGERS, EVAL_KEY_COLUMNS, EVAL_NUMERIC
 from sensorppo.util import atomic_write
 
 REFERENCE_FILE = "reference.csv"
@@ -118,10 +119,8 @@ def write_reference(run_dir: Path, new: pd.DataFrame,
     return table
 
 
-READ_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
-READ_NUMERIC = ("seed", "episode", "return", "length", "availability")
-READ_INTEGERS = ("seed", "episode")
-"""reference.csv is checked as eval.csv is (the report's reader uses the same columns)."""
+READ_COLUMNS, READ_NUMERIC, READ_INTEGERS = EVAL_KEY_COLUMNS, EVAL_NUMERIC, EVAL_ID_INTEGERS
+"""reference.csv is checked as eval.csv is (the columns of rundir.logs, as the report's reader)."""
 
 
 def read_reference(path: Path) -> tuple[pd.DataFrame | None, str | None]:

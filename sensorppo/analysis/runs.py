@@ -23,14 +23,14 @@ from sensorppo.analysis.reference import REFERENCE_FILE, read_reference
 from sensorppo.envs.custom import EnvSpec
 from sensorppo.failure.settings import OVERRIDE_NAMES
 from sensorppo.rundir import read_table
-from sensorppo.rundir.logs import METRIC_COLUMNS
+from sensorppo.rundir.logs import EVAL_ID_INTEGERS, EVAL_KEY_COLUMNS, EVAL_NUMERIC, METRIC_COLUMNS
 from sensorppo.util import fmt_duration
 
-EVAL_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
-NUMERIC_COLUMNS = {"eval.csv": ("seed", "episode", "return", "length", "availability"), "metrics.csv": METRIC_COLUMNS}
+EVAL_COLUMNS = EVAL_KEY_COLUMNS
+NUMERIC_COLUMNS = {"eval.csv": EVAL_NUMERIC, "metrics.csv": METRIC_COLUMNS}
 """Columns whose every cell must be a number (empty allowed for ``availability``); a file with another
 cell leaves its run out of the report, with a note naming file, row and column."""
-INTEGER_COLUMNS = {"eval.csv": ("seed", "episode"), "metrics.csv": ("seed",)}
+INTEGER_COLUMNS = {"eval.csv": EVAL_ID_INTEGERS, "metrics.csv": ("seed",)}
 """Columns read as integers (a seed is a number that names a policy, not a measurement)."""
 FAILURE_OVERRIDES = OVERRIDE_NAMES
 

@@ -1,5 +1,6 @@
-"""A run directory's logs: the metrics and episodes CSVs (appended a whole row batch at a time, cut back on
-resume) and status.json. The training-time logger that fills them is :class:`sensorppo.runlog.RunLogger`."""
+"""A run directory's logs: the metrics and episodes CSVs (appended a whole row batch at a time, cut back
+on resume), status.json, and the columns of the evaluation tables. The training-time logger that fills
+the logs is :class:`sensorppo.runlog.RunLogger`."""
 
 from __future__ import annotations
 
@@ -20,6 +21,17 @@ METRIC_COLUMNS = [
     "logratio_start_max", "logratio_start_mean",
 ]
 EPISODE_COLUMNS = ["seed", "global_step", "return", "length"]
+EVAL_COLUMNS = ["env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return", "length",
+                "availability"]
+"""eval.csv's (and eval-at-STEP.csv's, reference.csv's) columns, in the order ``evaluate`` writes them.
+``availability`` is the sweep's pi_x, empty for named conditions; files written before it existed lack it and
+still load."""
+EVAL_KEY_COLUMNS = ("env", "encoder", "train_failure", "eval_failure", "seed", "episode", "return")
+"""The columns every reader of an evaluation table needs (the report reads files from before ``length``)."""
+EVAL_NUMERIC = ("seed", "episode", "return", "length", "availability")
+"""Evaluation-table columns whose every cell must be a number (``availability`` may be empty)."""
+EVAL_ID_INTEGERS = ("seed", "episode")
+"""Evaluation-table columns read as integers (a seed names a policy, an episode its order)."""
 NAN_COLUMN = "nan_readings"
 """episodes.csv's extra column with ``nan_as_failure``: the episode's non-finite readings (sensor-steps)."""
 
