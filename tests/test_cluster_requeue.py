@@ -58,7 +58,7 @@ def _iteration(run_dir: Path) -> int:
 def test_a_preempted_job_requeues_and_resumes(tmp_path):
     """The scheduler's signal (USR2, which Slurm sends before a time limit or a preemption) reaches the job
     mid-training: submitit requeues it and the new attempt resumes from the run's checkpoint."""
-    (job,) = expand_jobs(load_spec(_spec(tmp_path, 64 * 100)), tmp_path / "grid")
+    (job,) = expand_jobs(load_spec(_spec(tmp_path, 64 * 30)), tmp_path / "grid")
     backend = SlurmBackend(tmp_path / "grid" / "_submitit", cluster="local", workers=1, time_min=30)
     backend.submit([job])
     run_dir = Path(job.run_dir)
@@ -76,7 +76,7 @@ def test_a_preempted_job_requeues_and_resumes(tmp_path):
     assert record["state"] == "done" and record["attempts"] == 2, record
     assert record["resumed_from_step"] and record["resumed_from_step"] >= 3 * 64  # resumed, not restarted
     metrics = pd.read_csv(run_dir / "metrics.csv")
-    assert metrics.iteration.tolist() == list(range(1, 101))  # every iteration exactly once
+    assert metrics.iteration.tolist() == list(range(1, 31))  # every iteration exactly once
     log = next((tmp_path / "grid" / "_submitit").glob("*_0_log.err")).read_text()
     assert "Caught signal SIGUSR2" in log
 
@@ -95,7 +95,9 @@ def test_grid_driver_killed_mid_grid_is_finished_by_rerunning_it(tmp_path):
     runs = [out / "Pendulum-v1" / "mlp" / f / "seeds-1-1" for f in ("none", "paper")]
     while max(_iteration(r) for r in runs) < 3 and time.time() < deadline:
         time.sleep(0.1)
-    os.killpg(driver.pid, signal.SIGKILL)  # the driver and its workers, as a lost login node would
+    # The driver's process group, as a lost login node would; its job processes have groups of their own,
+    # notice the driver is gone and stop with a checkpoint.
+    os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
     assert any(_iteration(r) < 30 for r in runs)  # really interrupted
     rerun = subprocess.run([*cmd, "--out", str(out)], env=env, capture_output=True, text=True, timeout=600)

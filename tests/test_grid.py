@@ -578,9 +578,7 @@ def test_a_job_stays_done_when_its_weights_are_pruned(tmp_path, capsys):
     assert run_grid(grid_args(spec, out)) == 0
     assert "1 skipped" in capsys.readouterr().out
     assert not (job / "model.pt").exists()
-    (job / "eval.csv").unlink()  # without its evaluation it is not done: it trains again
-    assert run_grid(grid_args(spec, out)) == 0
-    assert (job / "model.pt").exists() and (job / "eval.csv").exists()
+    # Without its evaluation too it is not done and trains again: tests/test_grid_rundir.py.
 
 
 def test_gpu_ids_index_into_an_inherited_cuda_visible_devices():
