@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shared_runs import copy_runs
 
 import sensorppo
 from sensorppo.cli import main
@@ -35,10 +36,9 @@ def _train_tiny(run_dir: Path, encoder: str, failure: str = "paper") -> Path:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> dict[str, Path]:
-    """One tiny two-seed run per encoder."""
-    root = tmp_path_factory.mktemp("runs")
-    return {enc: _train_tiny(root / enc, enc) for enc in known_encoders()}
+def runs(tiny_encoder_runs, tmp_path_factory) -> dict[str, Path]:
+    """One tiny two-seed run per encoder (conftest's, trained once per session), copied for this module."""
+    return copy_runs(tiny_encoder_runs, tmp_path_factory.mktemp("runs"))
 
 
 def _sensitive(policy) -> None:

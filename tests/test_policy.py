@@ -12,15 +12,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from shared_runs import copy_runs
 
 import sensorppo
 import sensorppo.policy as policy_module
 from sensorppo import SensorFailure
 from sensorppo.checkpoint import load_run
-from sensorppo.config import TrainConfig
 from sensorppo.encoders import EncoderConfig, known_encoders
 from sensorppo.envs.pipeline import EnvPipeline
-from sensorppo.train import train
 
 TINY = EncoderConfig(hidden_size=16, num_heads=2, window=4, memory_len=4, dropout=0.0, prompt_tokens=2,
                      num_layers=1)
@@ -35,16 +34,9 @@ def _evaluator():
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> dict[str, Path]:
-    """One tiny run per encoder: 2 seeds, one iteration of 128 steps, trained under the paper's failures."""
-    root = tmp_path_factory.mktemp("runs")
-    out = {}
-    for enc in known_encoders():
-        cfg = TrainConfig(env="Hopper-v4", encoder=enc, failure="paper", seed=1, num_seeds=2, total_steps=128,
-                          num_steps=128, num_minibatches=2, update_epochs=1, seq_len=16, burn_in=8, arch=TINY,
-                          run_dir=str(root / enc), progress=False, tensorboard=False)
-        out[enc] = train(cfg)
-    return out
+def runs(tiny_encoder_runs, tmp_path_factory) -> dict[str, Path]:
+    """One tiny two-seed run per encoder (conftest's, trained once per session), copied for this module."""
+    return copy_runs(tiny_encoder_runs, tmp_path_factory.mktemp("runs"))
 
 
 def _record(pipe: EnvPipeline) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], list[np.ndarray]]:
