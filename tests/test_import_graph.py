@@ -69,6 +69,20 @@ def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
     return edges
 
 
+def with_package_inits(edges: dict[str, set[str]]) -> dict[str, set[str]]:
+    """``edges`` plus what importing runs: ``import a.b.c`` from outside ``a.b`` first runs ``a.b``'s
+    ``__init__`` (and ``a``'s), so the importer depends on those packages too. A cycle only through a
+    package's ``__init__`` (x imports pkg.sub, pkg/__init__ imports y, y imports x) shows up here."""
+    out = {m: set(targets) for m, targets in edges.items()}
+    for m, targets in edges.items():
+        inside = {".".join(m.split(".")[:i]) for i in range(1, m.count(".") + 2)}  # m and its packages
+        for t in targets:
+            parts = t.split(".")
+            out[m].update(p for p in (".".join(parts[:i]) for i in range(1, len(parts)))
+                          if p in edges and p not in inside)
+    return out
+
+
 def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
     """The strongly connected components with more than one module (Tarjan's algorithm, iterative)."""
     index: dict[str, int] = {}
@@ -135,6 +149,23 @@ def upward_imports(edges: dict[str, set[str]]) -> list[str]:
 
 def test_the_package_has_no_import_cycle():
     assert cycles(import_graph()) == []
+
+
+def test_no_cycle_runs_through_a_package_init():
+    assert cycles(with_package_inits(import_graph())) == []
+
+
+def test_the_check_sees_a_cycle_through_a_package_init(tmp_path):
+    pkg = tmp_path / "sensorppo"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "x.py").write_text("from sensorppo.sub.y import f\n")
+    (pkg / "sub" / "__init__.py").write_text("from sensorppo.sub import y\nfrom sensorppo import z\n")
+    (pkg / "sub" / "y.py").write_text("def f():\n    pass\n")
+    (pkg / "z.py").write_text("import sensorppo.x\n")
+    edges = import_graph(pkg)
+    assert cycles(edges) == []  # no module imports one that imports it back ...
+    assert cycles(with_package_inits(edges)) == [["sensorppo.sub", "sensorppo.x", "sensorppo.z"]]  # ... but runs
 
 
 def test_no_import_runs_up_the_floors():
