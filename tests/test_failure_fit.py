@@ -14,9 +14,9 @@ from scipy.optimize import minimize
 
 from sensorppo.failure import FailureParams, FailureSettings
 from sensorppo.failure.fit import PARAMS, fit_log, fit_two_layer, prepare
-from sensorppo.failure.fit_data import SensorLog, group_stats, parse_group_spec, read_log
-from sensorppo.failure.fit_em import Chains, group_estep, m_step
-from sensorppo.failure.fit_report import co_failure, co_failure_model, fitted_params
+from sensorppo.failure.fit.data import SensorLog, group_stats, parse_group_spec, read_log
+from sensorppo.failure.fit.em import Chains, group_estep, m_step
+from sensorppo.failure.fit.report import co_failure, co_failure_model, fitted_params
 from sensorppo.failure.plot import simulate_masks
 from sensorppo.failure.process import failure_rng
 
@@ -245,7 +245,7 @@ def test_failure_fit_command_writes_a_condition_file_that_trains(tmp_path, capsy
                       tensorboard=False, run_dir=str(tmp_path / "run"))
     resolved, obs_dim = check_config(cfg)
     assert obs_dim == 11 and resolved == params
-    from sensorppo.failure.fit_cli import FitArgs, main_fit
+    from sensorppo.failure.fit.cli import FitArgs, main_fit
 
     with pytest.raises(ValueError, match="exists; give --force"):
         main_fit(FitArgs(fit=csv, groups="s0,s1", out=str(out)))
@@ -253,7 +253,7 @@ def test_failure_fit_command_writes_a_condition_file_that_trains(tmp_path, capsy
 
 def test_fitted_params_equal_the_written_file(tmp_path):
     from sensorppo.failure.condition_file import read_condition_file
-    from sensorppo.failure.fit_report import condition_text
+    from sensorppo.failure.fit.report import condition_text
 
     seven = FailureParams(0.05, 0.4, 0.1, 0.5, groups=(*GROUPS, (6,)), group_rates=((2, 0.0, 1.0),))
     fit = fit_log(prepare(_simulate(seven, 7, 20, 80, seed=8), GROUPS, ("a", "b")), per_sensor=True, n_boot=3)
