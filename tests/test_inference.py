@@ -107,3 +107,22 @@ def test_learning_curve_slope_over_seeds():
     assert np.isfinite(curve_slope(steps, ragged, 200)[0])
     with pytest.raises(ValueError, match="at least 2 steps"):
         curve_slope(steps[:1], rising[:1], 10)
+
+
+def test_learning_curves_use_only_seeds_that_trained_through_the_window():
+    """A cell whose later seeds are still training (their curves end at 40%) is judged on the seeds that
+    reached the window, and says how many it left out (counted, they inflated the cell's seeds)."""
+    from sensorppo.analysis.lengths import learning_curves
+
+    steps = np.arange(1, 101) * 10_000
+    rows = []
+    for seed in (1, 2, 3, 4):  # rising by 100 per 100k steps, to 1M
+        rows += [{"seed": seed, "global_step": s, "episodic_return": 500 + 0.001 * s + seed} for s in steps]
+    for seed in (5, 6):  # still training, at 400k, far lower
+        rows += [{"seed": seed, "global_step": s, "episodic_return": 50.0} for s in steps[:40]]
+    df = pd.DataFrame(rows).assign(env="Hopper-v4", encoder="gru", train_failure="paper")
+    row = learning_curves(df, n_resamples=200).iloc[0]
+    assert row["seeds"] == 4 and "2 seeds not yet through the window left out" in row["reading"]
+    assert row["slope_per_100k"] == pytest.approx(100.0) and row["reading"].startswith("still rising")
+    done = learning_curves(df[df.seed <= 4], n_resamples=200).iloc[0]
+    assert done["seeds"] == 4 and "left out" not in done["reading"]

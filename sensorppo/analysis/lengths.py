@@ -25,6 +25,7 @@ from sensorppo.analysis import robustness
 from sensorppo.analysis.claims import Claim, check_claims
 from sensorppo.analysis.plan import Plan
 from sensorppo.analysis.tables import cell_resampler, check_pooling
+from sensorppo.util import counted
 
 LENGTH_COLUMNS = ["claim", "key", "condition", "case", "steps", "verdict", "role", "effect", "estimate", "low", "high",
                   "null", "interval", "p", "p_adjusted", "min_seeds"]
@@ -148,15 +149,23 @@ def learning_curves(metrics_df: pd.DataFrame, n_resamples: int = 2000, seed: int
         wide = g.pivot_table(index="global_step", columns=keys, values="episodic_return", aggfunc="mean").sort_index()
         end = float(wide.index.max())
         window = wide[wide.index >= (1.0 - fraction) * end]
-        row = {"env": env, "encoder": enc, "train_failure": cond, "seeds": wide.shape[1], "method": CURVE_METHOD,
+        # Only seeds that have trained through the window: a run still training has no curve there, or part
+        # of one (counted, it inflates the seeds and the bootstrap draws empty seeds; a part curve would
+        # bend the slope).
+        last = window.apply(lambda col: col.last_valid_index() if col.notna().any() else -np.inf)
+        through = last >= end - 0.1 * fraction * end
+        left_out = int((~through).sum())
+        window = window.loc[:, through.to_numpy()]
+        row = {"env": env, "encoder": enc, "train_failure": cond, "seeds": window.shape[1], "method": CURVE_METHOD,
                "window": f"{int(window.index.min()):,}–{int(end):,}" if len(window) else ""}
-        if len(window) < 2:
-            rows.append({**row, "reading": "undefined (fewer than 2 logged steps in the window)"})
+        note = f"; {counted(left_out, 'seed')} not yet through the window left out" if left_out else ""
+        if len(window) < 2 or window.shape[1] == 0:
+            rows.append({**row, "reading": "undefined (fewer than 2 logged steps in the window)" + note})
             continue
         steps = window.index.to_numpy(float)
         slope, low, high, level = curve_slope(steps, window.to_numpy(float), n_resamples, seed)
         span = steps[-1] - steps[0]
         rows.append({**row, "level": level, "slope_per_100k": 1e5 * slope, "low": 1e5 * low, "high": 1e5 * high,
                      "change": slope * span, "change_low": low * span, "change_high": high * span,
-                     "reading": _reading(low * span, high * span, level)})
+                     "reading": _reading(low * span, high * span, level) + note})
     return pd.DataFrame(rows, columns=CURVE_COLUMNS)
