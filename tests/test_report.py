@@ -477,3 +477,22 @@ def test_report_has_the_mask_input_section_only_when_agents_were_evaluated_both_
     assert abs(table["retention_condition"].iloc[0] - 0.8) < 0.02
     assert abs(table["retention_baseline"].iloc[0] - 0.6) < 0.05
     assert md.index("## Retention") < md.index("## Mask input") < md.index("## Probability of improvement")
+
+
+def test_training_curves_leave_out_runs_still_training_beside_finished_ones(tmp_path):
+    """A cell with a finished run draws only finished runs (a running one's seeds would end early and
+    step the median where they stop); a cell with no finished run still draws what it has."""
+    rng = np.random.default_rng(5)
+    root = tmp_path / "runs"
+    _write_run(root / "mlp-a", "Hopper-v4", "mlp", "paper", rng)
+    _write_run(root / "mlp-b", "Hopper-v4", "mlp", "paper", rng, state="running", iterations=4, with_eval=False)
+    _write_run(root / "gru-a", "Hopper-v4", "gru", "paper", rng, state="running", iterations=6, with_eval=False)
+    records = report.collect_runs(root)
+    kept = report.build.curve_metrics(records)
+    names = {r.name for r in records if any(r.metrics is m for m in kept)}
+    assert names == {"mlp-a", "gru-a"}
+    report.write_report(root, n_resamples=20)
+    curves = pd.read_csv(root / "tables" / "learning_curves.csv").set_index("encoder")
+    assert curves.loc["mlp", "seeds"] == 2  # mlp-a's two seeds, not mlp-b's
+    text = (root / "report.md").read_text()
+    assert "leave out 1 run still training beside finished runs of their cell: mlp-b" in text

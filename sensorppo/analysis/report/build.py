@@ -80,6 +80,19 @@ def write_report(root: Path | str, out_dir: Path | str | None = None, n_resample
     return target / html.name
 
 
+def curve_metrics(records: Sequence[RunRecord]) -> list[pd.DataFrame]:
+    """metrics.csv of the runs drawn as training curves (figures, learning-curve table): in a cell (env,
+    encoder, training condition) with a finished run only the finished runs, since a run still training
+    ends early and its seeds would leave the median where it stops (a step in the curve that is only the
+    seeds changing); in a cell without one, every run, so that a live grid still shows its curves."""
+    def cell(r: RunRecord) -> tuple:
+        return (r.env, r.encoder, r.failure)
+
+    with_metrics = [r for r in records if r.metrics is not None]
+    finished = {cell(r) for r in with_metrics if r.state == "done"}
+    return [r.metrics for r in with_metrics if r.state == "done" or cell(r) not in finished]
+
+
 def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
     """:func:`write_report` into the directory ``out``."""
     plan = load_plan(root)  # before any work: a plan that does not parse stops the report
@@ -87,7 +100,7 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
     (out / "tables").mkdir(parents=True, exist_ok=True)
     runs, failed = runs_table(records), failed_table(records)
     evals = [r.eval for r in records if r.eval is not None]
-    metrics = [r.metrics for r in records if r.metrics is not None]
+    metrics = curve_metrics(records)
     eval_df = pd.concat(evals, ignore_index=True) if evals else pd.DataFrame(columns=[*EVAL_COLUMNS, "run"])
     check_pooling(eval_df)  # one seed in two run directories would count twice
     eval_df, sweep_df = robustness.split_sweep(eval_df)  # sweep rows have their own curves and AUC
@@ -120,6 +133,11 @@ def _write_report(root: Path, out: Path, n_resamples: int, seed: int) -> Path:
                      f"{correction(claims, plan)}; {n_resamples:,} bootstrap resamples", plan.decisive_seeds)
     blocks.insert(1, Block("p", scale_of(records, eval_df)))  # the Scale line opens every report
     blocks += length_sections(out / "figures", by_length, learning, metrics_df)
+    left_out = [r.name for r in records if r.metrics is not None and not any(r.metrics is m for m in metrics)]
+    if left_out:
+        blocks.append(Block("p", f"The training curves and the learning-curve table leave out "
+                                 f"{counted(len(left_out), 'run')} still training beside finished runs of their "
+                                 f"cell: {', '.join(left_out)}."))
     traces = robustness.collect_traces([(r.name, r.path) for r in records])
     blocks += [Block(*s) for s in robustness.sections(out / "figures", curves, auc, matrix, traces)]
     (out / "report.md").write_text(render_markdown(blocks, out))
