@@ -94,11 +94,11 @@ def _slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     n = w.sum(axis=-1)
     xs = np.where(w, x, 0.0)
     ys = np.where(w, y, 0.0)
-    xm = xs.sum(axis=-1) / n
-    ym = ys.sum(axis=-1) / n
-    cov = np.where(w, (x - xm[..., None]) * (y - ym[..., None]), 0.0).sum(axis=-1)
-    var = np.where(w, (x - xm[..., None]) ** 2, 0.0).sum(axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # a row with no value: NaN slope, no warning
+        xm = xs.sum(axis=-1) / n
+        ym = ys.sum(axis=-1) / n
+        cov = np.where(w, (x - xm[..., None]) * (y - ym[..., None]), 0.0).sum(axis=-1)
+        var = np.where(w, (x - xm[..., None]) ** 2, 0.0).sum(axis=-1)
         return np.where(var > 0, cov / var, np.nan)
 
 
