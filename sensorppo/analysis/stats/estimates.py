@@ -1,16 +1,6 @@
-"""One cell's returns: point estimates with bootstrap confidence intervals, and the resampling they share.
-
-Every function is pure: it takes returns grouped by seed and gives back an :class:`Estimate`. Seeds are
-the unit of replication (episodes of one seed share one trained policy and are not independent), so two
-families of intervals are offered and labelled:
-
-- *pooled*: episodes of all seeds are pooled and resampled as if independent (what the paper reports;
-  too narrow when seeds differ);
-- *stratified*: seeds are resampled with replacement, each drawn seed bringing its episodes (a cluster
-  bootstrap, as rliable resamples runs); optionally the episodes within each drawn seed are resampled too.
-
-All intervals are percentile bootstrap intervals. docs/statistics.md explains the choices.
-"""
+"""One cell's returns: point estimates with bootstrap confidence intervals (pooled or stratified over
+seeds), and the resampling they share. The package docstring (:mod:`sensorppo.analysis.stats`) says what
+the two kinds of interval mean; docs/statistics.md explains the choices."""
 
 from __future__ import annotations
 
