@@ -126,3 +126,20 @@ def test_learning_curves_use_only_seeds_that_trained_through_the_window():
     assert row["slope_per_100k"] == pytest.approx(100.0) and row["reading"].startswith("still rising")
     done = learning_curves(df[df.seed <= 4], n_resamples=200).iloc[0]
     assert done["seeds"] == 4 and "left out" not in done["reading"]
+
+
+def test_a_learning_curve_of_one_seed_is_not_judged():
+    """One seed resampled gives a zero-width interval, which would call any wiggle "falling" or "still
+    rising": the slope is shown, the interval left empty and the reading says why."""
+    from sensorppo.analysis.lengths import learning_curves
+
+    steps = np.arange(1, 101) * 10_000
+    df = pd.DataFrame([{"seed": 1, "global_step": s, "episodic_return": 900 - 0.0001 * s} for s in steps])
+    row = learning_curves(df.assign(env="Hopper-v4", encoder="transformer", train_failure="paper"),
+                          n_resamples=200).iloc[0]
+    assert row["seeds"] == 1 and row["reading"].startswith("not judged (1 seed")
+    assert row["slope_per_100k"] == pytest.approx(-10.0) and np.isnan(row["low"]) and np.isnan(row["high"])
+    from sensorppo.analysis.report.lengths import curves_view
+
+    shown = curves_view(pd.DataFrame([row])).iloc[0]["slope per 100k steps [CI]"]
+    assert shown == "-10.0 (no interval)"

@@ -25,6 +25,7 @@ from sensorppo.analysis import robustness
 from sensorppo.analysis.claims import Claim, check_claims
 from sensorppo.analysis.plan import Plan
 from sensorppo.analysis.tables import cell_resampler, check_pooling
+from sensorppo.analysis.verdicts import MIN_SEEDS
 from sensorppo.util import counted
 
 LENGTH_COLUMNS = ["claim", "key", "condition", "case", "steps", "verdict", "role", "effect", "estimate", "low", "high",
@@ -139,7 +140,7 @@ def learning_curves(metrics_df: pd.DataFrame, n_resamples: int = 2000, seed: int
                     fraction: float = LAST_FRACTION) -> pd.DataFrame:
     """Per env × encoder × training condition: the slope (per 100k steps) of the seeds' mean episodic
     return over the last ``fraction`` of training, its bootstrap interval over seeds, the change over the
-    window, and the reading (still rising, falling, flat, undecided)."""
+    window, and the reading (still rising, falling, flat, undecided; not judged with one seed)."""
     rows = []
     if metrics_df is None or metrics_df.empty:
         return pd.DataFrame(columns=CURVE_COLUMNS)
@@ -165,6 +166,10 @@ def learning_curves(metrics_df: pd.DataFrame, n_resamples: int = 2000, seed: int
         steps = window.index.to_numpy(float)
         slope, low, high, level = curve_slope(steps, window.to_numpy(float), n_resamples, seed)
         span = steps[-1] - steps[0]
+        if window.shape[1] < MIN_SEEDS:  # resampling one seed gives a zero-width interval: nothing to judge
+            rows.append({**row, "level": level, "slope_per_100k": 1e5 * slope, "change": slope * span,
+                         "reading": f"not judged (1 seed: no interval over seeds){note}"})
+            continue
         rows.append({**row, "level": level, "slope_per_100k": 1e5 * slope, "low": 1e5 * low, "high": 1e5 * high,
                      "change": slope * span, "change_low": low * span, "change_high": high * span,
                      "reading": _reading(low * span, high * span, level) + note})

@@ -33,7 +33,8 @@ def lengths_view(table: pd.DataFrame) -> pd.DataFrame:
 def curves_view(table: pd.DataFrame) -> pd.DataFrame:
     view = table[["env", "encoder", "train_failure", "window", "seeds"]].rename(columns={"train_failure": "trained"})
     view["slope per 100k steps [CI]"] = [
-        "" if not math.isfinite(s) else f"{s:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+        "" if not math.isfinite(s) else f"{s:+.1f} [{lo:+.1f}, {hi:+.1f}]" if math.isfinite(lo) and math.isfinite(hi)
+        else f"{s:+.1f} (no interval)"
         for s, lo, hi in zip(table["slope_per_100k"], table["low"], table["high"], strict=True)]
     view["level"] = table["level"].map(lambda v: "" if not math.isfinite(v) else f"{v:.1f}")
     view["reading"] = table["reading"]
